@@ -1,0 +1,47 @@
+"""Setup for the robust_traj_ros ament_python package.
+
+ENTRY_POINTS is the single source of truth for console scripts; tests parse
+it with ``ast`` to know which executables colcon must install under
+``lib/robust_traj_ros``. Keep it a plain list of string literals.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = 'robust_traj_ros'
+
+ENTRY_POINTS = [
+    'robust-traj = robust_traj_ros.cli:main',
+]
+
+setup(
+    name=PACKAGE_NAME,
+    version='0.1.0',
+    packages=find_packages(exclude=['tests', 'tests.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE_NAME]),
+        ('share/' + PACKAGE_NAME, ['package.xml']),
+        ('share/' + PACKAGE_NAME + '/config', sorted(glob('config/*.yaml'))),
+    ],
+    install_requires=[
+        'numpy',
+        'scipy',
+        'casadi>=3.6',
+        'pyyaml',
+        'matplotlib',
+        'filterpy',
+    ],
+    extras_require={
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'pytest-timeout'],
+    },
+    python_requires='>=3.10',
+    zip_safe=True,
+    maintainer='robust_traj_ros developers',
+    maintainer_email='dev@robust-traj.local',
+    description='Robust trajectory planning and tracking for UAVs (ROS 2 Jazzy).',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': ENTRY_POINTS,
+    },
+)

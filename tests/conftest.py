@@ -1,0 +1,20 @@
+"""Shared pytest set-up for robust_traj_ros.
+
+Environment defaults are set at import time, before any test module can
+import rclpy or matplotlib:
+
+* ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps DDS discovery on this host.
+* ROS_DOMAIN_ID is per process (10 + pid % 90, i.e. 10..99) so concurrent
+  test runs on one machine don't see each other's nodes.
+* MPLBACKEND=Agg: no display is needed.
+"""
+import os
+
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+os.environ.setdefault('MPLBACKEND', 'Agg')
+os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
+
+
+def pytest_configure(config):
+    config.addinivalue_line('markers', 'slow: long-running test (colcon build, full benchmarks)')
+    config.addinivalue_line('markers', 'ros: test that starts rclpy / ROS 2 nodes')

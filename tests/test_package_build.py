@@ -1,0 +1,104 @@
+"""Build the package with colcon in a scratch workspace and check the install tree."""
+import ast
+import glob
+import importlib
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PKG = 'robust_traj_ros'
+
+# ROS interface packages listed as exec_depend that must be importable.
+ROS_MSG_PACKAGES = {
+    'std_msgs', 'geometry_msgs', 'nav_msgs', 'trajectory_msgs',
+    'diagnostic_msgs', 'std_srvs', 'rosgraph_msgs',
+}
+
+
+def console_scripts():
+    """Executable names from setup.py's ENTRY_POINTS list (parsed, not executed)."""
+    tree = ast.parse((REPO / 'setup.py').read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == 'ENTRY_POINTS' for t in node.targets):
+            entries = ast.literal_eval(node.value)
+            return [e.split('=', 1)[0].strip() for e in entries]
+    raise AssertionError('setup.py defines no top-level ENTRY_POINTS list')
+
+
+def package_xml():
+    return ET.parse(REPO / 'package.xml').getroot()
+
+
+def test_package_xml_format():
+    root = package_xml()
+    assert root.tag == 'package'
+    assert root.get('format') == '3'
+    assert root.findtext('name') == PKG
+    assert root.findtext('export/build_type') == 'ament_python'
+
+
+def test_entry_points_parse():
+    scripts = console_scripts()
+    assert 'robust-traj' in scripts
+    assert len(scripts) == len(set(scripts)), scripts
+
+
+@pytest.mark.parametrize('name', sorted(ROS_MSG_PACKAGES))
+def test_ros_msg_exec_depends_importable(name):
+    deps = {e.text.strip() for e in package_xml().findall('exec_depend')}
+    assert name in deps, f'{name} missing from package.xml exec_depend'
+    mod = 'srv' if name == 'std_srvs' else 'msg'
+    importlib.import_module(f'{name}.{mod}')
+
+
+@pytest.mark.slow
+def test_colcon_build_install_tree(tmp_path):
+    if importlib.util.find_spec('colcon_core') is None:
+        pytest.skip('colcon is not importable in this interpreter')
+
+    configs = sorted(glob.glob(str(REPO / 'config' / '*.yaml')))
+    assert configs, f'glob found no config: {REPO}/config/*.yaml is empty or missing'
+    assert (REPO / PKG / '__init__.py').is_file(), f'{PKG}/__init__.py missing'
+
+    src = tmp_path / 'src' / PKG
+    src.mkdir(parents=True)
+    for f in ('package.xml', 'setup.py', 'setup.cfg'):
+        shutil.copy2(REPO / f, src / f)
+    ignore = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info')
+    for d in ('resource', 'config', PKG):
+        shutil.copytree(REPO / d, src / d, ignore=ignore)
+
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['COLCON_HOME'] = str(tmp_path / 'colcon_home')  # ignore user colcon defaults
+    env.pop('COLCON_DEFAULTS_FILE', None)
+    cmd = [sys.executable, '-m', 'colcon', '--log-base', str(tmp_path / 'log'),
+           'build', '--base-paths', 'src', '--build-base', 'build',
+           '--install-base', 'install', '--event-handlers', 'console_direct-']
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, (
+        f'colcon build failed ({proc.returncode})\n--- stdout\n{proc.stdout[-6000:]}'
+        f'\n--- stderr\n{proc.stderr[-6000:]}')
+
+    inst = tmp_path / 'install' / PKG
+    marker = inst / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG
+    assert marker.is_file(), f'missing ament index marker {marker}'
+    assert (inst / 'share' / PKG / 'package.xml').is_file()
+    for cfg in configs:
+        installed = inst / 'share' / PKG / 'config' / Path(cfg).name
+        assert installed.is_file(), f'config not installed: {installed}'
+    libdir = inst / 'lib' / PKG
+    for script in console_scripts():
+        exe = libdir / script
+        assert exe.is_file(), (f'console script {script!r} not installed in {libdir}; '
+                               f'found {sorted(p.name for p in libdir.glob("*"))}')
+        assert os.access(exe, os.X_OK), f'{exe} is not executable'
