@@ -1,0 +1,55 @@
+# Wings-level variant: the nominal bank angle is held at 0 for the whole flight
+# (fixed: 0); the feedback or predicted update may still move the applied bank angle.
+# Angles are in degrees here (deg, deg/s) and converted to radians on load.
+# Every number of the problem lives in this file; loading validates each field.
+format: robust_traj_ros/problem/1
+name: uav_climb_wings_level
+model: fixed_wing_point_mass
+
+constants:            # Table 1 (SI units)
+  m: 6.0              # kg
+  g: 9.81             # m/s^2
+  rho: 1.225          # kg/m^3
+  Tmax: 70.632        # N
+  S: 0.7              # m^2
+  CD0: 0.015          # -   (nominal; uncertain below)
+  k: 0.02             # -
+
+uncertain:            # p, nominal p0 and interval P (spec section 4: CD0 +-30 %)
+  CD0: {nominal: 0.015, lower: 0.0105, upper: 0.0195, unit: "-"}
+
+states:               # Table 2; initial/final: a number or "free"
+  x:     {unit: m,   lower: 0,   upper: .inf, initial: 0,  final: free, scale: 100}
+  y:     {unit: m,   lower: 0,   upper: .inf, initial: 0,  final: free, scale: 10}
+  h:     {unit: m,   lower: 0,   upper: .inf, initial: 30, final: 100,  scale: 100}
+  chi:   {unit: deg, lower: -60, upper: 60,   initial: 0,  final: 0,    scale: 30}
+  gamma: {unit: deg, lower: -30, upper: 30,   initial: 0,  final: 0,    scale: 30}
+  V:     {unit: m/s, lower: 0,   upper: 20,   initial: 17, final: 17,   scale: 20}
+
+controls:             # Table 2; rate limits per second; initial controls are free
+  C_L:     {unit: "-", lower: 0,   upper: 1,  rate: [-0.1, 0.1], scale: 1}
+  mu:      {unit: deg, lower: -30, upper: 30, rate: [-30, 30],   scale: 30, fixed: 0}
+  delta_T: {unit: "-", lower: 0,   upper: 1,  rate: [-0.1, 0.1], scale: 1}
+
+final_time: {lower: 1.0, upper: 10.0, guess: 9.0}   # s, tf <= 10 s
+
+ocp:
+  nodes: 100                     # N collocation intervals
+  method: trapezoidal            # trapezoidal (article) | hermite-simpson
+  # w_ij of cost (1): state -> parameter -> weight [1/(unit_x/unit_p)^2/s]
+  sensitivity_weights:
+    x: {CD0: 2.0e-6}
+  gain_bounds: {lower: -0.5, upper: 0.5}   # (30), element-wise on K(t)
+  worst_case: bounds             # (14),(15) at p_lb and p_ub | vertices (all box corners)
+
+solver:
+  max_iter: 3000
+  tol: 1.0e-8
+  acceptable_tol: 1.0e-6
+  print_level: 0
+
+validation:                      # spec section 6
+  sim_dt: 0.001                  # s, fixed-step RK4 of the independent simulation
+  monte_carlo_samples: 20
+  seed: 1
+  estimate_error: 0.05           # case 3 fed an estimate off by 5 % of CD0

@@ -1,0 +1,1 @@
+"""The ROS-free algorithmic core (model, OCP, plan, simulation, estimator)."""

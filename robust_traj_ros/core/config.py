@@ -1,0 +1,370 @@
+"""Problem configuration files: load, validate, convert units.
+
+Every number of the shipped problem (Table 1, Table 2, the final-time limit,
+the interval P, the weights w_ij, the gain bounds (30), N) lives in a YAML file
+such as ``config/uav_climb.yaml``. Angles are written in degrees (``deg``,
+``deg/s``) and converted to radians here. Every field is validated; an error
+names the field (as a dotted path) and the allowed range or type.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import numpy as np
+import yaml
+
+from .model import Control, Model, ModelError, Parameter, State
+from .uav import CONSTANT_NAMES, build_fixed_wing_model
+
+FORMAT = "robust_traj_ros/problem/1"
+METHODS = ("trapezoidal", "hermite-simpson")
+WORST_CASES = ("bounds", "vertices")
+_ANGLE_UNITS = {"deg": math.pi / 180.0, "deg/s": math.pi / 180.0}
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, mistyped or out of range."""
+
+
+@dataclass(frozen=True)
+class OCPSettings:
+    """Settings of the transcription and the robust terms, model-independent.
+
+    ``weights[i, j]`` is w_ij of cost (1) for state i and parameter j.
+    """
+
+    nodes: int = 100
+    method: str = "trapezoidal"
+    weights: Optional[np.ndarray] = None
+    gain_lower: float = -0.5
+    gain_upper: float = 0.5
+    worst_case: str = "bounds"
+    tf_lower: float = 0.1
+    tf_upper: float = 100.0
+    tf_guess: Optional[float] = None
+    solver: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_int("ocp.nodes", self.nodes, 2, 100000)
+        check_choice("ocp.method", self.method, METHODS)
+        check_choice("ocp.worst_case", self.worst_case, WORST_CASES)
+        check_number("ocp.gain_bounds.lower", self.gain_lower, -1e6, 0.0)
+        check_number("ocp.gain_bounds.upper", self.gain_upper, 0.0, 1e6)
+        check_number("final_time.lower", self.tf_lower, 1e-6, 1e9)
+        check_number("final_time.upper", self.tf_upper, self.tf_lower, 1e9)
+        if self.tf_guess is not None:
+            check_number("final_time.guess", self.tf_guess, self.tf_lower, self.tf_upper)
+        if self.weights is not None:
+            w = np.asarray(self.weights, dtype=float)
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ConfigError("ocp.sensitivity_weights: every weight must be finite and >= 0")
+
+    def with_(self, **changes) -> "OCPSettings":
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class ValidationSettings:
+    sim_dt: float = 1e-3
+    monte_carlo_samples: int = 20
+    seed: int = 1
+    estimate_error: float = 0.05
+
+    def __post_init__(self):
+        check_number("validation.sim_dt", self.sim_dt, 1e-6, 1.0)
+        check_int("validation.monte_carlo_samples", self.monte_carlo_samples, 0, 10**7)
+        check_int("validation.seed", self.seed, 0, 2**32 - 1)
+        check_number("validation.estimate_error", self.estimate_error, 0.0, 1.0)
+
+
+@dataclass
+class Problem:
+    """A loaded problem: the model, OCP settings, validation settings, its source."""
+
+    name: str
+    model: Model
+    ocp: OCPSettings
+    validation: ValidationSettings
+    source: Optional[str] = None
+    raw: dict = field(default_factory=dict)
+
+    def with_ocp(self, **changes) -> "Problem":
+        return replace(self, ocp=self.ocp.with_(**changes))
+
+
+# ----------------------------------------------------------------- checkers
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+def check_number(path: str, v, lo: float = -math.inf, hi: float = math.inf,
+                 allow_inf: bool = False) -> float:
+    """Return v as float, or raise ConfigError naming ``path`` and [lo, hi]."""
+    if not _is_number(v):
+        raise ConfigError(f"{path}: expected a number in [{lo}, {hi}], got {v!r} "
+                          f"({type(v).__name__})")
+    v = float(v)
+    if math.isnan(v):
+        raise ConfigError(f"{path}: NaN is not allowed (allowed range [{lo}, {hi}])")
+    if math.isinf(v) and not allow_inf:
+        raise ConfigError(f"{path}: must be finite (allowed range [{lo}, {hi}]), got {v}")
+    if not (lo <= v <= hi):
+        raise ConfigError(f"{path}: {v} is outside the allowed range [{lo}, {hi}]")
+    return v
+
+
+def check_int(path: str, v, lo: int, hi: int) -> int:
+    if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
+        raise ConfigError(f"{path}: expected an integer in [{lo}, {hi}], got {v!r}")
+    if not (lo <= int(v) <= hi):
+        raise ConfigError(f"{path}: {v} is outside the allowed range [{lo}, {hi}]")
+    return int(v)
+
+
+def check_choice(path: str, v, choices) -> str:
+    if v not in choices:
+        raise ConfigError(f"{path}: {v!r} is not one of {list(choices)}")
+    return v
+
+
+def _mapping(path: str, v) -> Mapping:
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{path}: expected a mapping, got {type(v).__name__}")
+    return v
+
+
+def _require(d: Mapping, key: str, path: str):
+    if key not in d:
+        raise ConfigError(f"{path}.{key}: missing required key" if path else f"{key}: missing required key")
+    return d[key]
+
+
+def _unknown_keys(d: Mapping, allowed, path: str) -> None:
+    extra = sorted(set(d) - set(allowed))
+    if extra:
+        raise ConfigError(f"{path}: unknown key(s) {extra}; allowed {sorted(allowed)}")
+
+
+def _factor(path: str, unit: str) -> float:
+    if not isinstance(unit, str):
+        raise ConfigError(f"{path}.unit: expected a string, got {unit!r}")
+    return _ANGLE_UNITS.get(unit, 1.0)
+
+
+def _si_unit(unit: str) -> str:
+    return {"deg": "rad", "deg/s": "rad/s"}.get(unit, unit)
+
+
+# ------------------------------------------------------------------ parsing
+def _bound(path: str, v, inf_sign: float) -> float:
+    return check_number(path, v, allow_inf=True) if v is not None else inf_sign * math.inf
+
+
+def _parse_states(d: Mapping) -> list[State]:
+    states = []
+    for name, spec in _mapping("states", d).items():
+        path = f"states.{name}"
+        spec = _mapping(path, spec)
+        _unknown_keys(spec, {"unit", "lower", "upper", "initial", "final", "scale"}, path)
+        unit = spec.get("unit", "-")
+        fac = _factor(path, unit)
+        lo = _bound(f"{path}.lower", _require(spec, "lower", path), -1)
+        hi = _bound(f"{path}.upper", _require(spec, "upper", path), +1)
+        if lo > hi:
+            raise ConfigError(f"{path}: lower {lo} > upper {hi}")
+        bc = {}
+        for key in ("initial", "final"):
+            v = _require(spec, key, path)
+            if v == "free" or v is None:
+                bc[key] = None
+            else:
+                val = check_number(f"{path}.{key}", v, lo, hi)
+                bc[key] = val * fac
+        scale = check_number(f"{path}.scale", spec.get("scale", 1.0), 1e-12, 1e12)
+        states.append(State(name, _si_unit(unit), lo * fac, hi * fac, bc["initial"], bc["final"],
+                            scale * fac))
+    return states
+
+
+def _parse_controls(d: Mapping) -> list[Control]:
+    controls = []
+    for name, spec in _mapping("controls", d).items():
+        path = f"controls.{name}"
+        spec = _mapping(path, spec)
+        _unknown_keys(spec, {"unit", "lower", "upper", "rate", "scale", "fixed"}, path)
+        unit = spec.get("unit", "-")
+        fac = _factor(path, unit)
+        lo = check_number(f"{path}.lower", _require(spec, "lower", path))
+        hi = check_number(f"{path}.upper", _require(spec, "upper", path))
+        if lo > hi:
+            raise ConfigError(f"{path}: lower {lo} > upper {hi}")
+        rate = spec.get("rate", [-math.inf, math.inf])
+        if not isinstance(rate, (list, tuple)) or len(rate) != 2:
+            raise ConfigError(f"{path}.rate: expected [lower, upper] per second, got {rate!r}")
+        rlo = check_number(f"{path}.rate[0]", rate[0], -math.inf, 0.0, allow_inf=True)
+        rhi = check_number(f"{path}.rate[1]", rate[1], 0.0, math.inf, allow_inf=True)
+        fixed = spec.get("fixed")
+        if fixed is not None:
+            fixed = check_number(f"{path}.fixed", fixed, lo, hi) * fac
+        scale = check_number(f"{path}.scale", spec.get("scale", 1.0), 1e-12, 1e12)
+        controls.append(Control(name, _si_unit(unit), lo * fac, hi * fac, rlo * fac, rhi * fac,
+                                scale * fac, fixed))
+    return controls
+
+
+def _parse_uncertain(d: Mapping) -> list[Parameter]:
+    params = []
+    d = _mapping("uncertain", d)
+    if not d:
+        raise ConfigError("uncertain: at least one uncertain parameter is required")
+    for name, spec in d.items():
+        path = f"uncertain.{name}"
+        spec = _mapping(path, spec)
+        _unknown_keys(spec, {"nominal", "lower", "upper", "unit"}, path)
+        lo = check_number(f"{path}.lower", _require(spec, "lower", path))
+        hi = check_number(f"{path}.upper", _require(spec, "upper", path))
+        if not lo < hi:
+            raise ConfigError(f"{path}: lower {lo} must be < upper {hi}")
+        nom = check_number(f"{path}.nominal", _require(spec, "nominal", path), lo, hi)
+        params.append(Parameter(name, nom, lo, hi, spec.get("unit", "-")))
+    return params
+
+
+def _parse_weights(d, model_states, params) -> np.ndarray:
+    w = np.zeros((len(model_states), len(params)))
+    if d is None:
+        return w
+    d = _mapping("ocp.sensitivity_weights", d)
+    snames = [s.name for s in model_states]
+    pnames = [q.name for q in params]
+    for sname, row in d.items():
+        if sname not in snames:
+            raise ConfigError(f"ocp.sensitivity_weights.{sname}: unknown state; allowed {snames}")
+        for pname, val in _mapping(f"ocp.sensitivity_weights.{sname}", row).items():
+            if pname not in pnames:
+                raise ConfigError(f"ocp.sensitivity_weights.{sname}.{pname}: unknown uncertain "
+                                  f"parameter; allowed {pnames}")
+            w[snames.index(sname), pnames.index(pname)] = check_number(
+                f"ocp.sensitivity_weights.{sname}.{pname}", val, 0.0, 1e12)
+    return w
+
+
+def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
+    """Validate a configuration mapping and build the :class:`Problem`."""
+    raw = _mapping("<root>", raw)
+    _unknown_keys(raw, {"format", "name", "model", "constants", "uncertain", "states", "controls",
+                        "final_time", "ocp", "solver", "validation"}, "<root>")
+    fmt = raw.get("format", FORMAT)
+    if fmt != FORMAT:
+        raise ConfigError(f"format: {fmt!r} is not supported (expected {FORMAT!r})")
+    name = raw.get("name", "problem")
+    if not isinstance(name, str):
+        raise ConfigError(f"name: expected a string, got {name!r}")
+    model_kind = check_choice("model", _require(raw, "model", ""), ("fixed_wing_point_mass",))
+
+    constants = {}
+    for cname, val in _mapping("constants", _require(raw, "constants", "")).items():
+        if cname not in CONSTANT_NAMES:
+            raise ConfigError(f"constants.{cname}: unknown constant; allowed {list(CONSTANT_NAMES)}")
+        lo = -math.inf if cname == "k" else 0.0
+        constants[cname] = check_number(f"constants.{cname}", val, lo, 1e9)
+        if cname in ("m", "g", "rho", "S", "Tmax") and constants[cname] <= 0:
+            raise ConfigError(f"constants.{cname}: must be > 0, got {constants[cname]}")
+    params = _parse_uncertain(_require(raw, "uncertain", ""))
+    states = _parse_states(_require(raw, "states", ""))
+    controls = _parse_controls(_require(raw, "controls", ""))
+    try:
+        if model_kind == "fixed_wing_point_mass":
+            model = build_fixed_wing_model(constants, params, states, controls, name=name)
+    except ModelError as e:
+        raise ConfigError(str(e)) from e
+
+    ft = _mapping("final_time", _require(raw, "final_time", ""))
+    _unknown_keys(ft, {"lower", "upper", "guess"}, "final_time")
+    tf_lo = check_number("final_time.lower", _require(ft, "lower", "final_time"), 1e-6, 1e9)
+    tf_hi = check_number("final_time.upper", _require(ft, "upper", "final_time"), tf_lo, 1e9)
+    tf_guess = ft.get("guess")
+    if tf_guess is not None:
+        tf_guess = check_number("final_time.guess", tf_guess, tf_lo, tf_hi)
+
+    o = _mapping("ocp", raw.get("ocp", {}))
+    _unknown_keys(o, {"nodes", "method", "sensitivity_weights", "gain_bounds", "worst_case"}, "ocp")
+    gb = _mapping("ocp.gain_bounds", o.get("gain_bounds", {"lower": -0.5, "upper": 0.5}))
+    _unknown_keys(gb, {"lower", "upper"}, "ocp.gain_bounds")
+    g_lo = check_number("ocp.gain_bounds.lower", _require(gb, "lower", "ocp.gain_bounds"), -1e6, 0)
+    g_hi = check_number("ocp.gain_bounds.upper", _require(gb, "upper", "ocp.gain_bounds"), 0, 1e6)
+    solver = dict(_mapping("solver", raw.get("solver", {})))
+    for key, val in solver.items():
+        if not isinstance(key, str) or not isinstance(val, (int, float, str)) or (
+                isinstance(val, float) and math.isnan(val)):
+            raise ConfigError(f"solver.{key}: expected an IPOPT option value (number or string), "
+                              f"got {val!r}")
+    ocp = OCPSettings(
+        nodes=check_int("ocp.nodes", o.get("nodes", 100), 2, 100000),
+        method=check_choice("ocp.method", o.get("method", "trapezoidal"), METHODS),
+        weights=_parse_weights(o.get("sensitivity_weights"), states, params),
+        gain_lower=g_lo, gain_upper=g_hi,
+        worst_case=check_choice("ocp.worst_case", o.get("worst_case", "bounds"), WORST_CASES),
+        tf_lower=tf_lo, tf_upper=tf_hi, tf_guess=tf_guess, solver=solver)
+
+    v = _mapping("validation", raw.get("validation", {}))
+    _unknown_keys(v, {"sim_dt", "monte_carlo_samples", "seed", "estimate_error"}, "validation")
+    val = ValidationSettings(
+        sim_dt=check_number("validation.sim_dt", v.get("sim_dt", 1e-3), 1e-6, 1.0),
+        monte_carlo_samples=check_int("validation.monte_carlo_samples",
+                                      v.get("monte_carlo_samples", 20), 0, 10**7),
+        seed=check_int("validation.seed", v.get("seed", 1), 0, 2**32 - 1),
+        estimate_error=check_number("validation.estimate_error", v.get("estimate_error", 0.05),
+                                    0.0, 1.0))
+    return Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)))
+
+
+def load_problem(path: os.PathLike | str | None = None) -> Problem:
+    """Load and validate a problem file (default: the shipped ``uav_climb.yaml``)."""
+    path = Path(path) if path is not None else find_config("uav_climb.yaml")
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: invalid YAML: {e}") from e
+    if raw is None:
+        raise ConfigError(f"{path}: the file is empty")
+    try:
+        return problem_from_dict(raw, source=str(path))
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from e
+
+
+def config_dirs() -> list[Path]:
+    """Where shipped config files are looked up, in order."""
+    dirs = []
+    here = Path(__file__).resolve().parents[2] / "config"          # source checkout
+    dirs.append(here)
+    try:  # an ament install (colcon, apt)
+        from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415
+        dirs.append(Path(get_package_share_directory("robust_traj_ros")) / "config")
+    except Exception:  # noqa: BLE001 - ament index absent or package not indexed
+        pass
+    dirs.append(Path(sys.prefix) / "share" / "robust_traj_ros" / "config")  # pip install
+    return dirs
+
+
+def find_config(name: str) -> Path:
+    """Resolve a shipped config file name (or return ``name`` if it is a path)."""
+    p = Path(name)
+    if p.exists():
+        return p
+    for d in config_dirs():
+        if (d / name).exists():
+            return d / name
+    raise ConfigError(f"config file {name!r} not found in {[str(d) for d in config_dirs()]}")
