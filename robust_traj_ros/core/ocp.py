@@ -1,0 +1,480 @@
+"""Sensitivity-augmented optimal control problem (spec sections 1-3, 5).
+
+The NLP is a direct collocation transcription (trapezoidal, the article's, or
+Hermite-Simpson) on a uniform grid of N intervals with free final time:
+
+* decision variables: tf, states X_k, controls U_k (piecewise linear in time),
+  and, depending on the case, sensitivities S_k = dx/dp (nx x np) and gains
+  K_k = du/dx (nu x nx);
+* dynamics (2) and the sensitivity ODE, open loop (3) or closed loop (9),(10),
+  as collocation defects; the Jacobians f_x, f_u, f_p come from CasADi AD;
+* boundary conditions (4), state and control bounds (5), control-rate limits
+  between nodes (initial controls free), gain bounds (11)/(30);
+* case 3 adds the worst-case update constraints (14),(15): the predicted
+  controls u_p = u + K S (p - p0) (13) at the parameter bounds satisfy the
+  control bounds and the same rate limits;
+* cost (1): Mayer term (tf by default, (27)) plus sum_ij w_ij int S_ij^2 dt (29).
+
+Controls and gains are piecewise linear in both transcriptions, so bounds and
+rate limits imposed at the nodes hold at every instant of the interpolated
+nominal controls. All symbols are SX; the NLP is solved by IPOPT.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Callable, Optional
+
+import casadi as ca
+import numpy as np
+
+from .config import OCPSettings
+from .model import Model
+from .plan import Plan, SolverStats
+
+
+class Case(IntEnum):
+    """The four cases of spec Table 3."""
+
+    NOMINAL = 0       # min tf (27)
+    OPEN_LOOP = 1     # tf + int S_x^2 dt, open-loop sensitivities (3)
+    CLOSED_LOOP = 2   # closed-loop sensitivities (9) with gains (11); update (8)
+    PREDICTED = 3     # as case 2 plus worst-case update constraints (14),(15); update (13)
+
+    @property
+    def has_sensitivity(self) -> bool:
+        return self != Case.NOMINAL
+
+    @property
+    def has_gains(self) -> bool:
+        return self in (Case.CLOSED_LOOP, Case.PREDICTED)
+
+    @property
+    def control_law(self) -> str:
+        return {0: "open_loop", 1: "open_loop", 2: "feedback", 3: "predicted"}[int(self)]
+
+
+class SolveError(RuntimeError):
+    """The NLP solver failed; carries IPOPT's status and iteration count."""
+
+    def __init__(self, message: str, status: str, iterations: int, solve_time_s: float = 0.0):
+        super().__init__(f"{message} (solver status: {status}, iterations: {iterations})")
+        self.status = status
+        self.iterations = iterations
+        self.solve_time_s = solve_time_s
+
+
+MayerFn = Callable[[ca.SX, ca.SX, ca.SX], ca.SX]
+
+_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+class _Vars:
+    """Registry of scaled decision-variable blocks: physical = scale * scaled."""
+
+    def __init__(self):
+        self.syms, self.lb, self.ub, self.x0, self.scale = [], [], [], [], []
+        self.slices = {}
+        self._n = 0
+
+    def add(self, name: str, shape: tuple[int, ...], lb, ub, scale) -> ca.SX:
+        n = int(np.prod(shape))
+        sym = ca.SX.sym(name, n)
+        scale = np.broadcast_to(np.asarray(scale, float), shape).ravel()
+        lb = np.broadcast_to(np.asarray(lb, float), shape).ravel()
+        ub = np.broadcast_to(np.asarray(ub, float), shape).ravel()
+        self.syms.append(sym)
+        self.lb.append(lb / scale)
+        self.ub.append(ub / scale)
+        self.scale.append(scale)
+        self.x0.append(np.zeros(n))
+        self.slices[name] = (slice(self._n, self._n + n), shape)
+        self._n += n
+        return sym * ca.DM(scale)  # physical values, row-major flattening of `shape`
+
+    def vector(self):
+        return (ca.vertcat(*self.syms), np.concatenate(self.lb), np.concatenate(self.ub),
+                np.concatenate(self.scale))
+
+    def pack(self, values: dict[str, np.ndarray], scale: np.ndarray) -> np.ndarray:
+        z = np.zeros(self._n)
+        for name, (sl, shape) in self.slices.items():
+            if name in values:
+                z[sl] = np.asarray(values[name], float).reshape(-1)
+        return z / scale
+
+    def unpack(self, z: np.ndarray, scale: np.ndarray) -> dict[str, np.ndarray]:
+        zp = np.asarray(z).ravel() * scale
+        return {name: zp[sl].reshape(shape) for name, (sl, shape) in self.slices.items()}
+
+
+def _reshape_rows(v: ca.SX, rows: int, cols: int) -> ca.SX:
+    """Row-major vector -> matrix (CasADi reshape is column-major)."""
+    return ca.reshape(v, cols, rows).T
+
+
+@dataclass
+class _Built:
+    solver: ca.Function
+    vars: _Vars
+    lbz: np.ndarray
+    ubz: np.ndarray
+    zscale: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    terms: ca.Function  # z -> (mayer, sensitivity)
+
+
+class RobustOCP:
+    """The sensitivity-augmented OCP of one case for a model and settings.
+
+    >>> ocp = RobustOCP(problem.model, problem.ocp, Case.PREDICTED)
+    >>> plan = ocp.solve()            # warm-started from case 0 by default
+    """
+
+    def __init__(self, model: Model, settings: OCPSettings, case: Case | int,
+                 mayer: Optional[MayerFn] = None, solver_options: Optional[dict] = None):
+        self.model = model
+        self.settings = settings
+        self.case = Case(case)
+        self.mayer = mayer or (lambda x0, xf, tf: tf)   # (27): minimum time
+        self.N = settings.nodes
+        self.method = settings.method
+        w = settings.weights if settings.weights is not None else np.zeros((model.nx, model.np))
+        self.weights = np.asarray(w, float).reshape(model.nx, model.np)
+        if self.case.has_sensitivity and not np.any(self.weights > 0):
+            # Cases 1-3 without a penalty are legal (gains still optimized) but rarely intended.
+            pass
+        self.solver_options = dict(settings.solver)
+        self.solver_options.update(solver_options or {})
+        self._built = self._build()
+
+    # ---------------------------------------------------------------- helpers
+    def worst_case_deltas(self) -> np.ndarray:
+        """Parameter offsets p - p0 at which (14),(15) are imposed, one per row."""
+        m = self.model
+        if self.settings.worst_case == "vertices" and m.np > 1:
+            corners = itertools.product(*[(q.lower, q.upper) for q in m.parameters])
+            return np.array([np.array(c) - m.p0 for c in corners])
+        return np.array([m.p_lb - m.p0, m.p_ub - m.p0])
+
+    # ------------------------------------------------------------------ build
+    def _build(self) -> _Built:
+        m, N, case = self.model, self.N, self.case
+        nx, nu, npar = m.nx, m.nu, m.np
+        hs = self.method == "hermite-simpson"
+        derivs = m.derivatives()
+        p0 = ca.DM(m.p0)
+        xs = np.array([s.scale for s in m.states])
+        us = np.array([c.scale for c in m.controls])
+        dp = np.array([q.half_width for q in m.parameters])
+        S_scale = np.outer(xs, 1.0 / dp) * 0.1       # S * half-width ~ 0.1 state scale
+        K_scale = max(abs(self.settings.gain_lower), abs(self.settings.gain_upper), 1e-3)
+
+        V = _Vars()
+        tf = V.add("tf", (1,), self.settings.tf_lower, self.settings.tf_upper,
+                   max(1.0, self.settings.tf_upper / 2))[0]
+        x_lb = np.tile(m.x_lb, (N + 1, 1))
+        x_ub = np.tile(m.x_ub, (N + 1, 1))
+        for i, s in enumerate(m.states):
+            if s.initial is not None:
+                x_lb[0, i] = x_ub[0, i] = s.initial
+            if s.final is not None:
+                x_lb[N, i] = x_ub[N, i] = s.final
+        X = V.add("x", (N + 1, nx), x_lb, x_ub, xs)
+        u_lb = np.tile(m.u_lb, (N + 1, 1))
+        u_ub = np.tile(m.u_ub, (N + 1, 1))
+        for j, c in enumerate(m.controls):
+            if c.fixed is not None:   # nominal control held (e.g. wings level)
+                u_lb[:, j] = u_ub[:, j] = c.fixed
+        U = V.add("u", (N + 1, nu), u_lb, u_ub, us)
+        if hs:
+            Xm = V.add("x_mid", (N, nx), np.tile(m.x_lb, (N, 1)), np.tile(m.x_ub, (N, 1)), xs)
+        if case.has_sensitivity:
+            S_lb = np.full((N + 1, nx, npar), -np.inf)
+            S_ub = np.full((N + 1, nx, npar), np.inf)
+            S_lb[0] = S_ub[0] = 0.0                   # S(t0) = dx(t0)/dp = 0, (3)/(10)
+            S = V.add("S", (N + 1, nx, npar), S_lb, S_ub, S_scale)
+            if hs:
+                Sm = V.add("S_mid", (N, nx, npar), -np.inf, np.inf, S_scale)
+        if case.has_gains:
+            K = V.add("K", (N + 1, nu, nx), self.settings.gain_lower, self.settings.gain_upper,
+                      K_scale)                      # gain bounds (11)/(30)
+        z, lbz, ubz, zscale = V.vector()
+
+        def row(M, k, width):
+            return M[k * width:(k + 1) * width]
+
+        def xk(k):
+            return row(X, k, nx)
+
+        def uk(k):
+            return row(U, k, nu)
+
+        def Sk(k, M=None):
+            M = S if M is None else M
+            return _reshape_rows(row(M, k, nx * npar), nx, npar)
+
+        def Kk(k):
+            return _reshape_rows(row(K, k, nu * nx), nu, nx)
+
+        def rhs(x, u, Smat=None, Kmat=None):
+            """(f, Sdot): dynamics (2) and sensitivity ODE (3) or (9)."""
+            f, fx, fu, fp = derivs(x, u, p0)
+            if Smat is None:
+                return f, None
+            A = fx + fu @ Kmat if Kmat is not None else fx     # (9): f_x + f_u K_x
+            return f, A @ Smat + fp
+
+        g, lbg, ubg = [], [], []
+
+        def constrain(expr, lo, hi, scale=1.0):
+            """Append lo <= expr <= hi, divided element-wise by a (broadcast) scale."""
+            shape = expr.shape
+            col = lambda a: np.broadcast_to(np.asarray(a, float).reshape(  # noqa: E731
+                np.shape(a) if np.ndim(a) != 1 else (-1, 1)), shape).ravel(order="F")
+            sc = col(scale)
+            g.append(ca.vec(expr) / ca.DM(sc))
+            lbg.append(col(lo) / sc)
+            ubg.append(col(hi) / sc)
+
+        h = tf / N
+        sens_cost = 0
+        W = ca.DM(self.weights)
+        pen = (lambda Smat: ca.sum1(ca.sum2(W * Smat**2))) if case.has_sensitivity else None
+
+        node = []
+        for k in range(N + 1):
+            Sk_ = Sk(k) if case.has_sensitivity else None
+            Kk_ = Kk(k) if case.has_gains else None
+            f, Sd = rhs(xk(k), uk(k), Sk_, Kk_)
+            node.append((f, Sd, Sk_, Kk_))
+
+        for k in range(N):
+            f0, Sd0, S0, K0 = node[k]
+            f1, Sd1, S1, K1 = node[k + 1]
+            x0_, x1_ = xk(k), xk(k + 1)
+            if not hs:                                   # trapezoidal collocation
+                constrain(x1_ - x0_ - h / 2 * (f0 + f1), 0, 0, xs)
+                if case.has_sensitivity:
+                    constrain(S1 - S0 - h / 2 * (Sd0 + Sd1), 0, 0, S_scale)
+                    sens_cost += h / 2 * (pen(S0) + pen(S1))
+            else:                                        # Hermite-Simpson, separated form
+                xm = row(Xm, k, nx)
+                um = (uk(k) + uk(k + 1)) / 2             # piecewise-linear controls
+                Smid = Sk(k, Sm) if case.has_sensitivity else None
+                Kmid = (K0 + K1) / 2 if case.has_gains else None
+                fm, Sdm = rhs(xm, um, Smid, Kmid)
+                constrain(xm - (x0_ + x1_) / 2 - h / 8 * (f0 - f1), 0, 0, xs)
+                constrain(x1_ - x0_ - h / 6 * (f0 + 4 * fm + f1), 0, 0, xs)
+                if case.has_sensitivity:
+                    constrain(Smid - (S0 + S1) / 2 - h / 8 * (Sd0 - Sd1), 0, 0, S_scale)
+                    constrain(S1 - S0 - h / 6 * (Sd0 + 4 * Sdm + Sd1), 0, 0, S_scale)
+                    sens_cost += h / 6 * (pen(S0) + 4 * pen(Smid) + pen(S1))
+            # control-rate limits between nodes (Table 2), initial controls free
+            du = uk(k + 1) - uk(k)
+            finite = np.isfinite(m.rate_lb) | np.isfinite(m.rate_ub)
+            if np.any(finite):
+                idx = np.flatnonzero(finite)
+                constrain(du[idx.tolist()] - h * ca.DM(m.rate_ub[idx]), -np.inf, 0, us[idx])
+                constrain(du[idx.tolist()] - h * ca.DM(m.rate_lb[idx]), 0, np.inf, us[idx])
+
+        if case == Case.PREDICTED:
+            # (14),(15): updated controls (13) at the worst-case parameters obey the control
+            # bounds at every node and the same rate limits between nodes.
+            for delta in self.worst_case_deltas():
+                d = ca.DM(delta)
+                up = [uk(k) + node[k][3] @ node[k][2] @ d for k in range(N + 1)]
+                for k in range(N + 1):
+                    constrain(up[k], m.u_lb, m.u_ub, us)
+                for k in range(N):
+                    dup = up[k + 1] - up[k]
+                    idx = np.flatnonzero(np.isfinite(m.rate_lb) | np.isfinite(m.rate_ub))
+                    if idx.size:
+                        constrain(dup[idx.tolist()] - h * ca.DM(m.rate_ub[idx]), -np.inf, 0,
+                                  us[idx])
+                        constrain(dup[idx.tolist()] - h * ca.DM(m.rate_lb[idx]), 0, np.inf,
+                                  us[idx])
+
+        mayer = self.mayer(xk(0), xk(N), tf)
+        J = mayer + (sens_cost if case.has_sensitivity else 0)
+        gvec = ca.vertcat(*g)
+        nlp = {"x": z, "f": J, "g": gvec}
+        opts = {
+            "ipopt.print_level": int(self.solver_options.pop("print_level", 0)),
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "error_on_fail": False,
+        }
+        for key, val in self.solver_options.items():
+            opts[key if "." in key else f"ipopt.{key}"] = val
+        solver = ca.nlpsol(f"robust_ocp_case{int(case)}", "ipopt", nlp, opts)
+        terms = ca.Function("terms", [z], [mayer, sens_cost if case.has_sensitivity else 0])
+        return _Built(solver, V, lbz, ubz, zscale, np.concatenate(lbg), np.concatenate(ubg),
+                      terms)
+
+    # ------------------------------------------------------------ initial guess
+    def default_guess(self) -> dict[str, np.ndarray]:
+        """A guess from the boundary conditions alone (no simulation that may diverge).
+
+        States with initial and final values move on a straight line; a state with a free
+        end starts at its initial value and follows its own derivative f_i evaluated along
+        the guess (cumulative trapezoid, two passes); controls sit mid-range (or at their
+        fixed value).
+        """
+        m, N = self.model, self.N
+        tf = self.settings.tf_guess or 0.5 * (self.settings.tf_lower + self.settings.tf_upper)
+
+        def mid(lo, hi, fallback):
+            if np.isfinite(lo) and np.isfinite(hi):
+                return 0.5 * (lo + hi)
+            return lo if np.isfinite(lo) else (hi if np.isfinite(hi) else fallback)
+
+        u = np.array([c.fixed if c.fixed is not None else mid(c.lower, c.upper, 0.0)
+                      for c in m.controls])
+        t = np.linspace(0, tf, N + 1)
+        X = np.zeros((N + 1, m.nx))
+        free = []
+        for i, s in enumerate(m.states):
+            a = s.initial if s.initial is not None else (
+                s.final if s.final is not None else mid(s.lower, s.upper, 0.0))
+            b = s.final if s.final is not None else a
+            X[:, i] = a + (b - a) * t / tf
+            if s.final is None or s.initial is None:
+                free.append(i)
+        fmap = m.f.map(N + 1)
+        for _ in range(2):
+            F = np.array(fmap(X.T, np.tile(u, (N + 1, 1)).T, np.tile(m.p0, (N + 1, 1)).T)).T
+            for i in free:
+                inc = np.concatenate([[0.0], np.cumsum(0.5 * (F[1:, i] + F[:-1, i]) * tf / N)])
+                X[:, i] = (X[0, i] + inc) if m.states[i].initial is not None else (
+                    X[-1, i] - inc[-1] + inc)
+            X = np.clip(X, m.x_lb, m.x_ub)
+        return {"tf": np.array([tf]), "x": X, "u": np.tile(u, (N + 1, 1))}
+
+    def guess_from_plan(self, plan: Plan) -> dict[str, np.ndarray]:
+        """Re-grid a previous plan (any case, any N) as the initial guess."""
+        tau = np.linspace(0.0, 1.0, self.N + 1)
+        t = tau * plan.tf
+        guess = {"tf": np.array([plan.tf]), "x": plan.state(t), "u": plan.control(t)}
+        if self.method == "hermite-simpson":
+            tm = 0.5 * (t[:-1] + t[1:])
+            guess["x_mid"] = plan.state(tm)
+        if self.case.has_sensitivity and plan.S is not None:
+            guess["S"] = plan.sensitivity(t)
+            if self.method == "hermite-simpson":
+                guess["S_mid"] = plan.sensitivity(0.5 * (t[:-1] + t[1:]))
+        if self.case.has_gains and plan.K is not None:
+            guess["K"] = np.clip(plan.gain(t), self.settings.gain_lower, self.settings.gain_upper)
+        return guess
+
+    def _complete_guess(self, guess: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Fill midpoints and sensitivities consistent with the discretized equations."""
+        m, N = self.model, self.N
+        guess = dict(guess)
+        X, U, tf = guess["x"], guess["u"], float(guess["tf"][0])
+        h = tf / N
+        if self.method == "hermite-simpson" and "x_mid" not in guess:
+            guess["x_mid"] = 0.5 * (X[:-1] + X[1:])
+        if self.case.has_sensitivity and "S" not in guess:
+            # Integrate the (trapezoidal) sensitivity recursion along the guess, with the
+            # guessed gains (zero if none): S_{k+1} = (I - h/2 A_{k+1})^-1 [(I + h/2 A_k) S_k
+            # + h/2 (f_p,k + f_p,k+1)].
+            derivs = m.derivatives()
+            Kg = guess.get("K", np.zeros((N + 1, m.nu, m.nx)))
+            A, Fp = [], []
+            for k in range(N + 1):
+                _, fx, fu, fp = (np.array(v) for v in derivs(X[k], U[k], m.p0))
+                A.append(fx + (fu @ Kg[k] if self.case.has_gains else 0))
+                Fp.append(fp)
+            S = np.zeros((N + 1, m.nx, m.np))
+            eye = np.eye(m.nx)
+            for k in range(N):
+                rhs = (eye + h / 2 * A[k]) @ S[k] + h / 2 * (Fp[k] + Fp[k + 1])
+                S[k + 1] = np.linalg.solve(eye - h / 2 * A[k + 1], rhs)
+            guess["S"] = S
+            if self.method == "hermite-simpson":
+                guess["S_mid"] = 0.5 * (S[:-1] + S[1:])
+        return guess
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, guess: Optional[Plan | dict] = None) -> Plan:
+        """Solve the NLP; raise :class:`SolveError` with IPOPT's status on failure.
+
+        Without a guess, the robust cases are warm-started from a case-0 solve of the
+        same settings (the default initial-guess strategy); case 0 starts from
+        :meth:`default_guess`.
+        """
+        b = self._built
+        if guess is None:
+            if self.case != Case.NOMINAL:
+                guess = RobustOCP(self.model, self.settings, Case.NOMINAL, self.mayer).solve()
+            else:
+                guess = self.default_guess()
+        if isinstance(guess, Plan):
+            guess = self.guess_from_plan(guess)
+        guess = self._complete_guess(guess)
+        z0 = np.clip(b.vars.pack(guess, b.zscale), b.lbz, b.ubz)
+        t0 = time.perf_counter()
+        sol = b.solver(x0=z0, lbx=b.lbz, ubx=b.ubz, lbg=b.lbg, ubg=b.ubg)
+        wall = time.perf_counter() - t0
+        st = b.solver.stats()
+        status = st.get("return_status", "unknown")
+        iters = int(st.get("iter_count", -1))
+        if status not in _SUCCESS:
+            raise SolveError(f"case {int(self.case)} OCP did not converge", status, iters, wall)
+        zopt = np.array(sol["x"]).ravel()
+        vals = b.vars.unpack(zopt, b.zscale)
+        mayer, sens = (float(v) for v in b.terms(zopt))
+        stats = SolverStats(status=status, iterations=iters, solve_time_s=wall,
+                            success=True)
+        return self._make_plan(vals, mayer, sens, stats)
+
+    def _make_plan(self, vals, mayer, sens, stats) -> Plan:
+        m, N = self.model, self.N
+        tf = float(vals["tf"][0])
+        t = np.linspace(0.0, tf, N + 1)
+        X, U = vals["x"], vals["u"]
+        S = vals.get("S")
+        K = vals.get("K")
+        derivs = m.derivatives()
+        xdot = np.zeros_like(X)
+        Sdot = None if S is None else np.zeros_like(S)
+        for k in range(N + 1):
+            f, fx, fu, fp = (np.array(v) for v in derivs(X[k], U[k], m.p0))
+            xdot[k] = f.ravel()
+            if S is not None:
+                A = fx + (fu @ K[k] if K is not None else 0)
+                Sdot[k] = A @ S[k] + fp
+        mid = {}
+        if self.method == "hermite-simpson":
+            Xm = vals["x_mid"]
+            Um = 0.5 * (U[:-1] + U[1:])
+            mid["x_mid"] = Xm
+            mid["xdot_mid"] = np.array([np.array(m.f(Xm[k], Um[k], m.p0)).ravel()
+                                        for k in range(N)])
+            if S is not None:
+                Sm = vals["S_mid"]
+                Km = 0.5 * (K[:-1] + K[1:]) if K is not None else None
+                Sdm = np.zeros_like(Sm)
+                for k in range(N):
+                    _, fx, fu, fp = (np.array(v) for v in derivs(Xm[k], Um[k], m.p0))
+                    A = fx + (fu @ Km[k] if Km is not None else 0)
+                    Sdm[k] = A @ Sm[k] + fp
+                mid["S_mid"] = Sm
+                mid["Sdot_mid"] = Sdm
+        return Plan(
+            case=int(self.case), method=self.method, t=t, x=X, u=U, xdot=xdot,
+            S=S, Sdot=Sdot, K=K, state_names=m.state_names, control_names=m.control_names,
+            parameter_names=m.parameter_names, p0=m.p0, p_lb=m.p_lb, p_ub=m.p_ub,
+            cost={"total": mayer + sens, "mayer": mayer, "sensitivity": sens},
+            stats=stats, **mid)
+
+
+def solve_case(problem, case: Case | int, guess: Optional[Plan] = None, **overrides) -> Plan:
+    """Convenience: solve one case of a loaded :class:`~.config.Problem`."""
+    settings = problem.ocp.with_(**overrides) if overrides else problem.ocp
+    return RobustOCP(problem.model, settings, case).solve(guess)
