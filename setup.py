@@ -12,6 +12,10 @@ PACKAGE_NAME = 'robust_traj_ros'
 
 ENTRY_POINTS = [
     'robust-traj = robust_traj_ros.cli:main',
+    'planner_node = robust_traj_ros.nodes.planner:main',
+    'drag_estimator_node = robust_traj_ros.nodes.drag_estimator:main',
+    'controller_node = robust_traj_ros.nodes.controller:main',
+    'sim_uav_node = robust_traj_ros.nodes.sim_uav:main',
 ]
 
 setup(

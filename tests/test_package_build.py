@@ -18,7 +18,7 @@ PKG = 'robust_traj_ros'
 # ROS interface packages listed as exec_depend that must be importable.
 ROS_MSG_PACKAGES = {
     'std_msgs', 'geometry_msgs', 'nav_msgs', 'trajectory_msgs',
-    'diagnostic_msgs', 'std_srvs', 'rosgraph_msgs',
+    'diagnostic_msgs', 'std_srvs', 'rosgraph_msgs', 'sensor_msgs',
 }
 
 
