@@ -380,21 +380,8 @@ class RobustOCP:
         if self.method == "hermite-simpson" and "x_mid" not in guess:
             guess["x_mid"] = 0.5 * (X[:-1] + X[1:])
         if self.case.has_sensitivity and "S" not in guess:
-            # Integrate the (trapezoidal) sensitivity recursion along the guess, with the
-            # guessed gains (zero if none): S_{k+1} = (I - h/2 A_{k+1})^-1 [(I + h/2 A_k) S_k
-            # + h/2 (f_p,k + f_p,k+1)].
-            derivs = m.derivatives()
-            Kg = guess.get("K", np.zeros((N + 1, m.nu, m.nx)))
-            A, Fp = [], []
-            for k in range(N + 1):
-                _, fx, fu, fp = (np.array(v) for v in derivs(X[k], U[k], m.p0))
-                A.append(fx + (fu @ Kg[k] if self.case.has_gains else 0))
-                Fp.append(fp)
-            S = np.zeros((N + 1, m.nx, m.np))
-            eye = np.eye(m.nx)
-            for k in range(N):
-                rhs = (eye + h / 2 * A[k]) @ S[k] + h / 2 * (Fp[k] + Fp[k + 1])
-                S[k + 1] = np.linalg.solve(eye - h / 2 * A[k + 1], rhs)
+            K = guess.get("K") if self.case.has_gains else None
+            S = discrete_sensitivity(m, np.linspace(0, tf, N + 1), X, U, K)
             guess["S"] = S
             if self.method == "hermite-simpson":
                 guess["S_mid"] = 0.5 * (S[:-1] + S[1:])
@@ -472,6 +459,28 @@ class RobustOCP:
             parameter_names=m.parameter_names, p0=m.p0, p_lb=m.p_lb, p_ub=m.p_ub,
             cost={"total": mayer + sens, "mayer": mayer, "sensitivity": sens},
             stats=stats, **mid)
+
+
+def discrete_sensitivity(model: Model, t, X, U, K=None) -> np.ndarray:
+    """S along a trajectory from the trapezoidal recursion of (3) (or (9) with gains K).
+
+    (I - h/2 A_{k+1}) S_{k+1} = (I + h/2 A_k) S_k + h/2 (f_p,k + f_p,k+1), S_0 = 0,
+    with A = f_x (+ f_u K). Used for initial guesses and to show case 0's open-loop
+    sensitivity, which case 0 does not compute.
+    """
+    derivs = model.derivatives()
+    A, Fp = [], []
+    for k in range(len(t)):
+        _, fx, fu, fp = (np.array(v) for v in derivs(X[k], U[k], model.p0))
+        A.append(fx + (fu @ K[k] if K is not None else 0))
+        Fp.append(fp)
+    S = np.zeros((len(t), model.nx, model.np))
+    eye = np.eye(model.nx)
+    for k in range(len(t) - 1):
+        h = t[k + 1] - t[k]
+        rhs = (eye + h / 2 * A[k]) @ S[k] + h / 2 * (Fp[k] + Fp[k + 1])
+        S[k + 1] = np.linalg.solve(eye - h / 2 * A[k + 1], rhs)
+    return S
 
 
 def solve_case(problem, case: Case | int, guess: Optional[Plan] = None, **overrides) -> Plan:

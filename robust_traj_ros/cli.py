@@ -1,0 +1,123 @@
+"""``robust-traj``: solve, compare, and (with the ROS nodes) fly.
+
+``--json`` prints exactly one JSON object on stdout; progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from .core.config import ConfigError, METHODS, load_problem
+from .core.ocp import RobustOCP, SolveError
+
+
+def _json_safe(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    return o
+
+
+def print_json(obj) -> None:
+    print(json.dumps(_json_safe(obj), indent=2))
+
+
+def _load(args):
+    problem = load_problem(args.config)
+    overrides = {}
+    if getattr(args, "nodes", None) is not None:
+        overrides["nodes"] = args.nodes
+    if getattr(args, "method", None) is not None:
+        overrides["method"] = args.method
+    return problem.with_ocp(**overrides) if overrides else problem
+
+
+def cmd_solve(args) -> int:
+    problem = _load(args)
+    plan = RobustOCP(problem.model, problem.ocp, args.case).solve()
+    plan.config = problem.raw
+    if args.out:
+        plan.save(args.out)
+        print(f"plan written to {args.out}", file=sys.stderr)
+    summary = {"case": plan.case, "tf": plan.tf, "cost": plan.cost, "status": plan.stats.status,
+               "iterations": plan.stats.iterations, "solve_time_s": plan.stats.solve_time_s,
+               "nodes": plan.N, "method": plan.method, "out": args.out}
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"case {plan.case}: tf = {plan.tf:.4f} s, cost = {plan.cost['total']:.6g} "
+              f"(mayer {plan.cost['mayer']:.6g}, sensitivity {plan.cost['sensitivity']:.4g}), "
+              f"{plan.stats.status}, {plan.stats.iterations} iterations, "
+              f"{plan.stats.solve_time_s:.3f} s")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .compare import format_table, run_compare  # noqa: PLC0415
+
+    problem = _load(args)
+    summary = run_compare(problem, Path(args.out_dir) if args.out_dir else None)
+    if args.json:
+        print_json(summary)
+    else:
+        print(format_table(summary))
+        if summary.get("figures"):
+            print(f"figures in {args.out_dir}: " + ", ".join(Path(p).name
+                                                        for p in summary["figures"]))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="robust-traj", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def common(p):
+        p.add_argument("--config", default=None,
+                       help="problem file (default: the shipped config/uav_climb.yaml)")
+        p.add_argument("--nodes", type=int, default=None, help="number of intervals N")
+        p.add_argument("--method", choices=METHODS, default=None, help="transcription")
+        p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+    s = sub.add_parser("solve", help="solve one case and optionally save the plan")
+    s.add_argument("--case", type=int, choices=(0, 1, 2, 3), required=True)
+    s.add_argument("--out", default=None, help="write the plan (.npz)")
+    common(s)
+    s.set_defaults(func=cmd_solve)
+
+    c = sub.add_parser("compare", help="solve and validate cases 0-3, print a table, plot")
+    c.add_argument("--out-dir", default="out/compare", help="where to write PNG figures")
+    common(c)
+    c.set_defaults(func=cmd_compare)
+
+    try:
+        from .fly import add_fly_subcommand  # noqa: PLC0415
+    except ImportError:  # fly needs rclpy; solve/compare do not
+        add_fly_subcommand = None
+    if add_fly_subcommand is not None:
+        add_fly_subcommand(sub)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"robust-traj: configuration error: {e}", file=sys.stderr)
+        return 2
+    except SolveError as e:
+        print(f"robust-traj: solver failed: {e}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
