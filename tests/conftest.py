@@ -18,3 +18,23 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
 def pytest_configure(config):
     config.addinivalue_line('markers', 'slow: long-running test (colcon build, full benchmarks)')
     config.addinivalue_line('markers', 'ros: test that starts rclpy / ROS 2 nodes')
+
+
+# ---------------------------------------------------------------- core fixtures
+import pytest  # noqa: E402
+
+REPO_CONFIG = os.path.join(os.path.dirname(__file__), '..', 'config')
+
+
+@pytest.fixture(scope='session')
+def problem():
+    """The shipped problem (config/uav_climb.yaml)."""
+    from robust_traj_ros.core.config import load_problem
+    return load_problem(os.path.join(REPO_CONFIG, 'uav_climb.yaml'))
+
+
+@pytest.fixture(scope='session')
+def plans(problem):
+    """Cases 0-3 of the shipped problem, solved once per test session."""
+    from robust_traj_ros.compare import solve_all
+    return solve_all(problem, progress=lambda msg: None)

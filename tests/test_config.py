@@ -1,0 +1,133 @@
+"""Config loading: units, and a clear error naming the field for every bad value."""
+
+import copy
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from robust_traj_ros.core.config import ConfigError, load_problem, problem_from_dict
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+
+
+@pytest.fixture(scope='module')
+def raw():
+    return yaml.safe_load((CONFIG / 'uav_climb.yaml').read_text())
+
+
+def test_shipped_configs_load_with_units_converted():
+    pb = load_problem(CONFIG / 'uav_climb.yaml')
+    m = pb.model
+    assert m.state_names == ['x', 'y', 'h', 'chi', 'gamma', 'V']
+    assert m.control_names == ['C_L', 'mu', 'delta_T']
+    chi = m.states[3]
+    assert chi.lower == pytest.approx(-math.pi / 3) and chi.upper == pytest.approx(math.pi / 3)
+    mu = m.controls[1]
+    assert mu.rate_upper == pytest.approx(math.radians(30))
+    assert m.controls[0].rate_upper == pytest.approx(0.1)   # C_L rate is not an angle
+    assert m.p0.tolist() == [0.015] and m.p_lb.tolist() == [0.0105] and m.p_ub.tolist() == [0.0195]
+    assert pb.ocp.tf_upper == 10.0 and pb.ocp.nodes == 100
+    assert pb.ocp.gain_lower == -0.5 and pb.ocp.gain_upper == 0.5
+    assert m.states[2].initial == 30 and m.states[2].final == 100
+    assert m.states[0].final is None
+    wl = load_problem(CONFIG / 'uav_climb_wings_level.yaml')
+    assert wl.model.controls[1].fixed == 0.0 and m.controls[1].fixed is None
+
+
+def test_dynamics_match_spec_equations(problem):
+    """f at a point against the equations (16)-(24) written out independently."""
+    x = np.array([1.0, 2.0, 40.0, 0.2, 0.1, 18.0])
+    u = np.array([0.5, 0.3, 0.7])
+    cd0 = 0.017
+    f = np.array(problem.model.f(x, u, [cd0])).ravel()
+    m, g, rho, Tmax, S, k = 6.0, 9.81, 1.225, 70.632, 0.7, 0.02
+    V, chi, gam = x[5], x[3], x[4]
+    q = 0.5 * rho * V**2 * S
+    L, D, T = q * u[0], q * (cd0 + k * u[0]**2), u[2] * Tmax
+    ref = [V * np.cos(chi) * np.cos(gam), V * np.sin(chi) * np.cos(gam), V * np.sin(gam),
+           L * np.sin(u[1]) / (m * V * np.cos(gam)), (L * np.cos(u[1]) - m * g * np.cos(gam)) / (m * V),
+           (T - D) / m - g * np.sin(gam)]
+    np.testing.assert_allclose(f, ref, rtol=1e-12)
+
+
+def _mutate(raw, path, value):
+    d = copy.deepcopy(raw)
+    node = d
+    for key in path[:-1]:
+        node = node[key]
+    if value is KeyError:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return d
+
+
+BAD = [
+    (('constants', 'm'), KeyError, r'constants: missing \[\'m\'\]'),
+    (('constants', 'm'), 'six', r'constants\.m: expected a number'),
+    (('constants', 'rho'), float('nan'), r'constants\.rho: NaN'),
+    (('constants', 'S'), -1.0, r'constants\.S: -1\.0 is outside the allowed range \[0\.0'),
+    (('uncertain', 'CD0', 'nominal'), 0.03, r'uncertain\.CD0\.nominal: 0\.03 is outside the allowed range \[0\.0105, 0\.0195\]'),
+    (('uncertain', 'CD0', 'lower'), 0.02, r'uncertain\.CD0: lower 0\.02 must be < upper 0\.0195'),
+    (('uncertain', 'CD0', 'upper'), KeyError, r'uncertain\.CD0\.upper: missing required key'),
+    (('uncertain', 'CD0', 'lower'), float('nan'), r'uncertain\.CD0\.lower: NaN'),
+    (('states', 'V', 'lower'), 30, r'states\.V: lower 30\.0 > upper 20\.0'),
+    (('states', 'h', 'lower'), 200, r'states\.h\.initial: 30\.0 is outside the allowed range \[200\.0, inf\]'),
+    (('states', 'V', 'initial'), 25, r'states\.V\.initial: 25\.0 is outside the allowed range \[0\.0, 20\.0\]'),
+    (('states', 'chi', 'final'), KeyError, r'states\.chi\.final: missing required key'),
+    (('states', 'gamma', 'upper'), 'thirty', r'states\.gamma\.upper: expected a number'),
+    (('controls', 'mu', 'lower'), 40, r'controls\.mu: lower 40\.0 > upper 30\.0'),
+    (('controls', 'C_L', 'rate'), [0.1, -0.1], r'controls\.C_L\.rate\[0\]: 0\.1 is outside the allowed range \[-inf, 0\.0\]'),
+    (('controls', 'C_L', 'rate'), 0.1, r'controls\.C_L\.rate: expected \[lower, upper\]'),
+    (('controls', 'delta_T', 'colour'), 'red', r'controls\.delta_T: unknown key\(s\) \[\'colour\'\]'),
+    (('final_time', 'upper'), 0.5, r'final_time\.upper: 0\.5 is outside the allowed range \[1\.0'),
+    (('final_time', 'lower'), float('nan'), r'final_time\.lower: NaN'),
+    (('ocp', 'nodes'), 1, r'ocp\.nodes: 1 is outside the allowed range \[2, 100000\]'),
+    (('ocp', 'nodes'), 10.5, r'ocp\.nodes: expected an integer'),
+    (('ocp', 'method'), 'euler', r"ocp\.method: 'euler' is not one of \['trapezoidal', 'hermite-simpson'\]"),
+    (('ocp', 'gain_bounds', 'lower'), 0.5, r'ocp\.gain_bounds\.lower: 0\.5 is outside the allowed range \[-1000000\.0, 0'),
+    (('ocp', 'sensitivity_weights', 'x', 'CD0'), -1.0, r'ocp\.sensitivity_weights\.x\.CD0: -1\.0 is outside'),
+    (('ocp', 'sensitivity_weights', 'q'), {'CD0': 1.0}, r'ocp\.sensitivity_weights\.q: unknown state'),
+    (('ocp', 'sensitivity_weights', 'x'), {'mass': 1.0}, r'ocp\.sensitivity_weights\.x\.mass: unknown uncertain parameter'),
+    (('validation', 'sim_dt'), 0.0, r'validation\.sim_dt: 0\.0 is outside the allowed range'),
+    (('model',), 'quadrotor', r"model: 'quadrotor' is not one of"),
+    (('format',), 'robust_traj_ros/problem/9', r'format: .* is not supported'),
+    (('uncertain',), {}, r'uncertain: at least one uncertain parameter'),
+]
+
+
+@pytest.mark.parametrize('path,value,message', BAD, ids=['.'.join(b[0]) + '=' + repr(b[1])[:12] for b in BAD])
+def test_bad_values_name_the_field_and_range(raw, path, value, message):
+    with pytest.raises(ConfigError, match=message):
+        problem_from_dict(_mutate(raw, path, value))
+
+
+def test_bad_files(tmp_path):
+    empty = tmp_path / 'empty.yaml'
+    empty.write_text('')
+    with pytest.raises(ConfigError, match='empty'):
+        load_problem(empty)
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text('constants: {m: [1, 2\n')
+    with pytest.raises(ConfigError, match='invalid YAML'):
+        load_problem(broken)
+    with pytest.raises(ConfigError, match='cannot read'):
+        load_problem(tmp_path / 'missing.yaml')
+    lst = tmp_path / 'list.yaml'
+    lst.write_text('- 1\n- 2\n')
+    with pytest.raises(ConfigError, match='expected a mapping'):
+        load_problem(lst)
+
+
+def test_uncertain_mass_and_thrust(raw):
+    """np > 1: any Table 1 constant can be declared uncertain."""
+    d = copy.deepcopy(raw)
+    d['uncertain']['m'] = {'nominal': 6.0, 'lower': 5.5, 'upper': 6.5}
+    d['uncertain']['Tmax'] = {'nominal': 70.632, 'lower': 65.0, 'upper': 75.0}
+    d['ocp']['sensitivity_weights']['x']['m'] = 1e-3
+    pb = problem_from_dict(d)
+    assert pb.model.parameter_names == ['CD0', 'm', 'Tmax']
+    assert pb.ocp.weights.shape == (6, 3) and pb.ocp.weights[0, 1] == 1e-3

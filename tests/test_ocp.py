@@ -1,0 +1,191 @@
+"""The robust OCP against independent checks: finite differences of re-simulated
+trajectories, a fine-step simulation of the plan, and the method's claims."""
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from robust_traj_ros.core.config import OCPSettings
+from robust_traj_ros.core.model import Control, Model, Parameter, State
+from robust_traj_ros.core.ocp import Case, RobustOCP, SolveError, discrete_sensitivity
+from robust_traj_ros.core.simulate import Actuators, simulate
+from robust_traj_ros.core.validation import validate_plan
+
+NO_CLIP = Actuators(saturate=False)
+
+
+def fd_sensitivity(plan, model, delta_rel=2e-3):
+    """Central finite difference of the re-simulated trajectory (same law, no clipping)."""
+    p0 = model.p0
+    dp = delta_rel * np.abs(p0)
+    cols = []
+    for j in range(model.np):
+        e = np.zeros(model.np)
+        e[j] = dp[j]
+        sim = simulate(plan, model, np.array([p0 + e, p0 - e]), dt=2e-3, actuators=NO_CLIP)
+        cols.append((sim.x[0] - sim.x[1]) / (2 * dp[j]))
+    return sim.t, np.stack(cols, axis=-1)            # (T, nx, np)
+
+
+@pytest.mark.parametrize('case', [1, 2, 3])
+def test_sensitivities_match_finite_differences(problem, plans, case):
+    """S from the OCP (open loop (3) for case 1, closed loop (9) for 2 and 3) equals dx/dp
+    of the nonlinear simulation with the case's own control law, to discretization error."""
+    plan = plans[case]
+    t, S_fd = fd_sensitivity(plan, problem.model)
+    S_ocp = plan.sensitivity(t)
+    err = np.abs(S_ocp - S_fd).max(axis=0)[:, 0]                 # per state, over the flight
+    big = np.abs(S_fd).max(axis=0)[:, 0]
+    # where a sensitivity is sizeable (>= 50 units per unit CD0, i.e. a predicted deviation
+    # of >= 0.22 units over P): relative error < 3 %
+    rel = err / np.maximum(big, 1e-12)
+    assert np.all(rel[big >= 50] < 0.03), f'case {case}: relative error {rel}'
+    # everywhere: the error in the predicted deviation S dp over P is negligible,
+    # < 1 cm in x, y, h, < 0.02 deg in chi, gamma, < 5 mm/s in V. (Case 2's x sensitivity is
+    # ~0.6 m per unit CD0 in simulation; the discrete OCP drives it to ~1e-6 at the nodes.)
+    half = problem.model.parameters[0].half_width
+    tol = np.array([0.01, 0.01, 0.01, math.radians(0.02), math.radians(0.02), 0.005])
+    assert np.all(err * half < tol), f'case {case}: predicted-deviation error {err * half}'
+
+
+def test_case0_open_loop_sensitivity_recursion_matches_fd(problem, plans):
+    plan = plans[0]
+    t, S_fd = fd_sensitivity(plan, problem.model)
+    S = discrete_sensitivity(problem.model, plan.t, plan.x, plan.u)
+    Si = np.stack([np.interp(t, plan.t, S[:, i, 0]) for i in range(6)], axis=1)
+    scale = np.maximum(np.abs(S_fd[:, :, 0]).max(axis=0), 1.0)
+    assert (np.abs(Si - S_fd[:, :, 0]).max(axis=0) / scale).max() < 0.03
+
+
+@pytest.mark.parametrize('case', [0, 1, 2, 3])
+def test_plan_feasible_on_a_fine_grid(problem, plans, case):
+    """Bounds, boundary conditions and rate limits hold between the nodes too."""
+    m, plan = problem.model, plans[case]
+    # the plan's own controls (piecewise linear) on a fine grid
+    t = np.linspace(0, plan.tf, 5001)
+    u = plan.control(t)
+    assert np.all(u >= m.u_lb - 1e-9) and np.all(u <= m.u_ub + 1e-9)
+    rate = np.diff(u, axis=0) / np.diff(t)[:, None]
+    # (IPOPT's constraint tolerance: 1e-8 on the scaled increments, ~1e-7 on rates)
+    assert np.all(rate <= m.rate_ub + 1e-6) and np.all(rate >= m.rate_lb - 1e-6)
+    # the independent fine-step simulation at the nominal parameter, the case's own law
+    sim = simulate(plan, m, m.p0[None], dt=1e-3)
+    x = sim.x[0]
+    # state bounds hold up to the transcription's error between nodes: 1 mm, 0.1 deg, 1 cm/s
+    tol = np.array([1e-3, 1e-3, 1e-3, math.radians(0.1), math.radians(0.1), 0.01])
+    assert np.all(x >= m.x_lb - tol), (x.min(axis=0), m.x_lb)
+    assert np.all(x <= m.x_ub + tol), (x.max(axis=0), m.x_ub)
+    xf = x[-1]
+    assert abs(xf[2] - 100.0) < 0.05          # h(tf) = 100 m
+    assert abs(xf[3]) < math.radians(0.2)     # chi(tf) = 0
+    assert abs(xf[4]) < math.radians(0.2)     # gamma(tf) = 0
+    assert abs(xf[5] - 17.0) < 0.02           # V(tf) = 17 m/s
+    np.testing.assert_allclose(x[0], [0, 0, 30, 0, 0, 17])
+    assert plan.tf <= 10.0 + 1e-9
+    if case == 3:   # (14),(15): updated controls at the bounds of P within bounds at the nodes
+        for p in (m.p_lb, m.p_ub):
+            up = plan.u + plan.predicted_update(plan.t, p)
+            assert np.all(up >= m.u_lb - 1e-7) and np.all(up <= m.u_ub + 1e-7)
+            r = np.diff(up, axis=0) / np.diff(plan.t)[:, None]
+            assert np.all(r <= m.rate_ub + 1e-6) and np.all(r >= m.rate_lb - 1e-6)
+    if plan.K is not None:
+        assert np.all(np.abs(plan.K) <= 0.5 + 1e-9)   # (30)
+
+
+def test_method_claims_on_shipped_config(problem, plans):
+    """Spec section 6: the closed loop reduces the penalized sensitivity by orders of
+    magnitude, cases 1 and 3 reduce the worst-case x deviation, closed-loop tf ~ nominal."""
+    m = problem.model
+    int_sx2 = {}
+    for c in (0, 1, 2, 3):
+        plan = plans[c]
+        S = plan.S if plan.S is not None else discrete_sensitivity(m, plan.t, plan.x, plan.u)
+        int_sx2[c] = np.trapezoid(S[:, 0, 0]**2, plan.t)
+    for closed in (2, 3):
+        assert int_sx2[closed] < 1e-2 * int_sx2[1], int_sx2
+        assert int_sx2[closed] < 1e-2 * int_sx2[0], int_sx2
+        assert abs(plans[closed].S[-1, 0, 0]) < 1e-2 * abs(plans[1].S[-1, 0, 0])
+        assert plans[closed].tf < plans[0].tf * 1.005
+    assert int_sx2[1] < int_sx2[0]
+    assert plans[1].tf >= plans[0].tf - 1e-6     # robustness costs time, never saves it
+    vals = {c: validate_plan(plans[c], m, problem.validation, monte_carlo=False) for c in plans}
+    x0 = vals[0].worst('x')
+    assert vals[1].worst('x') < 0.5 * x0
+    assert vals[3].worst('x') < 0.05 * x0
+    # the article's case 2 and 3 give similar (tiny) x sensitivities
+    assert vals[2].worst('x') < 0.05 * x0
+
+
+def test_case2_feedback_saturates_and_says_so(problem, plans):
+    """The optimized gains of case 2 push the bank angle into its bound at both ends of P:
+    the simulation clips it and reports the time; x is still held, h (unpenalized) is not."""
+    val = validate_plan(plans[2], problem.model, problem.validation, monte_carlo=False)
+    for r in val.by_label('worst'):
+        assert r.saturation_s['mu'] > 0.5, r.saturation_s
+        assert max(r.control_bound_violation.values()) == 0.0   # applied controls clipped
+        assert r.dev_max['x'] < 0.2
+    assert val.worst('h') > 1.0
+
+
+def test_hermite_simpson_agrees_with_trapezoidal(problem, plans):
+    for case in (0, 3):
+        hs = RobustOCP(problem.model, problem.ocp.with_(method='hermite-simpson'), case).solve(plans[0])
+        assert hs.method == 'hermite-simpson'
+        assert hs.tf == pytest.approx(plans[case].tf, rel=5e-3)
+        sim = simulate(hs, problem.model, problem.model.p0[None], dt=1e-3)
+        # HS is higher order: the simulated flight stays closer to its plan
+        err_hs = np.abs(sim.x[0] - hs.state(sim.t)).max(axis=0)
+        assert err_hs[2] < 0.02 and err_hs[0] < 0.02
+
+
+def test_infeasible_problem_raises_with_status(problem):
+    with pytest.raises(SolveError) as exc:
+        RobustOCP(problem.model, problem.ocp.with_(tf_upper=3.0, tf_guess=None), 0).solve()
+    assert exc.value.status in ('Infeasible_Problem_Detected', 'Restoration_Failed',
+                                'Maximum_Iterations_Exceeded', 'Local_Infeasibility')
+    assert exc.value.iterations > 0
+    assert 'status' in str(exc.value)
+
+
+def test_iteration_limit_reports_status(problem):
+    ocp = RobustOCP(problem.model, problem.ocp, 0, solver_options={'max_iter': 2})
+    with pytest.raises(SolveError) as exc:
+        ocp.solve()
+    assert exc.value.status == 'Maximum_Iterations_Exceeded' and exc.value.iterations == 2
+
+
+# ------------------------------------------------------------------ genericity
+def cart_model():
+    """A different model: a cart with uncertain viscous friction c and mass mc,
+    moved 0 -> 10 m and stopped in minimum time with a bounded, rate-limited force."""
+    x, u, p = ca.SX.sym('x', 2), ca.SX.sym('u', 1), ca.SX.sym('p', 2)
+    xdot = ca.vertcat(x[1], u[0] / p[1] - p[0] * x[1])
+    return Model.from_expressions(
+        'cart', x, u, p, xdot,
+        states=[State('s', 'm', 0, 20, 0.0, 10.0, 10), State('v', 'm/s', -10, 10, 0.0, 0.0, 5)],
+        controls=[Control('F', 'N', -2, 2, -4, 4, 2)],
+        parameters=[Parameter('c', 0.2, 0.1, 0.3, '1/s'), Parameter('mc', 1.0, 0.8, 1.2, 'kg')])
+
+
+@pytest.mark.parametrize('worst_case', ['bounds', 'vertices'])
+def test_another_model_goes_through_all_cases(worst_case):
+    m = cart_model()
+    w = np.zeros((2, 2))
+    w[0] = [1.0, 1.0]          # penalize ds/dc and ds/dmc
+    st = OCPSettings(nodes=80, weights=w, gain_lower=-2, gain_upper=2, worst_case=worst_case,
+                     tf_lower=0.5, tf_upper=20, tf_guess=6)
+    plans = {}
+    for case in Case:
+        plans[case] = RobustOCP(m, st, case).solve(plans.get(Case.NOMINAL))
+        assert plans[case].stats.success
+    if worst_case == 'vertices':
+        assert len(RobustOCP(m, st, 3).worst_case_deltas()) == 4
+    # the closed loop reduces the penalized sensitivity here as well, and S matches FD
+    s_ol = np.trapezoid((plans[Case.OPEN_LOOP].S[:, 0, :]**2).sum(axis=1), plans[1].t)
+    s_cl = np.trapezoid((plans[Case.CLOSED_LOOP].S[:, 0, :]**2).sum(axis=1), plans[2].t)
+    assert s_cl < 0.1 * s_ol
+    t, S_fd = fd_sensitivity(plans[Case.PREDICTED], m)
+    S = plans[Case.PREDICTED].sensitivity(t)
+    assert np.abs(S - S_fd).max() < 0.05 * max(np.abs(S_fd).max(), 1e-3)

@@ -1,0 +1,90 @@
+"""Plan object: interpolation consistent with the transcription, save/load, bad files."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from robust_traj_ros.core.ocp import RobustOCP
+from robust_traj_ros.core.plan import Plan, PlanFileError
+
+
+def test_interpolation_reproduces_nodes_and_derivatives(plans):
+    plan = plans[3]
+    np.testing.assert_allclose(plan.state(plan.t), plan.x, atol=1e-12)
+    np.testing.assert_allclose(plan.control(plan.t), plan.u, atol=1e-12)
+    np.testing.assert_allclose(plan.sensitivity(plan.t), plan.S, atol=1e-9)
+    np.testing.assert_allclose(plan.gain(plan.t), plan.K, atol=1e-12)
+    # the trapezoidal interpolant's slope at the nodes is the collocated f (finite difference)
+    eps = 1e-6
+    tk = plan.t[10:90]
+    slope = (plan.state(tk + eps) - plan.state(tk - eps)) / (2 * eps)
+    np.testing.assert_allclose(slope, plan.xdot[10:90], rtol=1e-4, atol=1e-5)
+    # and it is continuous across the nodes
+    left, right = plan.state(plan.t[1:-1] - 1e-9), plan.state(plan.t[1:-1] + 1e-9)
+    assert np.abs(left - right).max() < 1e-6
+
+
+def test_hermite_simpson_interpolant_hits_the_midpoints(problem, plans):
+    hs = RobustOCP(problem.model, problem.ocp.with_(method='hermite-simpson', nodes=50), 1).solve(plans[0])
+    tm = 0.5 * (hs.t[:-1] + hs.t[1:])
+    np.testing.assert_allclose(hs.state(tm), hs.x_mid, atol=1e-8)
+    np.testing.assert_allclose(hs.sensitivity(tm), hs.S_mid, atol=1e-6)
+    np.testing.assert_allclose(hs.state(hs.t), hs.x, atol=1e-10)
+
+
+def test_save_load_round_trip(tmp_path, plans, problem):
+    for case, plan in plans.items():
+        plan.config = problem.raw
+        path = plan.save(tmp_path / f'case{case}.npz')
+        back = Plan.load(path)
+        assert back.case == case and back.method == plan.method
+        assert back.config['name'] == 'uav_climb'
+        assert back.versions['robust_traj_ros'] == plan.versions['robust_traj_ros']
+        t = np.linspace(0, plan.tf, 333)
+        np.testing.assert_array_equal(back.state(t), plan.state(t))
+        np.testing.assert_array_equal(back.sensitivity(t), plan.sensitivity(t))
+        assert back.cost == plan.cost and back.stats == plan.stats
+
+
+def test_bad_plan_files(tmp_path, plans):
+    junk = tmp_path / 'junk.npz'
+    junk.write_bytes(b'not a zip file at all')
+    with pytest.raises(PlanFileError, match='not a readable plan file'):
+        Plan.load(junk)
+    path = plans[0].save(tmp_path / 'p.npz')
+    # another format version
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    meta = json.loads(str(arrays['meta']))
+    meta['format'] = 'robust_traj_ros/plan/99'
+    arrays['meta'] = np.array(json.dumps(meta))
+    np.savez(tmp_path / 'v99.npz', **arrays)
+    with pytest.raises(PlanFileError, match='plan/99.*not supported'):
+        Plan.load(tmp_path / 'v99.npz')
+    # wrong shape
+    meta['format'] = 'robust_traj_ros/plan/1'
+    arrays['meta'] = np.array(json.dumps(meta))
+    arrays['x'] = arrays['x'][:, :4]
+    np.savez(tmp_path / 'shape.npz', **arrays)
+    with pytest.raises(PlanFileError, match="'x' has shape"):
+        Plan.load(tmp_path / 'shape.npz')
+    # truncated file
+    data = path.read_bytes()
+    (tmp_path / 'trunc.npz').write_bytes(data[: len(data) // 2])
+    with pytest.raises(PlanFileError):
+        Plan.load(tmp_path / 'trunc.npz')
+    # NaN inside
+    with np.load(path) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays['u'] = arrays['u'].copy()
+    arrays['u'][3, 1] = np.nan
+    np.savez(tmp_path / 'nan.npz', **arrays)
+    with pytest.raises(PlanFileError, match="'u' contains NaN"):
+        Plan.load(tmp_path / 'nan.npz')
+    # no meta
+    with zipfile.ZipFile(tmp_path / 'nometa.npz', 'w') as z:
+        z.writestr('t.npy', b'')
+    with pytest.raises(PlanFileError):
+        Plan.load(tmp_path / 'nometa.npz')
