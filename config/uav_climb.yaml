@@ -46,6 +46,7 @@ solver:
   tol: 1.0e-8
   acceptable_tol: 1.0e-6
   print_level: 0
+  mu_init: 1.0e-3       # warm starts (cases 1-3 start from case 0) need a small barrier; also robust cold
 
 validation:                      # spec section 6
   sim_dt: 0.001                  # s, fixed-step RK4 of the independent simulation
