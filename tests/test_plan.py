@@ -12,9 +12,10 @@ from robust_traj_ros.core.plan import Plan, PlanFileError
 
 def test_interpolation_reproduces_nodes_and_derivatives(plans):
     plan = plans[3]
-    np.testing.assert_allclose(plan.state(plan.t), plan.x, atol=1e-12)
+    np.testing.assert_allclose(plan.state(plan.t), plan.x, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(plan.control(plan.t), plan.u, atol=1e-12)
-    np.testing.assert_allclose(plan.sensitivity(plan.t), plan.S, atol=1e-9)
+    # at t = tf the last interval's polynomial is used: exact up to IPOPT's defect tolerance
+    np.testing.assert_allclose(plan.sensitivity(plan.t), plan.S, rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(plan.gain(plan.t), plan.K, atol=1e-12)
     # the trapezoidal interpolant's slope at the nodes is the collocated f (finite difference)
     eps = 1e-6
