@@ -131,7 +131,8 @@ def test_case2_feedback_saturates_and_says_so(problem, plans):
 
 def test_hermite_simpson_agrees_with_trapezoidal(problem, plans):
     for case in (0, 3):
-        hs = RobustOCP(problem.model, problem.ocp.with_(method='hermite-simpson'), case).solve(plans[0])
+        hs = RobustOCP(problem.model, problem.ocp.with_(method='hermite-simpson', nodes=50),
+                       case).solve(plans[0])
         assert hs.method == 'hermite-simpson'
         assert hs.tf == pytest.approx(plans[case].tf, rel=5e-3)
         sim = simulate(hs, problem.model, problem.model.p0[None], dt=1e-3)

@@ -74,7 +74,7 @@ def _check_interval(what: str, lower: float, upper: float) -> None:
         raise ModelError(f"{what}: lower bound {lower} > upper bound {upper}")
 
 
-@dataclass
+@dataclass(eq=False)  # identity semantics: a model is hashable (caches key on it)
 class Model:
     """``xdot = f(x, u; p)`` with metadata. Build with :meth:`from_expressions`."""
 

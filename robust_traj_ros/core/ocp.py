@@ -17,7 +17,9 @@ Hermite-Simpson) on a uniform grid of N intervals with free final time:
 
 Controls and gains are piecewise linear in both transcriptions, so bounds and
 rate limits imposed at the nodes hold at every instant of the interpolated
-nominal controls. All symbols are SX; the NLP is solved by IPOPT.
+*nominal* controls. The updated controls of case 3, u + K S dp, are products of
+interpolants and are constrained at the nodes only (as in the article); between
+nodes their rate can exceed the limits. All symbols are SX; IPOPT solves the NLP.
 """
 
 from __future__ import annotations

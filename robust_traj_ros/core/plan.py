@@ -205,11 +205,24 @@ class Plan:
         n1, nx, nu, npar = len(self.t), len(self.state_names), len(self.control_names), \
             len(self.parameter_names)
         expect = {"x": (n1, nx), "u": (n1, nu), "xdot": (n1, nx), "S": (n1, nx, npar),
-                  "Sdot": (n1, nx, npar), "K": (n1, nu, nx), "p0": (npar,)}
+                  "Sdot": (n1, nx, npar), "K": (n1, nu, nx), "p0": (npar,), "p_lb": (npar,),
+                  "p_ub": (npar,), "x_mid": (n1 - 1, nx), "xdot_mid": (n1 - 1, nx),
+                  "S_mid": (n1 - 1, nx, npar), "Sdot_mid": (n1 - 1, nx, npar)}
         for key, shape in expect.items():
             arr = getattr(self, key)
             if arr is not None and arr.shape != shape:
                 raise PlanFileError(f"plan field {key!r} has shape {arr.shape}, expected {shape}")
+        if self.method not in ("trapezoidal", "hermite-simpson"):
+            raise PlanFileError(f"plan method {self.method!r} is not trapezoidal|hermite-simpson")
+        if self.case not in (0, 1, 2, 3):
+            raise PlanFileError(f"plan case {self.case} is not one of 0-3")
+        required = {"S": self.case >= 1, "Sdot": self.case >= 1, "K": self.case >= 2}
+        if self.method == "hermite-simpson":
+            required.update({"x_mid": True, "xdot_mid": True, "S_mid": self.case >= 1,
+                             "Sdot_mid": self.case >= 1})
+        for key, needed in required.items():
+            if needed and getattr(self, key) is None:
+                raise PlanFileError(f"plan of case {self.case} ({self.method}) lacks {key!r}")
         if n1 < 2 or np.any(np.diff(self.t) <= 0):
             raise PlanFileError("plan time grid must be strictly increasing with >= 2 nodes")
         for key in _ARRAYS:

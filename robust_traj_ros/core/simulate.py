@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
+import weakref
+
 import casadi as ca
 import numpy as np
 
@@ -91,7 +93,7 @@ def _stage_refs(plan: Plan, law: str, th: np.ndarray) -> np.ndarray:
     return np.hstack(cols)
 
 
-_STEP_CACHE: dict = {}
+_STEP_CACHE: "weakref.WeakKeyDictionary[Model, dict]" = weakref.WeakKeyDictionary()
 
 
 def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> ca.Function:
@@ -101,9 +103,10 @@ def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> c
     :func:`_stage_refs` stacked), sample flag, p_true, p_est, p0. Outputs: z_next,
     [u_cmd; u_applied; saturated flags] at t_k.
     """
-    key = (id(model.f), model.f.__hash__(), law, actuators, dt)
-    if key in _STEP_CACHE:
-        return _STEP_CACHE[key]
+    cache = _STEP_CACHE.setdefault(model, {})   # dies with the model: no stale id reuse
+    key = (law, actuators, dt)
+    if key in cache:
+        return cache[key]
     nx, nu, npar = model.nx, model.nu, model.np
     nref = nu + (nx + nu * nx if law == "feedback" else 0) + (nu * npar if law == "predicted"
                                                              else 0)
@@ -158,7 +161,7 @@ def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> c
     sat = (cmd0 < lb - 1e-9) + (cmd0 > ub + 1e-9)
     fn = ca.Function("closed_loop_rk4", [z, refs, flag, p, pe, p0],
                      [ca.vertcat(x_next, u0), ca.vertcat(cmd0, u0, sat)])
-    _STEP_CACHE[key] = fn
+    cache[key] = fn
     return fn
 
 

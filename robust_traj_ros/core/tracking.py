@@ -1,0 +1,359 @@
+"""The tracking controller's core, free of ROS: control law, actuator limits, watchdogs.
+
+:class:`TrackingController` is what the ``controller`` node wraps. It holds
+the current :class:`~robust_traj_ros.core.plan.Plan` (started at absolute time
+``t0``) and, at every tick ``t``, returns a :class:`ControlOutput`:
+
+1. the reference is the plan's own interpolant at ``tau = t - t0``;
+2. the law (``open_loop``, update (8) ``feedback`` or update (13)
+   ``predicted``) is :func:`robust_traj_ros.core.simulate.control_update`,
+   the same function the independent simulation uses;
+3. the command is saturated to the control bounds and rate-limited against
+   the previous output with the model's rate limits (Table 2) times the
+   actual elapsed period; the first output is only saturated (the initial
+   controls are free, as in :func:`~robust_traj_ros.core.simulate.simulate`).
+
+Watchdogs (each names its reason in ``ControlOutput.reasons``; reason texts
+are stable while the condition lasts, so ``mode_string`` changes only when
+the situation does):
+
+* no reference: no command (``valid=False``, mode ``waiting_for_reference``);
+* ``feedback`` with no, stale (age > ``state_timeout``), future-stamped or
+  invalid (non-finite, wrong size) state: falls back to ``predicted`` with the
+  last valid estimate, or p0 if none (the GPS-loss case of spec section 3.2);
+* estimate stale (age > ``estimate_timeout``) or invalid: the last valid
+  estimate is kept (p0 if none); an estimate outside the plan's interval P is
+  clamped to P;
+* ``tau`` after the plan's tf: mode ``hold``, command = the plan's final
+  nominal control; before the plan's start: ``hold`` on the initial nominal
+  control (both saturated and rate-limited like every command);
+* a plan without gains (cases 0, 1) runs ``open_loop`` whatever law is asked;
+* ``p_fixed``: the predicted law uses this fixed parameter instead of the estimate.
+
+Every valid output is finite, within the control bounds and within the rate
+limits with respect to the previous output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .model import Model
+from .plan import Plan, PlanFileError
+from .simulate import LAWS, control_update
+
+MODE_WAITING = 'waiting_for_reference'
+MODE_OPEN_LOOP = 'open_loop'
+MODE_FEEDBACK = 'feedback'
+MODE_PREDICTED = 'predicted'
+MODE_HOLD = 'hold'
+MODES = (MODE_WAITING, MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED, MODE_HOLD)
+assert tuple(LAWS) == (MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED)
+
+_NOMINAL_REASON = {
+    MODE_OPEN_LOOP: 'nominal controls u(t; p0)',
+    MODE_FEEDBACK: 'update (8) with the measured state',
+    MODE_PREDICTED: 'update (13) with the parameter estimate',
+}
+
+
+class PlanMismatchError(ValueError):
+    """A plan does not fit the controller's model (names, sizes, values)."""
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """One tick of the controller."""
+
+    t: float
+    u: Optional[np.ndarray]          # applied command (saturated, rate-limited); None if invalid
+    mode: str
+    reasons: tuple[str, ...]
+    valid: bool
+    tau: Optional[float] = None      # plan time t - t0
+    u_law: Optional[np.ndarray] = None     # the law's command before the actuator limits
+    p_used: Optional[np.ndarray] = None    # parameter value fed to (13), after clamping
+    saturated: Optional[np.ndarray] = None     # bool per control: clipped to its bounds
+    rate_limited: Optional[np.ndarray] = None  # bool per control: slew-limited
+    mode_changed: bool = False       # mode_string differs from the previous tick's
+
+    @property
+    def mode_string(self) -> str:
+        """``mode: reason; reason`` as published on the controller-mode topic."""
+        return f'{self.mode}: {"; ".join(self.reasons)}' if self.reasons else self.mode
+
+
+def _fmt(v: np.ndarray) -> str:
+    return '[' + ', '.join(f'{x:.6g}' for x in np.atleast_1d(v)) + ']'
+
+
+def _interval(names: Sequence[str], lb: np.ndarray, ub: np.ndarray) -> str:
+    return ', '.join(f'{n} in [{lo:.6g}, {hi:.6g}]' for n, lo, hi in zip(names, lb, ub))
+
+
+class TrackingController:
+    """Control-law core of the controller node (see the module docstring)."""
+
+    def __init__(self, model: Model, mode: str = MODE_PREDICTED, state_timeout: float = 0.25,
+                 estimate_timeout: float = 2.0, p_fixed: Optional[Sequence[float]] = None):
+        self.model = model
+        self._u_lb, self._u_ub = model.u_lb, model.u_ub
+        self._r_lb, self._r_ub = model.rate_lb, model.rate_ub
+        self.set_mode(mode)
+        self.set_timeouts(state_timeout, estimate_timeout)
+        self.set_fixed_parameter(p_fixed)
+        self._plan: Optional[Plan] = None
+        self._t0 = 0.0
+        self._prev_u: Optional[np.ndarray] = None
+        self._prev_t: Optional[float] = None
+        self._prev_mode_string: Optional[str] = None
+        self._est: Optional[np.ndarray] = None
+        self._est_stamp = -math.inf
+
+    # ------------------------------------------------------------ settings
+    @property
+    def mode(self) -> str:
+        """The requested law (the effective mode of a tick is in its output)."""
+        return self._mode
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in LAWS:
+            raise ValueError(f'mode: {mode!r} is not one of {list(LAWS)}')
+        self._mode = mode
+
+    def set_timeouts(self, state_timeout: Optional[float] = None,
+                     estimate_timeout: Optional[float] = None) -> None:
+        for name, v in (('state_timeout', state_timeout), ('estimate_timeout', estimate_timeout)):
+            if v is None:
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f'{name}: must be a finite number of seconds > 0, got {v!r}')
+            setattr(self, '_' + name, float(v))
+
+    @property
+    def state_timeout(self) -> float:
+        return self._state_timeout
+
+    @property
+    def estimate_timeout(self) -> float:
+        return self._estimate_timeout
+
+    @property
+    def p_fixed(self) -> Optional[np.ndarray]:
+        return None if self._p_fixed is None else self._p_fixed.copy()
+
+    def set_fixed_parameter(self, p_fixed: Optional[Sequence[float]]) -> None:
+        """Use ``p_fixed`` (within the model's P) in (13) instead of the estimate; None: off."""
+        if p_fixed is None:
+            self._p_fixed = None
+            return
+        m = self.model
+        p = np.asarray(p_fixed, dtype=float).ravel()
+        if p.shape != (m.np,) or not np.all(np.isfinite(p)) or np.any(p < m.p_lb) or \
+                np.any(p > m.p_ub):
+            raise ValueError(f'fixed parameter: expected {m.np} finite value(s) with '
+                             f'{_interval(m.parameter_names, m.p_lb, m.p_ub)}, '
+                             f'got {np.asarray(p_fixed).tolist()}')
+        self._p_fixed = p
+
+    # ------------------------------------------------------------ reference
+    @property
+    def plan(self) -> Optional[Plan]:
+        return self._plan
+
+    @property
+    def t0(self) -> float:
+        return self._t0
+
+    def set_reference(self, plan: Plan, t0: float) -> None:
+        """Track ``plan`` with its t = 0 at absolute time ``t0``; raise if it doesn't fit."""
+        m = self.model
+        for what, got, want in (('states', plan.state_names, m.state_names),
+                                ('controls', plan.control_names, m.control_names),
+                                ('parameters', plan.parameter_names, m.parameter_names)):
+            if list(got) != list(want):
+                raise PlanMismatchError(f'reference: plan {what} {list(got)} do not match the '
+                                        f'model {what} {list(want)}')
+        try:
+            plan.check()
+        except PlanFileError as e:
+            raise PlanMismatchError(f'reference: {e}') from e
+        for key in ('p_lb', 'p_ub'):
+            if getattr(plan, key) is None or getattr(plan, key).shape != (m.np,):
+                raise PlanMismatchError(f'reference: plan field {key!r} must have {m.np} value(s)')
+        if not (isinstance(t0, (int, float)) and math.isfinite(t0)):
+            raise PlanMismatchError(f'reference: start time t0 must be finite, got {t0!r}')
+        self._plan = plan
+        self._t0 = float(t0)
+
+    def reset(self) -> None:
+        """Forget the previous output (the rate limiter restarts) and the estimate."""
+        self._prev_u = self._prev_t = self._prev_mode_string = None
+        self._est, self._est_stamp = None, -math.inf
+
+    @property
+    def last_output(self) -> Optional[np.ndarray]:
+        return None if self._prev_u is None else self._prev_u.copy()
+
+    @property
+    def last_estimate(self) -> Optional[np.ndarray]:
+        return None if self._est is None else self._est.copy()
+
+    # ------------------------------------------------------------------ tick
+    def _vector(self, v, n: int) -> Optional[np.ndarray]:
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        if a.shape != (n,) or not np.all(np.isfinite(a)):
+            return None
+        return a
+
+    def _age_problem(self, t: float, stamp, timeout: float, what: str) -> Optional[str]:
+        if stamp is None:
+            return None
+        try:
+            stamp = float(stamp)
+        except (TypeError, ValueError):
+            return f'{what} time stamp invalid'
+        if not math.isfinite(stamp):
+            return f'{what} time stamp invalid'
+        age = t - stamp
+        if age > timeout:
+            return f'{what} stale (older than {timeout:g} s)'
+        if age < -timeout:
+            return f'{what} stamped in the future (more than {timeout:g} s ahead)'
+        return None
+
+    def _parameter(self, t, estimate, estimate_stamp, reasons: list) -> np.ndarray:
+        plan, m = self._plan, self.model
+        if estimate is not None:
+            p = self._vector(estimate, m.np)
+            stamp = t if estimate_stamp is None else estimate_stamp
+            try:
+                stamp = float(stamp)
+            except (TypeError, ValueError):
+                stamp = math.nan
+            if p is None or not math.isfinite(stamp):
+                invalid = True
+            else:
+                invalid = False
+                if stamp >= self._est_stamp:
+                    self._est, self._est_stamp = p, stamp
+        else:
+            invalid = False
+        if self._p_fixed is not None:
+            p = self._p_fixed.copy()
+            reasons.append(f'fixed parameter p = {_fmt(p)}')
+        elif self._est is None:
+            p = plan.p0.copy()
+            reasons.append(('estimate invalid (non-finite or wrong size)' if invalid
+                            else 'no estimate received') + ': using p0')
+        else:
+            p = self._est.copy()
+            if invalid:
+                reasons.append('estimate invalid (non-finite or wrong size): keeping the last '
+                               'valid one')
+            problem = self._age_problem(t, self._est_stamp, self._estimate_timeout, 'estimate')
+            if problem:
+                reasons.append(f'{problem}: keeping the last valid one')
+        clamped = np.clip(p, plan.p_lb, plan.p_ub)
+        if np.any(clamped != p):
+            interval = _interval(plan.parameter_names, plan.p_lb, plan.p_ub)
+            reasons.append(f'parameter outside P ({interval}): clamped to P')
+        return clamped
+
+    def step(self, t: float, state=None, state_stamp: Optional[float] = None, estimate=None,
+             estimate_stamp: Optional[float] = None) -> ControlOutput:
+        """One control tick at absolute time ``t`` (seconds, same clock as t0 and the stamps).
+
+        ``state``: latest measured state (nx,) or None; ``estimate``: latest parameter
+        estimate (np,) or None. A stamp of None means "measured now".
+        """
+        if not (isinstance(t, (int, float, np.floating)) and math.isfinite(t)):
+            raise ValueError(f'step: t must be a finite time in seconds, got {t!r}')
+        t = float(t)
+        plan, m = self._plan, self.model
+        reasons: list[str] = []
+        if plan is None:
+            return self._finish(ControlOutput(t, None, MODE_WAITING, ('no reference received',),
+                                              False))
+        tau = t - self._t0
+        p_used = None
+        if tau < plan.t[0]:
+            mode = MODE_HOLD
+            reasons.append(f'before the plan start (t0 = {self._t0:.3f} s): holding the initial '
+                           'nominal control')
+            cmd = plan.u[0].copy()
+        elif tau > plan.tf:
+            mode = MODE_HOLD
+            reasons.append(f'plan finished (tf = {plan.tf:.6g} s): holding the final nominal '
+                           'control')
+            cmd = plan.u[-1].copy()
+        else:
+            law = self._mode
+            if law != MODE_OPEN_LOOP and plan.K is None:
+                reasons.append(f'plan of case {plan.case} has no gains K: open loop')
+                law = MODE_OPEN_LOOP
+            x = None
+            if law == MODE_FEEDBACK:
+                x = None if state is None else self._vector(state, m.nx)
+                if state is None:
+                    problem = 'no state received'
+                elif x is None:
+                    problem = 'state invalid (non-finite or wrong size)'
+                else:
+                    problem = self._age_problem(t, state_stamp, self._state_timeout, 'state')
+                if problem:
+                    reasons.append(f'{problem}: falling back to predicted feedback (13)')
+                    law = MODE_PREDICTED
+            if law == MODE_PREDICTED or estimate is not None:
+                # keep tracking the newest valid estimate in every mode (for the fallback)
+                preasons: list[str] = []
+                p_used = self._parameter(t, estimate, estimate_stamp, preasons)
+                if law == MODE_PREDICTED:
+                    reasons += preasons
+                else:
+                    p_used = None
+            mode = law
+            if not reasons or all(r.endswith('clamped to P') for r in reasons):
+                reasons.insert(0, _NOMINAL_REASON[law])
+            if law == MODE_FEEDBACK:
+                cmd = control_update(plan, law, tau, x=x[None, :])[0]
+            elif law == MODE_PREDICTED:
+                cmd = control_update(plan, law, tau, p_est=p_used[None, :])[0]
+            else:
+                cmd = control_update(plan, law, tau)[0]
+            if not np.all(np.isfinite(cmd)):
+                reasons.append('law produced a non-finite command: nominal control used')
+                cmd = plan.control(tau)
+        u_law = np.asarray(cmd, dtype=float).copy()
+        u = np.clip(u_law, self._u_lb, self._u_ub)
+        saturated = u != u_law
+        rate_limited = np.zeros(m.nu, dtype=bool)
+        if self._prev_u is not None:
+            dt = t - self._prev_t
+            if dt > 0:
+                lo = self._prev_u + self._r_lb * dt
+                hi = self._prev_u + self._r_ub * dt
+                ur = np.clip(u, lo, hi)
+                rate_limited = ur != u
+                u = np.clip(ur, self._u_lb, self._u_ub)
+            else:
+                if dt < 0:
+                    reasons.append('clock jumped backwards: previous command held')
+                rate_limited = u != self._prev_u
+                u = self._prev_u.copy()
+        return self._finish(ControlOutput(t, u, mode, tuple(reasons), True, tau, u_law, p_used,
+                                          saturated, rate_limited))
+
+    def _finish(self, out: ControlOutput) -> ControlOutput:
+        changed = out.mode_string != self._prev_mode_string
+        self._prev_mode_string = out.mode_string
+        if out.valid:
+            self._prev_u, self._prev_t = out.u.copy(), out.t
+        return replace(out, mode_changed=changed)
