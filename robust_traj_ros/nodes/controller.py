@@ -1,0 +1,332 @@
+"""``controller`` node: a thin ROS shell over :class:`.core.tracking.TrackingController`.
+
+Subscribes (names and QoS from :mod:`robust_traj_ros.ros.topics`):
+
+* ``/robust_traj/reference`` (JointTrajectory, transient local: a controller
+  started after the planner still gets the current plan),
+* ``/uav/state`` (Odometry), ``/robust_traj/parameter_estimate`` (JointState).
+
+Publishes, from a fixed-rate timer on the node clock (with ``use_sim_time``
+it ticks on ``/clock``):
+
+* ``/robust_traj/controls`` (JointState [C_L, mu, delta_T], the applied,
+  saturated and rate-limited controls; nothing while waiting for a reference),
+* ``/robust_traj/controller_mode`` (String ``mode: reason``, transient local,
+  published when it changes),
+* ``/diagnostics`` (once per second of node time and on every mode change).
+
+Parameters (``ros2 param describe /controller <name>`` shows the ranges):
+
+=======================  ============  =========  ================================================
+name                     type          default    meaning
+=======================  ============  =========  ================================================
+``config_file``          string (ro)   ``''``     problem YAML (``''``: the shipped uav_climb.yaml)
+``rate_hz``              int 1..1000   50         control rate; live change re-creates the timer
+``mode``                 string        predicted  open_loop | feedback | predicted
+``state_timeout_s``      double        0.25       state older than this: feedback -> predicted
+``estimate_timeout_s``   double        2.0        estimate older than this: keep last valid, say so
+``use_fixed_parameter``  bool          false      predicted law with ``fixed_parameter``
+``fixed_parameter``      double[]      p0         one value per uncertain parameter, within P
+=======================  ============  =========  ================================================
+
+Invalid values are rejected at start (the constructor raises
+:class:`ControllerConfigError`, ``main`` logs it and exits with status 1) and
+when set live (``SetParametersResult(successful=False, reason=...)`` naming the
+allowed range or values). Invalid messages are counted and logged
+(throttled), never raised: an invalid reference keeps the current one, an
+invalid state or estimate counts as invalid input for the watchdogs.
+
+Times: everything is on the node clock (sim time with ``use_sim_time``). The
+reference's ``header.stamp`` is when the plan's t = 0 occurs; the ages of
+states and estimates are measured from their ``header.stamp`` (a zero stamp
+is replaced by the receipt time).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Optional
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core.config import ConfigError, load_problem
+from ..core.tracking import PlanMismatchError, TrackingController
+from ..ros import topics
+from ..ros.conversions import (MessageError, controls_to_joint_state, from_time_msg,
+                               joint_state_to_estimate, odometry_to_state, trajectory_to_plan)
+
+NODE_NAME = 'controller'
+RATE_RANGE = (1, 1000)
+STATE_TIMEOUT_RANGE = (0.001, 60.0)
+ESTIMATE_TIMEOUT_RANGE = (0.001, 3600.0)
+_LOG_THROTTLE_S = 2.0
+
+
+class ControllerConfigError(ValueError):
+    """The controller's parameters or config file are invalid at start."""
+
+
+class ControllerNode(Node):
+    """The ``controller`` node (see the module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        try:
+            self._setup()
+        except (ConfigError, ParameterException, ValueError) as e:
+            self.destroy_node()
+            raise ControllerConfigError(f'controller: invalid configuration: {e}') from e
+
+    # --------------------------------------------------------------- setup
+    def _setup(self) -> None:
+        cfg = self.declare_parameter('config_file', '', ParameterDescriptor(
+            description="problem YAML file ('' = the shipped uav_climb.yaml)",
+            read_only=True)).value
+        self.problem = load_problem(cfg or None)
+        self.model = self.problem.model
+        m = self.model
+        # validation runs for every declared override as well as every live set
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        rate = self.declare_parameter('rate_hz', 50, ParameterDescriptor(
+            description='control rate [Hz]',
+            integer_range=[IntegerRange(from_value=RATE_RANGE[0], to_value=RATE_RANGE[1],
+                                        step=1)])).value
+        mode = self.declare_parameter('mode', topics.MODE_PREDICTED, ParameterDescriptor(
+            description='control law: ' + ' | '.join(topics.LAW_MODES),
+            additional_constraints='one of ' + ', '.join(topics.LAW_MODES))).value
+        st = self.declare_parameter('state_timeout_s', 0.25, ParameterDescriptor(
+            description='a state older than this is stale (feedback falls back to predicted) [s]',
+            floating_point_range=[FloatingPointRange(from_value=STATE_TIMEOUT_RANGE[0],
+                                                     to_value=STATE_TIMEOUT_RANGE[1])])).value
+        et = self.declare_parameter('estimate_timeout_s', 2.0, ParameterDescriptor(
+            description='an estimate older than this is stale (the last valid one is kept) [s]',
+            floating_point_range=[FloatingPointRange(from_value=ESTIMATE_TIMEOUT_RANGE[0],
+                                                     to_value=ESTIMATE_TIMEOUT_RANGE[1])])).value
+        use_fixed = self.declare_parameter('use_fixed_parameter', False, ParameterDescriptor(
+            description='predicted law with fixed_parameter instead of the estimate')).value
+        fixed = self.declare_parameter('fixed_parameter', [float(v) for v in m.p0],
+                                       ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+            description=f'fixed parameter value(s) for {m.parameter_names}, within P',
+            additional_constraints=self._fixed_parameter_constraint())).value
+        self.core = TrackingController(m, mode=mode, state_timeout=st, estimate_timeout=et,
+                                       p_fixed=list(fixed) if use_fixed else None)
+        self._fixed = [float(v) for v in fixed]
+        self._use_fixed = bool(use_fixed)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self._state: Optional[np.ndarray] = None
+        self._state_stamp: Optional[float] = None
+        self._estimate: Optional[np.ndarray] = None
+        self._estimate_stamp: Optional[float] = None
+        self.invalid = {'reference': 0, 'state': 0, 'estimate': 0}
+        self.ticks = 0
+        self.references = 0
+        self._last_output = None
+        self._last_diag = -math.inf
+
+        self.pub_controls = self.create_publisher(JointState, topics.CONTROLS_TOPIC,
+                                                  topics.CONTROLS_QOS)
+        self.pub_mode = self.create_publisher(String, topics.CONTROLLER_MODE_TOPIC,
+                                              topics.CONTROLLER_MODE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC,
+                                              topics.DIAGNOSTICS_QOS)
+        self.create_subscription(JointTrajectory, topics.REFERENCE_TOPIC, self._on_reference,
+                                 topics.REFERENCE_QOS)
+        self.create_subscription(Odometry, topics.STATE_TOPIC, self._on_state, topics.STATE_QOS)
+        self.create_subscription(JointState, topics.ESTIMATE_TOPIC, self._on_estimate,
+                                 topics.ESTIMATE_QOS)
+        self._timer = self.create_timer(1.0 / rate, self._tick)
+        self.get_logger().info(
+            f'controller ready: {rate} Hz, mode {mode}, model {m.name!r} from '
+            f'{self.problem.source}; waiting for {topics.REFERENCE_TOPIC}')
+
+    def _fixed_parameter_constraint(self) -> str:
+        m = self.model
+        return (f'{m.np} finite value(s) for {m.parameter_names} within P: ' + ', '.join(
+            f'{n} in [{lo:g}, {hi:g}]' for n, lo, hi in zip(m.parameter_names, m.p_lb, m.p_ub)))
+
+    # ---------------------------------------------------------- parameters
+    def _validate_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            reason = None
+            if p.name == 'mode' and p.value not in topics.LAW_MODES:
+                reason = f'mode: {p.value!r} is not one of {list(topics.LAW_MODES)}'
+            elif p.name == 'fixed_parameter':
+                vals = list(p.value) if p.value is not None else []
+                m = self.model
+                ok = len(vals) == m.np and all(
+                    math.isfinite(v) and lo <= v <= hi
+                    for v, lo, hi in zip(vals, m.p_lb, m.p_ub))
+                if not ok:
+                    reason = f'fixed_parameter: expected {self._fixed_parameter_constraint()}, ' \
+                             f'got {vals}'
+            elif p.name in ('state_timeout_s', 'estimate_timeout_s') and not (
+                    isinstance(p.value, float) and math.isfinite(p.value)):
+                lo, hi = STATE_TIMEOUT_RANGE if p.name == 'state_timeout_s' \
+                    else ESTIMATE_TIMEOUT_RANGE
+                reason = f'{p.name}: expected a finite number of seconds in [{lo}, {hi}]'
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params) -> None:
+        for p in params:
+            if p.name == 'mode':
+                self.core.set_mode(p.value)
+            elif p.name == 'state_timeout_s':
+                self.core.set_timeouts(state_timeout=p.value)
+            elif p.name == 'estimate_timeout_s':
+                self.core.set_timeouts(estimate_timeout=p.value)
+            elif p.name == 'use_fixed_parameter':
+                self._use_fixed = bool(p.value)
+            elif p.name == 'fixed_parameter':
+                self._fixed = [float(v) for v in p.value]
+            elif p.name == 'rate_hz':
+                self.destroy_timer(self._timer)
+                self._timer = self.create_timer(1.0 / p.value, self._tick)
+            else:
+                continue
+            self.get_logger().info(f'parameter {p.name} set to {p.value!r}')
+        self.core.set_fixed_parameter(self._fixed if self._use_fixed else None)
+
+    # ------------------------------------------------------------ messages
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _rejected(self, what: str, err: Exception) -> None:
+        self.invalid[what] += 1
+        self.get_logger().warning(f'invalid {what} message #{self.invalid[what]} ignored: {err}',
+                                  throttle_duration_sec=_LOG_THROTTLE_S)
+
+    def _stamp(self, header) -> float:
+        """The message stamp, or the receipt time if the stamp is unset (0)."""
+        t = from_time_msg(header.stamp)
+        return t if t > 0 else self._now()
+
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        try:
+            plan, t0 = trajectory_to_plan(msg)
+            self.core.set_reference(plan, t0)
+        except (MessageError, PlanMismatchError) as e:
+            self._rejected('reference', e)
+            return
+        except Exception as e:  # noqa: BLE001 - a malformed message must never crash the node
+            self._rejected('reference', RuntimeError(f'unexpected error: {e!r}'))
+            return
+        self.references += 1
+        self.get_logger().info(
+            f'reference #{self.references}: case {plan.case}, {plan.method}, N = {plan.N}, '
+            f'tf = {plan.tf:.3f} s, starts at t0 = {t0:.3f} s (now {self._now():.3f} s)')
+
+    def _on_state(self, msg: Odometry) -> None:
+        try:
+            _, x = odometry_to_state(msg)
+            stamp = self._stamp(msg.header)
+        except Exception as e:  # noqa: BLE001 - MessageError, or anything a bad message causes
+            self._rejected('state', e)
+            # an invalid latest state counts as invalid input for the watchdog
+            x, stamp = np.full(self.model.nx, np.nan), self._now()
+        self._state, self._state_stamp = x, stamp
+
+    def _on_estimate(self, msg: JointState) -> None:
+        try:
+            _, p, _ = joint_state_to_estimate(msg, self.model.parameter_names)
+            stamp = self._stamp(msg.header)
+        except Exception as e:  # noqa: BLE001 - MessageError, or anything a bad message causes
+            self._rejected('estimate', e)
+            p, stamp = np.full(self.model.np, np.nan), self._now()
+        self._estimate, self._estimate_stamp = p, stamp
+
+    # ---------------------------------------------------------------- tick
+    def _tick(self) -> None:
+        now = self._now()
+        try:
+            out = self.core.step(now, self._state, self._state_stamp, self._estimate,
+                                 self._estimate_stamp)
+        except Exception as e:  # noqa: BLE001 - a bug must not take the node down mid-flight
+            self.get_logger().error(f'control step failed: {e!r}',
+                                    throttle_duration_sec=_LOG_THROTTLE_S)
+            return
+        self.ticks += 1
+        self._last_output = out
+        if out.valid:
+            self.pub_controls.publish(
+                controls_to_joint_state(now, out.u, self.model.control_names))
+        if out.mode_changed:
+            self.pub_mode.publish(String(data=out.mode_string))
+            self.get_logger().info(f'mode -> {out.mode_string}')
+        if out.mode_changed or now - self._last_diag >= 1.0 or now < self._last_diag:
+            self._publish_diagnostics(now, out)
+
+    def _publish_diagnostics(self, now: float, out) -> None:
+        self._last_diag = now
+        st = DiagnosticStatus()
+        st.name = f'{self.get_name()}: tracking'
+        st.hardware_id = 'robust_traj_ros'
+        nominal = out.valid and out.mode in topics.LAW_MODES and len(out.reasons) == 1 and \
+            out.reasons[0].startswith(('nominal', 'update', 'fixed parameter'))
+        st.level = DiagnosticStatus.OK if nominal else DiagnosticStatus.WARN
+        st.message = out.mode_string
+        plan = self.core.plan
+        values = {
+            'mode': out.mode, 'requested_mode': self.core.mode, 'reasons': '; '.join(out.reasons),
+            'ticks': self.ticks, 'references': self.references,
+            'invalid_reference_messages': self.invalid['reference'],
+            'invalid_state_messages': self.invalid['state'],
+            'invalid_estimate_messages': self.invalid['estimate'],
+        }
+        if plan is not None:
+            values.update({'plan_case': plan.case, 'plan_method': plan.method,
+                           'plan_tf': f'{plan.tf:.6g}', 't0': f'{self.core.t0:.9g}',
+                           'tau': f'{out.tau:.6g}'})
+        if out.valid:
+            values['u'] = str(np.round(out.u, 6).tolist())
+            values['saturated'] = str(out.saturated.tolist())
+            values['rate_limited'] = str(out.rate_limited.tolist())
+        if out.p_used is not None:
+            values['p_used'] = str(out.p_used.tolist())
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [st]
+        self.pub_diag.publish(msg)
+
+
+def main(args=None) -> Optional[int]:
+    """Entry point ``controller_node``; takes ``--ros-args`` (-p, --params-file)."""
+    rclpy.init(args=args)
+    node = None
+    rc = None
+    try:
+        node = ControllerNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ControllerConfigError as e:
+        get_logger(NODE_NAME).fatal(str(e))
+        rc = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == '__main__':
+    sys.exit(main())

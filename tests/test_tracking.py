@@ -1,0 +1,437 @@
+"""Tests of robust_traj_ros.core.tracking.TrackingController (ROS-free).
+
+* the laws are exactly simulate.control_update (8), (13) and open loop;
+* each watchdog: no reference, no/stale/future/invalid state (feedback ->
+  predicted on the last valid estimate or p0), stale/invalid/out-of-P estimate,
+  before the start / after tf (hold), plans without gains, p_fixed;
+* over whole flights with random bad inputs mixed in, every output is finite,
+  within the control bounds and within the rate limits for the actual period;
+* closed loop at 50 Hz with an RK4 of the model written here: equal to
+  simulate() with the matching actuator model (sample-and-hold at the
+  controller period, saturation, rate limits) to 1e-6, and within a stated
+  tolerance of simulate()'s continuous-time law.
+"""
+
+import functools
+import math
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+from plan_cache import get_plan, problem
+
+from robust_traj_ros.core.simulate import Actuators, control_update, simulate
+from robust_traj_ros.core.tracking import (MODE_FEEDBACK, MODE_HOLD, MODE_OPEN_LOOP,
+                                           MODE_PREDICTED, MODE_WAITING, ControlOutput,
+                                           PlanMismatchError, TrackingController)
+
+T0 = 1000.0          # absolute start time of the plan in these tests
+DT = 0.02            # 50 Hz
+
+
+@pytest.fixture(scope='module')
+def model():
+    return problem().model
+
+
+@pytest.fixture(scope='module')
+def plan3():
+    return get_plan(3)
+
+
+@pytest.fixture(scope='module')
+def plan2():
+    return get_plan(2)
+
+
+def make(model, plan, mode, **kw):
+    c = TrackingController(model, mode=mode, **kw)
+    c.set_reference(plan, T0)
+    return c
+
+
+def check_limits(model, out: ControlOutput, prev, t_prev):
+    """The property every valid output must have."""
+    u = out.u
+    assert u is not None and u.shape == (model.nu,) and np.all(np.isfinite(u)), out
+    assert np.all(u >= model.u_lb) and np.all(u <= model.u_ub), out
+    if prev is not None:
+        dt = out.t - t_prev
+        du = u - prev
+        if dt <= 0:
+            assert np.all(du == 0), out
+        else:
+            tol = 1e-12 * (1 + np.abs(prev))
+            assert np.all(du <= model.rate_ub * dt + tol), (du, dt, out)
+            assert np.all(du >= model.rate_lb * dt - tol), (du, dt, out)
+
+
+def test_core_does_not_import_rclpy():
+    code = ('import sys; import robust_traj_ros.core.tracking; '
+            'assert "rclpy" not in sys.modules, "rclpy imported"')
+    subprocess.run([sys.executable, '-c', code], check=True)
+
+
+# ================================================================ laws
+@pytest.mark.parametrize('law', [MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED])
+def test_law_is_simulate_control_update(model, plan3, law):
+    rng = np.random.default_rng(0)
+    c = make(model, plan3, law)
+    for tau in np.linspace(0, plan3.tf - 1e-9, 37):   # t0 + tf itself may round past tf
+        t = T0 + tau
+        x = plan3.state(tau) + rng.normal(0, [2, 2, 2, 0.05, 0.05, 0.5])
+        p = rng.uniform(plan3.p_lb, plan3.p_ub)
+        out = c.step(t, x, t, p, t)
+        assert out.valid and out.mode == law and out.tau == pytest.approx(tau)
+        want = control_update(plan3, law, out.tau, x=x[None], p_est=p[None])[0]
+        assert np.array_equal(out.u_law, want)
+        if law == MODE_PREDICTED:
+            assert np.array_equal(out.p_used, p)
+
+
+def test_first_output_is_only_saturated_then_rate_limited(model, plan3):
+    k = int(np.argmax(np.abs(plan3.K[:, 1, 1])))                 # strong mu <- y gain
+    tau = plan3.t[k]
+    c = make(model, plan3, MODE_FEEDBACK)
+    x = plan3.state(tau) + np.array([0, 100.0, 0, 0, 0, 0])     # far off: law saturates
+    out = c.step(T0 + tau, x, T0 + tau)
+    assert np.array_equal(out.u, np.clip(out.u_law, model.u_lb, model.u_ub))
+    assert out.saturated[1] and not out.rate_limited.any()
+    out2 = c.step(T0 + tau + DT, plan3.state(tau + DT), T0 + tau + DT)
+    check_limits(model, out2, out.u, T0 + tau)
+    assert out2.rate_limited[1]
+
+
+# =========================================================== watchdogs
+def test_no_reference_no_command(model):
+    c = TrackingController(model)
+    out = c.step(5.0, np.zeros(6), 5.0, [0.015], 5.0)
+    assert not out.valid and out.u is None and out.mode == MODE_WAITING
+    assert out.mode_string == 'waiting_for_reference: no reference received'
+    assert out.mode_changed and not c.step(5.02).mode_changed
+
+
+def test_set_reference_validates(model, plan3):
+    c = TrackingController(model)
+    bad = get_plan(3)
+    bad.state_names = ['x', 'y', 'h', 'chi', 'gamma', 'airspeed']
+    with pytest.raises(PlanMismatchError, match='plan states'):
+        c.set_reference(bad, 0.0)
+    bad = get_plan(3)
+    bad.K = bad.K[:, :2]
+    with pytest.raises(PlanMismatchError, match="'K' has shape"):
+        c.set_reference(bad, 0.0)
+    bad = get_plan(3)
+    bad.u[4, 1] = math.nan
+    with pytest.raises(PlanMismatchError, match='NaN'):
+        c.set_reference(bad, 0.0)
+    with pytest.raises(PlanMismatchError, match='t0'):
+        c.set_reference(plan3, math.nan)
+    assert c.plan is None
+
+
+def test_settings_validate(model):
+    with pytest.raises(ValueError, match='mode'):
+        TrackingController(model, mode='pid')
+    with pytest.raises(ValueError, match='state_timeout'):
+        TrackingController(model, state_timeout=0.0)
+    with pytest.raises(ValueError, match=r'CD0 in \[0.0105, 0.0195\]'):
+        TrackingController(model, p_fixed=[0.03])
+    with pytest.raises(ValueError, match='fixed parameter'):
+        TrackingController(model, p_fixed=[0.015, 0.015])
+    with pytest.raises(ValueError, match='finite'):
+        TrackingController(model).step(math.nan)
+
+
+@pytest.mark.parametrize('state, stamp, reason', [
+    (None, None, 'no state received'),
+    ('stale', -0.3, 'state stale (older than 0.25 s)'),
+    ('ok', +0.3, 'state stamped in the future (more than 0.25 s ahead)'),
+    ('nan', 0.0, 'state invalid (non-finite or wrong size)'),
+    ('short', 0.0, 'state invalid (non-finite or wrong size)'),
+    ('junk', 0.0, 'state invalid (non-finite or wrong size)'),
+])
+def test_feedback_falls_back_to_predicted(model, plan2, state, stamp, reason):
+    c = make(model, plan2, MODE_FEEDBACK)
+    tau = 3.0
+    t = T0 + tau
+    x = plan2.state(tau) + 1.0
+    arg = {None: None, 'stale': x, 'ok': x, 'nan': np.r_[x[:5], math.nan], 'short': x[:5],
+           'junk': 'abc'}[state]
+    # no estimate yet: predicted on p0
+    out = c.step(t, arg, None if stamp is None else t + stamp)
+    assert out.valid and out.mode == MODE_PREDICTED
+    assert out.reasons[0] == f'{reason}: falling back to predicted feedback (13)'
+    assert 'no estimate received: using p0' in out.reasons
+    assert np.array_equal(out.p_used, plan2.p0)
+    assert np.array_equal(out.u_law, control_update(plan2, 'predicted', out.tau,
+                                                    p_est=plan2.p0[None])[0])
+
+
+def test_gps_loss_uses_last_valid_estimate(model, plan2):
+    """Spec section 3.2: measurements drop out -> continue on the last estimate."""
+    c = make(model, plan2, MODE_FEEDBACK, state_timeout=0.1, estimate_timeout=5.0)
+    t = T0 + 1.0
+    out = c.step(t, plan2.state(1.0), t, [0.018], t)
+    assert out.mode == MODE_FEEDBACK and out.p_used is None
+    assert out.mode_string == 'feedback: update (8) with the measured state'
+    last_state_t = t
+    for k in range(1, 20):
+        t = T0 + 1.0 + k * DT
+        out = c.step(t, plan2.state(1.0), last_state_t, [0.018], T0 + 1.0)
+    assert out.mode == MODE_PREDICTED and out.reasons == (
+        'state stale (older than 0.1 s): falling back to predicted feedback (13)',)
+    assert np.array_equal(out.p_used, [0.018])
+    tau = out.tau
+    assert np.array_equal(out.u_law, control_update(plan2, 'predicted', tau,
+                                                    p_est=np.array([[0.018]]))[0])
+    # the state comes back: feedback again
+    out = c.step(t + DT, plan2.state(tau), t + DT)
+    assert out.mode == MODE_FEEDBACK and out.mode_changed
+
+
+def test_estimate_watchdogs(model, plan3):
+    c = make(model, plan3, MODE_PREDICTED, estimate_timeout=1.0)
+    t = T0 + 2.0
+    out = c.step(t, None, None, None, None)
+    assert out.mode_string == 'predicted: no estimate received: using p0'
+    assert np.array_equal(out.p_used, plan3.p0)
+    out = c.step(t + DT, None, None, [0.017], t + DT)
+    assert out.mode_string == 'predicted: update (13) with the parameter estimate'
+    assert np.array_equal(out.p_used, [0.017])
+    # stale (the same old message seen again): keep it, say so
+    out = c.step(t + 1.5, None, None, [0.017], t + DT)
+    assert np.array_equal(out.p_used, [0.017])
+    assert out.reasons == ('estimate stale (older than 1 s): keeping the last valid one',)
+    # invalid: keep the last valid one
+    for bad in ([math.nan], [0.01, 0.02], [math.inf]):
+        out = c.step(t + 1.6, None, None, bad, t + 1.6)
+        assert np.array_equal(out.p_used, [0.017])
+        assert out.reasons[0] == ('estimate invalid (non-finite or wrong size): keeping the last '
+                                  'valid one')
+    # outside P: clamped to P
+    out = c.step(t + 1.7, None, None, [0.05], t + 1.7)
+    assert np.array_equal(out.p_used, plan3.p_ub)
+    assert out.reasons[-1] == 'parameter outside P (CD0 in [0.0105, 0.0195]): clamped to P'
+    out = c.step(t + 1.8, None, None, [-1.0], t + 1.8)
+    assert np.array_equal(out.p_used, plan3.p_lb)
+    # invalid with no valid estimate ever: p0
+    c2 = make(model, plan3, MODE_PREDICTED)
+    out = c2.step(t, None, None, [math.nan], t)
+    assert np.array_equal(out.p_used, plan3.p0)
+    assert out.reasons == ('estimate invalid (non-finite or wrong size): using p0',)
+
+
+def test_older_estimate_does_not_replace_newer(model, plan3):
+    c = make(model, plan3, MODE_PREDICTED)
+    t = T0 + 1.0
+    c.step(t, None, None, [0.012], t)
+    out = c.step(t + DT, None, None, [0.018], t - 0.5)      # arrives late, older stamp
+    assert np.array_equal(out.p_used, [0.012])
+
+
+def test_fixed_parameter(model, plan3):
+    c = make(model, plan3, MODE_PREDICTED, p_fixed=[0.011])
+    t = T0 + 4.0
+    out = c.step(t, None, None, [0.019], t)
+    assert np.array_equal(out.p_used, [0.011])
+    assert out.mode_string == 'predicted: fixed parameter p = [0.011]'
+    assert np.array_equal(out.u_law, control_update(plan3, 'predicted', out.tau,
+                                                    p_est=np.array([[0.011]]))[0])
+    c.set_fixed_parameter(None)
+    assert np.array_equal(c.step(t + DT, None, None, [0.019], t + DT).p_used, [0.019])
+
+
+def test_hold_after_tf_and_before_start(model, plan3):
+    c = make(model, plan3, MODE_PREDICTED)
+    prev, t_prev = None, None
+    holds = []
+    t = T0 - 0.5
+    while t < T0 + plan3.tf + 12.0:
+        out = c.step(t, None, None, [0.0195], t)
+        check_limits(model, out, prev, t_prev)
+        prev, t_prev = out.u, out.t
+        if out.mode == MODE_HOLD:
+            holds.append(out)
+        t += DT
+    before = [o for o in holds if o.tau < 0]
+    after = [o for o in holds if o.tau > plan3.tf]
+    assert before and after and len(before) + len(after) == len(holds)
+    assert before[0].reasons == ('before the plan start (t0 = 1000.000 s): holding the initial '
+                                 'nominal control',)
+    assert np.array_equal(before[0].u_law, plan3.u[0])
+    assert after[0].reasons == (f'plan finished (tf = {plan3.tf:.6g} s): holding the final '
+                                'nominal control',)
+    assert all(np.array_equal(o.u_law, plan3.u[-1]) for o in after)
+    # said once: the mode string changes on the first hold tick only
+    assert after[0].mode_changed and not any(o.mode_changed for o in after[1:])
+    # rate-limited convergence to the defined hold command (12 s is enough at Table 2 rates)
+    assert np.allclose(after[-1].u, np.clip(plan3.u[-1], model.u_lb, model.u_ub), atol=1e-12)
+
+
+def test_plan_without_gains_runs_open_loop(model):
+    plan1 = get_plan(1)
+    c = make(model, plan1, MODE_FEEDBACK)
+    out = c.step(T0 + 1.0, plan1.state(1.0) + 5.0, T0 + 1.0)
+    assert out.mode == MODE_OPEN_LOOP
+    assert out.reasons == ('plan of case 1 has no gains K: open loop',)
+    assert np.array_equal(out.u_law, plan1.control(out.tau))
+
+
+def test_clock_jump_backwards_holds_command(model, plan3):
+    c = make(model, plan3, MODE_OPEN_LOOP)
+    a = c.step(T0 + 2.0)
+    b = c.step(T0 + 1.0)
+    assert np.array_equal(a.u, b.u) and 'clock jumped backwards' in b.reasons[-1]
+    c2 = c.step(T0 + 1.0)        # same time again: no change either
+    assert np.array_equal(c2.u, a.u)
+
+
+# =============================================== property: whole flights
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_limits_hold_at_every_tick_with_bad_inputs(model, seed):
+    rng = np.random.default_rng(seed)
+    plans = [get_plan(3), get_plan(2), get_plan(0), get_plan(3, 'hermite-simpson')]
+    c = TrackingController(model, mode=MODE_FEEDBACK, state_timeout=0.1, estimate_timeout=0.5)
+    c.set_reference(plans[0], T0)
+    t, prev, t_prev = T0 - 0.3, None, None
+    seen = {'saturated': 0, 'rate_limited': 0, 'modes': set()}
+    last_good_state_t, est, est_t = None, None, None
+    n = 0
+    while t < T0 + 11.0:
+        n += 1
+        plan = c.plan
+        tau = t - c.t0
+        r = rng.random()
+        x = plan.state(np.clip(tau, 0, plan.tf)) + rng.normal(0, [3, 3, 3, 0.1, 0.1, 1])
+        if r < 0.05:
+            x *= 100.0                                   # wild but finite
+        if r < 0.1:
+            state, sstamp = np.r_[x[:3], math.nan, x[4:]], t
+        elif r < 0.15:
+            state, sstamp = x[:4], t
+        elif r < 0.25:
+            state, sstamp = x, (last_good_state_t if last_good_state_t is not None else t - 1)
+        elif r < 0.3:
+            state, sstamp = None, None
+        else:
+            state, sstamp = x, t
+            last_good_state_t = t
+        q = rng.random()
+        if q < 0.2:
+            est, est_t = [rng.uniform(-0.05, 0.08)], t          # often outside P
+        elif q < 0.3:
+            est, est_t = [math.nan], t
+        elif q < 0.35:
+            est, est_t = [0.01, 0.02], t
+        elif q < 0.6:
+            est, est_t = [rng.uniform(0.0105, 0.0195)], t
+        # else: the previous estimate again (goes stale)
+        if rng.random() < 0.02:
+            c.set_mode(rng.choice([MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED]))
+        if rng.random() < 0.01:
+            c.set_fixed_parameter(None if rng.random() < 0.5 else [rng.uniform(0.0105, 0.0195)])
+        if rng.random() < 0.005:
+            c.set_reference(plans[rng.integers(len(plans))], t - rng.uniform(0, 3))
+        out = c.step(t, state, sstamp, est, est_t)
+        assert out.valid
+        check_limits(model, out, prev, t_prev)
+        seen['saturated'] += bool(out.saturated.any())
+        seen['rate_limited'] += bool(out.rate_limited.any())
+        seen['modes'].add(out.mode)
+        prev, t_prev = out.u, out.t
+        # time: 50 Hz with jitter, sometimes a repeated or backward tick, sometimes a gap
+        s = rng.random()
+        t += 0.0 if s < 0.01 else (-0.05 if s < 0.015 else (0.5 if s < 0.02 else
+                                                            DT * rng.uniform(0.5, 1.5)))
+    assert n > 400
+    assert seen['saturated'] > 10 and seen['rate_limited'] > 10
+    assert {MODE_FEEDBACK, MODE_PREDICTED, MODE_HOLD} <= seen['modes']
+
+
+# ===================================================== closed loop at 50 Hz
+@functools.lru_cache(maxsize=None)
+def _rk4_step(substeps: int):
+    """x(t + h) of xdot = f(x, u; p) with u held, by ``substeps`` classical RK4 steps."""
+    m = problem().model
+    x, u, p, h = ca.SX.sym('x', m.nx), ca.SX.sym('u', m.nu), ca.SX.sym('p', m.np), ca.SX.sym('h')
+    y, d = x, h / substeps
+    for _ in range(substeps):
+        k1 = m.f(y, u, p)
+        k2 = m.f(y + d / 2 * k1, u, p)
+        k3 = m.f(y + d / 2 * k2, u, p)
+        k4 = m.f(y + d * k3, u, p)
+        y = y + d / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function('rk4', [x, u, p, h], [y])
+
+
+def fly(model, plan, law, p_true, period, p_est=None):
+    """Fly the plan with the TrackingController at ``period``; plant by RK4 (5 substeps)."""
+    step = _rk4_step(5)
+    c = make(model, plan, law)
+    x = plan.x[0].copy()
+    K = int(math.floor(plan.tf / period + 1e-9))
+    xs, us = [x.copy()], []
+    prev, t_prev = None, None
+    p_est = p_true if p_est is None else p_est
+    for k in range(K):
+        t = T0 + k * period
+        out = c.step(t, x, t, [p_est], t)
+        assert out.mode == law
+        check_limits(model, out, prev, t_prev)
+        prev, t_prev = out.u, out.t
+        us.append(out.u)
+        x = np.array(step(x, out.u, p_true, period)).ravel()
+        xs.append(x.copy())
+    return np.arange(K + 1) * period, np.array(xs), np.array(us)
+
+
+CL_CASES = [(2, MODE_FEEDBACK), (3, MODE_PREDICTED), (0, MODE_OPEN_LOOP)]
+
+
+@pytest.mark.parametrize('case, law', CL_CASES)
+@pytest.mark.parametrize('p_true', [0.0105, 0.0195])
+def test_closed_loop_matches_simulate(model, case, law, p_true):
+    """Tolerances.
+
+    (a) Against simulate() with the controller's actuator model -- sample-and-hold
+        at the controller period (20 simulate steps), saturation, rate limits --
+        the states agree to 1e-6 (m, rad, m/s) and the controls to 1e-9: the only
+        difference is RK4 at 4 ms vs 1 ms (observed ~1e-8).
+    (b) Against simulate()'s continuous-time law (evaluated at every RK4 stage)
+        with the same saturation and rate limits, i.e. the effect of sampling at
+        50 Hz: within 0.5 m in position, 0.02 rad in chi/gamma and 0.25 m/s in V
+        for the open-loop and predicted laws (observed <= 0.27 m, 0.008 rad,
+        0.14 m/s for N = 30 and 100). Not asserted for case 2: its feedback (8)
+        has no update constraints, and sampling it changes the flight by metres.
+    """
+    plan = get_plan(case)
+    n = round(plan.tf / 1e-3)
+    period = 20 * plan.tf / n                  # simulate's hold period for dt = 1e-3
+    assert period == pytest.approx(DT, rel=1e-3)
+    t, xs, us = fly(model, plan, law, p_true, period)
+    idx = np.arange(len(t)) * 20
+    zoh = simulate(plan, model, [p_true], law=law, dt=1e-3,
+                   actuators=Actuators(saturate=True, rate_limit=True, hold_period=period))
+    assert np.allclose(zoh.t[idx], t, atol=1e-12)
+    assert np.max(np.abs(xs - zoh.x[0, idx])) < 1e-6
+    assert np.max(np.abs(us - zoh.u[0, idx[:-1]])) < 1e-9
+    if case != 2:
+        cont = simulate(plan, model, [p_true], law=law, dt=1e-3,
+                        actuators=Actuators(saturate=True, rate_limit=True, hold_period=None))
+        d = np.max(np.abs(xs - cont.x[0, idx]), axis=0)
+        assert np.all(d[:3] < 0.5) and np.all(d[3:5] < 0.02) and d[5] < 0.25, d
+
+
+def test_closed_loop_predicted_rejects_drag_error(model):
+    """Case 3 with the true parameter beats open loop on the same plan at the worst cases."""
+    plan = get_plan(3)
+    for p_true in (0.0105, 0.0195):
+        t, x_pred, _ = fly(model, plan, MODE_PREDICTED, p_true, DT)
+        _, x_ol, _ = fly(model, plan, MODE_OPEN_LOOP, p_true, DT)
+        ref = plan.state(t[-1])
+        e_pred = abs(x_pred[-1, 0] - ref[0])
+        e_ol = abs(x_ol[-1, 0] - ref[0])
+        assert e_pred < 0.5 * e_ol, (p_true, e_pred, e_ol)
