@@ -54,3 +54,13 @@ validation:                      # spec section 6
   monte_carlo_samples: 20
   seed: 1
   estimate_error: 0.05           # case 3 fed an estimate off by 5 % of CD0
+
+flight:                          # the flown system (robust-traj stress / fly, the nodes)
+  bounded_updates: true          # worst-case update constraints (14),(15) on case 2 too
+  gain_rate_limit: 0.5           # |dK/dt| <= 0.5 per second, element-wise
+  update_delay: 1.5              # s: gains zero until the CD0 estimate has converged
+  rate_hz: 50                    # controller rate, sample and hold
+  hold_compensation: true        # reference and update taken at the middle of the hold
+  estimate_weighting: none       # none | shrink (confidence-weighted estimate)
+  terminal_weights:              # robust end state: wf_ij S_ij(tf)^2 added to the cost
+    h: {CD0: 1.0e-6}

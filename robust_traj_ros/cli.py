@@ -74,6 +74,21 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_stress(args) -> int:
+    from .stress import format_stress, run_stress  # noqa: PLC0415
+
+    problem = _load(args)
+    summary = run_stress(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
+                         estimator=not args.no_estimator,
+                         hold_compensation=not args.no_hold_compensation)
+    if args.json:
+        print_json({**summary, "cases": {k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
+                                         for k, v in summary["cases"].items()}})
+    else:
+        print(format_stress(summary))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="robust-traj", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -95,6 +110,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out-dir", default="out/compare", help="where to write PNG figures")
     common(c)
     c.set_defaults(func=cmd_compare)
+
+    st = sub.add_parser("stress", help="fly cases 0-3 through the sampled, saturated, "
+                        "rate-limited loop with the EKF, at both ends of P and several seeds")
+    st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    st.add_argument("--rate", type=float, default=None, help="controller rate [Hz] "
+                    "(default: flight.rate_hz of the config)")
+    st.add_argument("--no-estimator", action="store_true",
+                    help="feed the true parameter instead of the EKF estimate")
+    st.add_argument("--no-hold-compensation", action="store_true",
+                    help="take the reference at the sample instant (naive sample and hold)")
+    common(st)
+    st.set_defaults(func=cmd_stress)
 
     try:
         from .fly import add_fly_subcommand  # noqa: PLC0415

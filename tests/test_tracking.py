@@ -367,10 +367,11 @@ def _rk4_step(substeps: int):
     return ca.Function('rk4', [x, u, p, h], [y])
 
 
-def fly(model, plan, law, p_true, period, p_est=None):
+def fly(model, plan, law, p_true, period, p_est=None, lead=0.0):
     """Fly the plan with the TrackingController at ``period``; plant by RK4 (5 substeps)."""
     step = _rk4_step(5)
     c = make(model, plan, law)
+    c.set_lead(lead)
     x = plan.x[0].copy()
     K = int(math.floor(plan.tf / period + 1e-9))
     xs, us = [x.copy()], []
@@ -413,7 +414,7 @@ def test_closed_loop_matches_simulate(model, case, law, p_true):
     assert period == pytest.approx(DT, rel=1e-3)
     t, xs, us = fly(model, plan, law, p_true, period)
     idx = np.arange(len(t)) * 20
-    zoh = simulate(plan, model, [p_true], law=law, dt=1e-3,
+    zoh = simulate(plan, model, [p_true], law=law, dt=1e-3, lead=0.0,
                    actuators=Actuators(saturate=True, rate_limit=True, hold_period=period))
     assert np.allclose(zoh.t[idx], t, atol=1e-12)
     assert np.max(np.abs(xs - zoh.x[0, idx])) < 1e-6

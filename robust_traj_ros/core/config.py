@@ -50,6 +50,17 @@ class OCPSettings:
     tf_upper: float = 100.0
     tf_guess: Optional[float] = None
     solver: Mapping[str, Any] = field(default_factory=dict)
+    #: impose the worst-case update constraints (14),(15) on case 2's feedback law too,
+    #: with the predicted deviation S (p - p0) at the bounds of P (case 3 always has them)
+    bounded_updates: bool = False
+    #: element-wise limit on |dK/dt| [gain units per second] for cases 2, 3; None: none
+    gain_rate_limit: Optional[float] = None
+    #: estimator-aware plan: the gains are zero (no update acts) for t < update_delay [s],
+    #: the time the in-flight estimate needs to converge; the sensitivities accrue open loop
+    #: until then and the later update is optimized to correct for that
+    update_delay: float = 0.0
+    #: Mayer-type sensitivity penalty sum_ij wf_ij S_ij(tf)^2 (robust terminal conditions)
+    terminal_weights: Optional[np.ndarray] = None
 
     def __post_init__(self):
         check_int("ocp.nodes", self.nodes, 2, 100000)
@@ -61,6 +72,12 @@ class OCPSettings:
         check_number("final_time.upper", self.tf_upper, self.tf_lower, 1e9)
         if self.tf_guess is not None:
             check_number("final_time.guess", self.tf_guess, self.tf_lower, self.tf_upper)
+        if not isinstance(self.bounded_updates, bool):
+            raise ConfigError(f"ocp.bounded_updates: expected true or false, got "
+                              f"{self.bounded_updates!r}")
+        if self.gain_rate_limit is not None:
+            check_number("ocp.gain_rate_limit", self.gain_rate_limit, 1e-9, 1e9)
+        check_number("ocp.update_delay", self.update_delay, 0.0, self.tf_upper)
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -84,6 +101,37 @@ class ValidationSettings:
         check_number("validation.estimate_error", self.estimate_error, 0.0, 1.0)
 
 
+@dataclass(frozen=True)
+class FlightSettings:
+    """The flown system (real actuators): OCP options for the plans that fly, and the loop.
+
+    ``ocp`` of the problem file is the article's formulation (``robust-traj compare``);
+    ``flight`` adds what a sampled, saturated, rate-limited loop with the estimator in it
+    needs (``robust-traj stress``, ``fly`` and the nodes).
+    """
+
+    bounded_updates: bool = True       # (14),(15) on case 2's feedback too
+    gain_rate_limit: Optional[float] = 0.5
+    update_delay: float = 1.5          # s: no update before the EKF has converged
+    rate_hz: float = 50.0              # controller rate
+    hold_compensation: bool = True     # reference taken mid-hold
+    estimate_weighting: str = "none"   # none | shrink
+    terminal_weights: Optional[np.ndarray] = None   # wf_ij on S_ij(tf)^2 (robust end state)
+
+    def __post_init__(self):
+        if not isinstance(self.bounded_updates, bool):
+            raise ConfigError(f"flight.bounded_updates: expected true or false, got "
+                              f"{self.bounded_updates!r}")
+        if not isinstance(self.hold_compensation, bool):
+            raise ConfigError(f"flight.hold_compensation: expected true or false, got "
+                              f"{self.hold_compensation!r}")
+        if self.gain_rate_limit is not None:
+            check_number("flight.gain_rate_limit", self.gain_rate_limit, 1e-9, 1e9)
+        check_number("flight.update_delay", self.update_delay, 0.0, 1e3)
+        check_number("flight.rate_hz", self.rate_hz, 1.0, 1000.0)
+        check_choice("flight.estimate_weighting", self.estimate_weighting, ("none", "shrink"))
+
+
 @dataclass
 class Problem:
     """A loaded problem: the model, OCP settings, validation settings, its source."""
@@ -94,9 +142,18 @@ class Problem:
     validation: ValidationSettings
     source: Optional[str] = None
     raw: dict = field(default_factory=dict)
+    flight: FlightSettings = field(default_factory=FlightSettings)
 
     def with_ocp(self, **changes) -> "Problem":
         return replace(self, ocp=self.ocp.with_(**changes))
+
+    @property
+    def flight_ocp(self) -> OCPSettings:
+        """OCP settings of the plans that fly: ``ocp`` plus the ``flight`` options."""
+        f = self.flight
+        return self.ocp.with_(bounded_updates=f.bounded_updates,
+                              gain_rate_limit=f.gain_rate_limit, update_delay=f.update_delay,
+                              terminal_weights=f.terminal_weights)
 
 
 # ----------------------------------------------------------------- checkers
@@ -237,22 +294,22 @@ def _parse_uncertain(d: Mapping) -> list[Parameter]:
     return params
 
 
-def _parse_weights(d, model_states, params) -> np.ndarray:
+def _parse_weights(d, model_states, params, where="ocp.sensitivity_weights") -> np.ndarray:
     w = np.zeros((len(model_states), len(params)))
     if d is None:
         return w
-    d = _mapping("ocp.sensitivity_weights", d)
+    d = _mapping(where, d)
     snames = [s.name for s in model_states]
     pnames = [q.name for q in params]
     for sname, row in d.items():
         if sname not in snames:
-            raise ConfigError(f"ocp.sensitivity_weights.{sname}: unknown state; allowed {snames}")
-        for pname, val in _mapping(f"ocp.sensitivity_weights.{sname}", row).items():
+            raise ConfigError(f"{where}.{sname}: unknown state; allowed {snames}")
+        for pname, val in _mapping(f"{where}.{sname}", row).items():
             if pname not in pnames:
-                raise ConfigError(f"ocp.sensitivity_weights.{sname}.{pname}: unknown uncertain "
+                raise ConfigError(f"{where}.{sname}.{pname}: unknown uncertain "
                                   f"parameter; allowed {pnames}")
             w[snames.index(sname), pnames.index(pname)] = check_number(
-                f"ocp.sensitivity_weights.{sname}.{pname}", val, 0.0, 1e12)
+                f"{where}.{sname}.{pname}", val, 0.0, 1e12)
     return w
 
 
@@ -260,7 +317,7 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
     """Validate a configuration mapping and build the :class:`Problem`."""
     raw = _mapping("<root>", raw)
     _unknown_keys(raw, {"format", "name", "model", "constants", "uncertain", "states", "controls",
-                        "final_time", "ocp", "solver", "validation"}, "<root>")
+                        "final_time", "ocp", "solver", "validation", "flight"}, "<root>")
     fmt = raw.get("format", FORMAT)
     if fmt != FORMAT:
         raise ConfigError(f"format: {fmt!r} is not supported (expected {FORMAT!r})")
@@ -295,7 +352,8 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         tf_guess = check_number("final_time.guess", tf_guess, tf_lo, tf_hi)
 
     o = _mapping("ocp", raw.get("ocp", {}))
-    _unknown_keys(o, {"nodes", "method", "sensitivity_weights", "gain_bounds", "worst_case"}, "ocp")
+    _unknown_keys(o, {"nodes", "method", "sensitivity_weights", "gain_bounds", "worst_case",
+                      "bounded_updates", "gain_rate_limit", "update_delay"}, "ocp")
     gb = _mapping("ocp.gain_bounds", o.get("gain_bounds", {"lower": -0.5, "upper": 0.5}))
     _unknown_keys(gb, {"lower", "upper"}, "ocp.gain_bounds")
     g_lo = check_number("ocp.gain_bounds.lower", _require(gb, "lower", "ocp.gain_bounds"), -1e6, 0)
@@ -312,7 +370,11 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         weights=_parse_weights(o.get("sensitivity_weights"), states, params),
         gain_lower=g_lo, gain_upper=g_hi,
         worst_case=check_choice("ocp.worst_case", o.get("worst_case", "bounds"), WORST_CASES),
-        tf_lower=tf_lo, tf_upper=tf_hi, tf_guess=tf_guess, solver=solver)
+        tf_lower=tf_lo, tf_upper=tf_hi, tf_guess=tf_guess, solver=solver,
+        bounded_updates=o.get("bounded_updates", False),
+        update_delay=check_number("ocp.update_delay", o.get("update_delay", 0.0), 0.0, tf_hi),
+        gain_rate_limit=(None if o.get("gain_rate_limit") is None else check_number(
+            "ocp.gain_rate_limit", o["gain_rate_limit"], 1e-9, 1e9)))
 
     v = _mapping("validation", raw.get("validation", {}))
     _unknown_keys(v, {"sim_dt", "monte_carlo_samples", "seed", "estimate_error"}, "validation")
@@ -323,7 +385,18 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         seed=check_int("validation.seed", v.get("seed", 1), 0, 2**32 - 1),
         estimate_error=check_number("validation.estimate_error", v.get("estimate_error", 0.05),
                                     0.0, 1.0))
-    return Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)))
+    fl = _mapping("flight", raw.get("flight", {}))
+    allowed = {"bounded_updates", "gain_rate_limit", "update_delay", "rate_hz",
+               "hold_compensation", "estimate_weighting", "terminal_weights"}
+    _unknown_keys(fl, allowed, "flight")
+    values = {k: (float(v) if _is_number(v) and k in ("gain_rate_limit", "update_delay",
+                                                      "rate_hz") else v)
+              for k, v in fl.items() if k != "terminal_weights"}
+    if "terminal_weights" in fl:
+        values["terminal_weights"] = _parse_weights(fl["terminal_weights"], states, params,
+                                                    "flight.terminal_weights")
+    flight = FlightSettings(**values)
+    return Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)), flight)
 
 
 def load_problem(path: os.PathLike | str | None = None) -> Problem:

@@ -163,6 +163,15 @@ class RobustOCP:
             return np.array([np.array(c) - m.p0 for c in corners])
         return np.array([m.p_lb - m.p0, m.p_ub - m.p0])
 
+    def delay_nodes(self) -> int:
+        """Nodes k = 0..d-1 whose gains are zero so that no update acts before
+        ``update_delay``; node times are mapped with tf_guess (or tf_upper), which the
+        robust cases stay within a fraction of a percent of."""
+        if self.settings.update_delay <= 0:
+            return 0
+        tf_ref = self.settings.tf_guess or self.settings.tf_upper
+        return min(self.N + 1, int(np.ceil(self.settings.update_delay / tf_ref * self.N)) + 1)
+
     # ------------------------------------------------------------------ build
     def _build(self) -> _Built:
         m, N, case = self.model, self.N, self.case
@@ -203,8 +212,10 @@ class RobustOCP:
             if hs:
                 Sm = V.add("S_mid", (N, nx, npar), -np.inf, np.inf, S_scale)
         if case.has_gains:
-            K = V.add("K", (N + 1, nu, nx), self.settings.gain_lower, self.settings.gain_upper,
-                      K_scale)                      # gain bounds (11)/(30)
+            K_lb = np.full((N + 1, nu, nx), self.settings.gain_lower)
+            K_ub = np.full((N + 1, nu, nx), self.settings.gain_upper)
+            K_lb[:self.delay_nodes()] = K_ub[:self.delay_nodes()] = 0.0   # estimator-aware
+            K = V.add("K", (N + 1, nu, nx), K_lb, K_ub, K_scale)  # gain bounds (11)/(30)
         z, lbz, ubz, zscale = V.vector()
 
         def row(M, k, width):
@@ -284,9 +295,21 @@ class RobustOCP:
                 constrain(du[idx.tolist()] - h * ca.DM(m.rate_ub[idx]), -np.inf, 0, us[idx])
                 constrain(du[idx.tolist()] - h * ca.DM(m.rate_lb[idx]), 0, np.inf, us[idx])
 
-        if case == Case.PREDICTED:
+        if case.has_gains and self.settings.gain_rate_limit is not None:
+            # gain-rate limit: |K_{k+1} - K_k| <= kdot_max h element-wise (real actuators
+            # cannot follow gains that switch between their bounds from node to node)
+            kr = self.settings.gain_rate_limit
+            for k in range(N):
+                dK = node[k + 1][3] - node[k][3]
+                constrain(dK - h * kr, -np.inf, 0, K_scale)
+                constrain(dK + h * kr, 0, np.inf, K_scale)
+
+        if case == Case.PREDICTED or (case == Case.CLOSED_LOOP and self.settings.bounded_updates):
             # (14),(15): updated controls (13) at the worst-case parameters obey the control
-            # bounds at every node and the same rate limits between nodes.
+            # bounds at every node and the same rate limits between nodes. With the update
+            # gain G = K S interpolated linearly (Plan.update_gain), they hold between nodes.
+            # For case 2 with bounded updates the same constraints bound the feedback (8)
+            # for the predicted deviation S (p - p0) of the worst cases.
             for delta in self.worst_case_deltas():
                 d = ca.DM(delta)
                 up = [uk(k) + node[k][3] @ node[k][2] @ d for k in range(N + 1)]
@@ -302,6 +325,10 @@ class RobustOCP:
                                   us[idx])
 
         mayer = self.mayer(xk(0), xk(N), tf)
+        if case.has_sensitivity and self.settings.terminal_weights is not None:
+            # robust terminal conditions: sum_ij wf_ij S_ij(tf)^2 (counted as sensitivity cost)
+            Wf = ca.DM(np.asarray(self.settings.terminal_weights, float).reshape(nx, npar))
+            sens_cost = sens_cost + ca.sum1(ca.sum2(Wf * Sk(N) ** 2))
         J = mayer + (sens_cost if case.has_sensitivity else 0)
         gvec = ca.vertcat(*g)
         nlp = {"x": z, "f": J, "g": gvec}

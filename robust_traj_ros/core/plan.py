@@ -145,10 +145,25 @@ class Plan:
                                                    len(self.state_names))), t)
         return self._eval(lambda tt: self._linear(tt, self.K), t)
 
+    def update_gain(self, t) -> np.ndarray:
+        """G(t) = K(t) S(t) of the predicted update (13), shape (..., nu, np).
+
+        G is the piecewise-linear interpolant of the node products K_k S_k, like the
+        controls: the worst-case constraints (14),(15) imposed on u_k + K_k S_k dp at the
+        nodes then hold at every instant of the updated controls, bounds and rate limits
+        alike. (The product of the interpolants K(t) S(t) would leave the rate limits
+        between nodes.) Zero for cases 0, 1.
+        """
+        if self.K is None or self.S is None:
+            return self._eval(lambda tt: np.zeros((len(tt), len(self.control_names),
+                                                   len(self.parameter_names))), t)
+        G = np.einsum("kij,kjl->kil", self.K, self.S)
+        return self._eval(lambda tt: self._linear(tt, G), t)
+
     def predicted_update(self, t, p) -> np.ndarray:
-        """K(t) S(t) (p - p0), the update of (13), shape (..., nu)."""
+        """G(t) (p - p0), the update of (13), shape (..., nu)."""
         dp = np.asarray(p, float) - self.p0
-        return np.einsum("...ij,...jk,k->...i", self.gain(t), self.sensitivity(t), dp)
+        return np.einsum("...ij,j->...i", self.update_gain(t), dp)
 
     # -------------------------------------------------------------- file I/O
     def meta(self) -> dict[str, Any]:

@@ -5,7 +5,8 @@ Fixed-step classical RK4 at a fine step (default 1 ms) integrates the model
 
 * ``open_loop``:  u = u(t; p0)                                 (cases 0, 1)
 * ``feedback``:   u = u(t; p0) + K(t) (x - x(t; p0))           update (8), case 2
-* ``predicted``:  u = u(t; p0) + K(t) S(t) (p_est - p0)        update (13), case 3
+* ``predicted``:  u = u(t; p0) + G(t) (p_est - p0)            update (13), case 3,
+  with G = K S interpolated linearly between the nodes (:meth:`Plan.update_gain`)
 
 followed by the actuator model: saturation to the control bounds (on by
 default: real actuators saturate), and optionally rate limiting and a
@@ -42,23 +43,29 @@ class Actuators:
     hold_period: Optional[float] = None   # sample-and-hold period [s]; None: continuous
 
 
-def control_update(plan: Plan, law: str, t, x=None, p_est=None) -> np.ndarray:
+def control_update(plan: Plan, law: str, t, x=None, p_est=None, lead: float = 0.0) -> np.ndarray:
     """Commanded (unsaturated) control of a law at times t for a batch.
 
     ``t``: scalar time; ``x``: (M, nx) states (feedback law); ``p_est``: (M, np)
     parameter estimates (predicted law). Returns (M, nu).
+
+    ``lead``: a sample-and-hold controller holds each command for one period T; the
+    held value is best centred on the interval it acts over, so the nominal control
+    and the gains are taken at t + lead (lead = T/2: the middle of the hold interval),
+    while the measured deviation in (8) is against the nominal state at t, when the
+    state was measured.
     """
-    u = plan.control(t)
+    tr = min(t + lead, plan.tf) if lead else t
+    u = plan.control(tr)
     if law == "open_loop":
         batch = x if x is not None else p_est
         return np.tile(u, (1 if batch is None else len(np.atleast_2d(batch)), 1))
-    K = plan.gain(t)
     if law == "feedback":
         dx = np.atleast_2d(x) - plan.state(t)                      # (8)
-        return u + dx @ K.T
+        return u + dx @ plan.gain(tr).T
     if law == "predicted":
         dp = np.atleast_2d(p_est) - plan.p0                         # (13)
-        return u + dp @ (K @ plan.sensitivity(t)).T
+        return u + dp @ plan.update_gain(tr).T
     raise ValueError(f"law: {law!r} is not one of {list(LAWS)}")
 
 
@@ -82,14 +89,14 @@ class SimResult:
         return self.x.shape[0]
 
 
-def _stage_refs(plan: Plan, law: str, th: np.ndarray) -> np.ndarray:
-    """Reference data the law needs at the half-step times th, one row per time."""
-    cols = [plan.control(th)]
+def _stage_refs(plan: Plan, law: str, th: np.ndarray, lead: float = 0.0) -> np.ndarray:
+    """Reference data the law needs at times th, one row per time (see control_update)."""
+    tr = np.minimum(th + lead, plan.tf) if lead else th
+    cols = [plan.control(tr)]
     if law == "feedback":
-        cols += [plan.state(th), plan.gain(th).reshape(len(th), -1)]
+        cols += [plan.state(th), plan.gain(tr).reshape(len(th), -1)]
     elif law == "predicted":
-        KS = np.einsum("tij,tjk->tik", plan.gain(th), plan.sensitivity(th))
-        cols.append(KS.reshape(len(th), -1))
+        cols.append(plan.update_gain(tr).reshape(len(th), -1))
     return np.hstack(cols)
 
 
@@ -167,12 +174,14 @@ def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> c
 
 def simulate(plan: Plan, model: Model, p_true, law: Optional[str] = None, p_est=None,
              dt: float = 1e-3, actuators: Actuators = Actuators(),
-             t_end: Optional[float] = None) -> SimResult:
+             t_end: Optional[float] = None, lead: Optional[float] = None) -> SimResult:
     """Simulate ``plan``'s control law at the parameter values ``p_true`` (M, np).
 
     ``law`` defaults to the plan's own (open loop for cases 0/1, (8) for 2, (13) for 3);
     ``p_est`` (predicted law) defaults to the true parameters. The whole flight of the
-    batch is one call of a CasADi ``mapaccum`` of the RK4 step.
+    batch is one call of a CasADi ``mapaccum`` of the RK4 step. ``lead``: evaluate the
+    reference that far ahead at each sample (with a hold period; ``None``: half the hold
+    period, the sample-and-hold-aware controller; 0: the naive one).
     """
     law = law or plan.control_law
     if law not in LAWS:
@@ -194,14 +203,19 @@ def simulate(plan: Plan, model: Model, p_true, law: Optional[str] = None, p_est=
         hold_steps = max(1, int(round(actuators.hold_period / dt)))
         actuators = Actuators(actuators.saturate, actuators.rate_limit, hold_steps * dt)
     th = np.linspace(0.0, t_end, 2 * n + 1)
+    if hold_steps is None:
+        lead = 0.0
+    elif lead is None:
+        lead = 0.5 * actuators.hold_period
     R = _stage_refs(plan, law, th)                                   # (2n+1, nref)
-    refs = np.hstack([R[0:-1:2], R[1::2], R[2::2]]).T                 # (3 nref, n)
+    R0 = _stage_refs(plan, law, t[:-1], lead) if lead else R[0:-1:2]  # sample-instant refs
+    refs = np.hstack([R0, R[1::2], R[2::2]]).T                        # (3 nref, n)
     flags = np.ones(n) if hold_steps is None else (np.arange(n) % hold_steps == 0).astype(float)
     step = _step_function(model, law, actuators, dt)
     run = step.mapaccum("flight", n, 1)
     x0 = plan.x[0]
     # initial applied control: the law at t0 (initial controls are free), saturated
-    u_init = np.clip(control_update(plan, law, 0.0, np.tile(x0, (M, 1)), p_est),
+    u_init = np.clip(control_update(plan, law, 0.0, np.tile(x0, (M, 1)), p_est, lead),
                      model.u_lb if actuators.saturate else -np.inf,
                      model.u_ub if actuators.saturate else np.inf)
     nx, nu = model.nx, model.nu

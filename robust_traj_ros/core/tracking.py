@@ -99,8 +99,11 @@ class TrackingController:
     """Control-law core of the controller node (see the module docstring)."""
 
     def __init__(self, model: Model, mode: str = MODE_PREDICTED, state_timeout: float = 0.25,
-                 estimate_timeout: float = 2.0, p_fixed: Optional[Sequence[float]] = None):
+                 estimate_timeout: float = 2.0, p_fixed: Optional[Sequence[float]] = None,
+                 lead: float = 0.0, estimate_weighting: str = 'none'):
         self.model = model
+        self.set_lead(lead)
+        self.set_estimate_weighting(estimate_weighting)
         self._u_lb, self._u_ub = model.u_lb, model.u_ub
         self._r_lb, self._r_ub = model.rate_lb, model.rate_ub
         self.set_mode(mode)
@@ -112,9 +115,35 @@ class TrackingController:
         self._prev_t: Optional[float] = None
         self._prev_mode_string: Optional[str] = None
         self._est: Optional[np.ndarray] = None
+        self._est_var: Optional[np.ndarray] = None
         self._est_stamp = -math.inf
 
     # ------------------------------------------------------------ settings
+    def set_lead(self, lead: float) -> None:
+        """Sample-and-hold compensation: evaluate the reference ``lead`` seconds ahead
+        (half the control period: the middle of the interval the command is held over)."""
+        if not (isinstance(lead, (int, float)) and math.isfinite(lead) and 0 <= lead <= 1.0):
+            raise ValueError(f'lead: must be a time in [0, 1] s, got {lead!r}')
+        self._lead = float(lead)
+
+    @property
+    def lead(self) -> float:
+        return self._lead
+
+    def set_estimate_weighting(self, weighting: str) -> None:
+        """``none``: use the estimate as it is; ``shrink``: weight it by its confidence,
+        p = p0 + lambda (p_est - p0) with lambda = s_P^2 / (s_P^2 + var_est) per parameter,
+        s_P^2 = half_width^2 / 3 the variance of a uniform prior on P: the posterior mean
+        of p under that prior, so an estimate whose variance is still large moves the
+        update little, and one that has converged moves it fully."""
+        if weighting not in ('none', 'shrink'):
+            raise ValueError(f"estimate_weighting: {weighting!r} is not one of ['none', 'shrink']")
+        self._weighting = weighting
+
+    @property
+    def estimate_weighting(self) -> str:
+        return self._weighting
+
     @property
     def mode(self) -> str:
         """The requested law (the effective mode of a tick is in its output)."""
@@ -193,7 +222,7 @@ class TrackingController:
     def reset(self) -> None:
         """Forget the previous output (the rate limiter restarts) and the estimate."""
         self._prev_u = self._prev_t = self._prev_mode_string = None
-        self._est, self._est_stamp = None, -math.inf
+        self._est, self._est_stamp, self._est_var = None, -math.inf, None
 
     @property
     def last_output(self) -> Optional[np.ndarray]:
@@ -229,10 +258,14 @@ class TrackingController:
             return f'{what} stamped in the future (more than {timeout:g} s ahead)'
         return None
 
-    def _parameter(self, t, estimate, estimate_stamp, reasons: list) -> np.ndarray:
+    def _parameter(self, t, estimate, estimate_stamp, reasons: list,
+                   variance=None) -> np.ndarray:
         plan, m = self._plan, self.model
         if estimate is not None:
             p = self._vector(estimate, m.np)
+            var = None if variance is None else self._vector(variance, m.np)
+            if var is not None and np.any(var < 0):
+                var = None
             stamp = t if estimate_stamp is None else estimate_stamp
             try:
                 stamp = float(stamp)
@@ -243,7 +276,7 @@ class TrackingController:
             else:
                 invalid = False
                 if stamp >= self._est_stamp:
-                    self._est, self._est_stamp = p, stamp
+                    self._est, self._est_stamp, self._est_var = p, stamp, var
         else:
             invalid = False
         if self._p_fixed is not None:
@@ -255,6 +288,12 @@ class TrackingController:
                             else 'no estimate received') + ': using p0')
         else:
             p = self._est.copy()
+            if self._weighting == 'shrink' and self._est_var is not None:
+                prior = ((plan.p_ub - plan.p_lb) / 2) ** 2 / 3
+                lam = prior / (prior + self._est_var)
+                p = plan.p0 + lam * (p - plan.p0)
+                if np.any(lam < 0.99):
+                    reasons.append(f'estimate weighted by its confidence (lambda = {_fmt(lam)})')
             if invalid:
                 reasons.append('estimate invalid (non-finite or wrong size): keeping the last '
                                'valid one')
@@ -268,7 +307,7 @@ class TrackingController:
         return clamped
 
     def step(self, t: float, state=None, state_stamp: Optional[float] = None, estimate=None,
-             estimate_stamp: Optional[float] = None) -> ControlOutput:
+             estimate_stamp: Optional[float] = None, estimate_variance=None) -> ControlOutput:
         """One control tick at absolute time ``t`` (seconds, same clock as t0 and the stamps).
 
         ``state``: latest measured state (nx,) or None; ``estimate``: latest parameter
@@ -314,7 +353,8 @@ class TrackingController:
             if law == MODE_PREDICTED or estimate is not None:
                 # keep tracking the newest valid estimate in every mode (for the fallback)
                 preasons: list[str] = []
-                p_used = self._parameter(t, estimate, estimate_stamp, preasons)
+                p_used = self._parameter(t, estimate, estimate_stamp, preasons,
+                                         estimate_variance)
                 if law == MODE_PREDICTED:
                     reasons += preasons
                 else:
@@ -323,11 +363,11 @@ class TrackingController:
             if not reasons or all(r.endswith('clamped to P') for r in reasons):
                 reasons.insert(0, _NOMINAL_REASON[law])
             if law == MODE_FEEDBACK:
-                cmd = control_update(plan, law, tau, x=x[None, :])[0]
+                cmd = control_update(plan, law, tau, x=x[None, :], lead=self._lead)[0]
             elif law == MODE_PREDICTED:
-                cmd = control_update(plan, law, tau, p_est=p_used[None, :])[0]
+                cmd = control_update(plan, law, tau, p_est=p_used[None, :], lead=self._lead)[0]
             else:
-                cmd = control_update(plan, law, tau)[0]
+                cmd = control_update(plan, law, tau, lead=self._lead)[0]
             if not np.all(np.isfinite(cmd)):
                 reasons.append('law produced a non-finite command: nominal control used')
                 cmd = plan.control(tau)

@@ -27,6 +27,8 @@ name                     type          default    meaning
 ``estimate_timeout_s``   double        2.0        estimate older than this: keep last valid, say so
 ``use_fixed_parameter``  bool          false      predicted law with ``fixed_parameter``
 ``fixed_parameter``      double[]      p0         one value per uncertain parameter, within P
+``hold_compensation``    bool          true       reference + update taken mid-hold (flight.*)
+``estimate_weighting``   string        none       none | shrink (confidence-weighted estimate)
 =======================  ============  =========  ================================================
 
 Invalid values are rejected at start (the constructor raises
@@ -122,8 +124,20 @@ class ControllerNode(Node):
             type=ParameterType.PARAMETER_DOUBLE_ARRAY,
             description=f'fixed parameter value(s) for {m.parameter_names}, within P',
             additional_constraints=self._fixed_parameter_constraint())).value
+        hold = self.declare_parameter(
+            'hold_compensation', bool(self.problem.flight.hold_compensation),
+            ParameterDescriptor(description='take the reference and the update at the middle '
+                                'of the hold interval (lead = 0.5 / rate_hz): a sample-and-hold '
+                                'command then acts centred on the plan')).value
+        weighting = self.declare_parameter(
+            'estimate_weighting', self.problem.flight.estimate_weighting, ParameterDescriptor(
+                description='none: use the estimate as it is; shrink: weight it by its '
+                            'confidence (posterior mean under a uniform prior on P)',
+                additional_constraints='one of none, shrink')).value
+        self._rate, self._hold = int(rate), bool(hold)
         self.core = TrackingController(m, mode=mode, state_timeout=st, estimate_timeout=et,
-                                       p_fixed=list(fixed) if use_fixed else None)
+                                       p_fixed=list(fixed) if use_fixed else None,
+                                       lead=self._lead(), estimate_weighting=weighting)
         self._fixed = [float(v) for v in fixed]
         self._use_fixed = bool(use_fixed)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -131,6 +145,7 @@ class ControllerNode(Node):
         self._state: Optional[np.ndarray] = None
         self._state_stamp: Optional[float] = None
         self._estimate: Optional[np.ndarray] = None
+        self._estimate_var: Optional[np.ndarray] = None
         self._estimate_stamp: Optional[float] = None
         self.invalid = {'reference': 0, 'state': 0, 'estimate': 0}
         self.ticks = 0
@@ -154,6 +169,9 @@ class ControllerNode(Node):
             f'controller ready: {rate} Hz, mode {mode}, model {m.name!r} from '
             f'{self.problem.source}; waiting for {topics.REFERENCE_TOPIC}')
 
+    def _lead(self) -> float:
+        return 0.5 / self._rate if self._hold else 0.0
+
     def _fixed_parameter_constraint(self) -> str:
         m = self.model
         return (f'{m.np} finite value(s) for {m.parameter_names} within P: ' + ', '.join(
@@ -165,6 +183,8 @@ class ControllerNode(Node):
             reason = None
             if p.name == 'mode' and p.value not in topics.LAW_MODES:
                 reason = f'mode: {p.value!r} is not one of {list(topics.LAW_MODES)}'
+            elif p.name == 'estimate_weighting' and p.value not in ('none', 'shrink'):
+                reason = f"estimate_weighting: {p.value!r} is not one of ['none', 'shrink']"
             elif p.name == 'fixed_parameter':
                 vals = list(p.value) if p.value is not None else []
                 m = self.model
@@ -198,6 +218,13 @@ class ControllerNode(Node):
             elif p.name == 'rate_hz':
                 self.destroy_timer(self._timer)
                 self._timer = self.create_timer(1.0 / p.value, self._tick)
+                self._rate = int(p.value)
+                self.core.set_lead(self._lead())
+            elif p.name == 'hold_compensation':
+                self._hold = bool(p.value)
+                self.core.set_lead(self._lead())
+            elif p.name == 'estimate_weighting':
+                self.core.set_estimate_weighting(p.value)
             else:
                 continue
             self.get_logger().info(f'parameter {p.name} set to {p.value!r}')
@@ -244,19 +271,19 @@ class ControllerNode(Node):
 
     def _on_estimate(self, msg: JointState) -> None:
         try:
-            _, p, _ = joint_state_to_estimate(msg, self.model.parameter_names)
+            _, p, var = joint_state_to_estimate(msg, self.model.parameter_names)
             stamp = self._stamp(msg.header)
         except Exception as e:  # noqa: BLE001 - MessageError, or anything a bad message causes
             self._rejected('estimate', e)
-            p, stamp = np.full(self.model.np, np.nan), self._now()
-        self._estimate, self._estimate_stamp = p, stamp
+            p, var, stamp = np.full(self.model.np, np.nan), None, self._now()
+        self._estimate, self._estimate_var, self._estimate_stamp = p, var, stamp
 
     # ---------------------------------------------------------------- tick
     def _tick(self) -> None:
         now = self._now()
         try:
             out = self.core.step(now, self._state, self._state_stamp, self._estimate,
-                                 self._estimate_stamp)
+                                 self._estimate_stamp, self._estimate_var)
         except Exception as e:  # noqa: BLE001 - a bug must not take the node down mid-flight
             self.get_logger().error(f'control step failed: {e!r}',
                                     throttle_duration_sec=_LOG_THROTTLE_S)

@@ -1,0 +1,151 @@
+"""Robust gains that real actuators can fly (sampled, saturated, rate-limited loop).
+
+Independent checks: a fine time grid for the update constraints, the fine-step
+simulation and the ROS-free flown loop (VehicleSim + EKF + TrackingController)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from robust_traj_ros.core.flight import LoopSettings, fly_loop
+from robust_traj_ros.core.ocp import Case, RobustOCP
+from robust_traj_ros.core.simulate import Actuators, deviation_from_plan, simulate
+from robust_traj_ros.core.tracking import TrackingController
+
+
+@pytest.fixture(scope='module')
+def flown(problem, plans):
+    """Plans with the flight options: case 2 with bounded updates, case 3."""
+    st = problem.flight_ocp
+    return {2: RobustOCP(problem.model, st, Case.CLOSED_LOOP).solve(plans[0]),
+            3: RobustOCP(problem.model, st, Case.PREDICTED).solve(plans[0])}
+
+
+def test_update_constraints_hold_between_nodes(problem, plans, flown):
+    """(14),(15) with their rate limits hold on a fine grid of the flown update
+    u + G(t) dp, G = K S interpolated linearly; the product K(t) S(t) of the separately
+    interpolated factors would break the mu rate limit between nodes."""
+    m = problem.model
+    for plan in (plans[3], flown[3], flown[2]):
+        t = np.linspace(0, plan.tf, 20001)
+        for p in (m.p_lb, m.p_ub):
+            up = plan.control(t) + plan.predicted_update(t, p)
+            assert np.all(up >= m.u_lb - 1e-7) and np.all(up <= m.u_ub + 1e-7)
+            rate = np.diff(up, axis=0) / np.diff(t)[:, None]
+            assert np.all(rate <= m.rate_ub + 1e-6) and np.all(rate >= m.rate_lb - 1e-6), \
+                np.max(rate - m.rate_ub, axis=0)
+    # the naive product interpolation K(t) S(t) (dp) exceeds the mu rate limit
+    plan = plans[3]
+    t = np.linspace(0, plan.tf, 20001)
+    naive = plan.control(t) + np.einsum('tij,tjk,k->ti', plan.gain(t), plan.sensitivity(t),
+                                        m.p_lb - m.p0)
+    excess = np.max(np.abs(np.diff(naive, axis=0) / np.diff(t)[:, None]) - m.rate_ub, axis=0)
+    assert excess[1] > 0.05, excess
+
+
+def test_flight_plan_options(problem, flown):
+    m, st = problem.model, problem.flight_ocp
+    for plan in flown.values():
+        dK = np.abs(np.diff(plan.K, axis=0)) / np.diff(plan.t)[:, None, None]
+        assert dK.max() <= st.gain_rate_limit + 1e-6            # gain-rate limit
+        early = plan.t < st.update_delay
+        assert np.all(plan.K[early] == 0.0)                     # no update before the EKF converged
+        assert plan.tf < 8.8723 * 1.001                         # still the minimum-time climb
+        assert abs(plan.S[-1, 2, 0]) < 1.0                      # robust terminal altitude
+    assert m is problem.model
+
+
+def test_sample_and_hold_compensation_at_20_50_100_hz(problem, flown):
+    """Holding each command for one period shifts the flown path by itself, even at the
+    nominal CD0; taking the reference at the middle of the hold interval removes it."""
+    m, plan = problem.model, flown[3]
+    results = {}
+    for hz in (20, 50, 100):
+        act = Actuators(saturate=True, rate_limit=True, hold_period=1.0 / hz)
+        d = {}
+        for name, lead in (('naive', 0.0), ('mid-hold', None)):
+            sim = simulate(plan, m, m.p0[None], actuators=act, lead=lead)
+            d[name] = deviation_from_plan(plan, sim)['max'][0, 0]
+        results[hz] = d
+        assert d['mid-hold'] < 0.25 * d['naive'], (hz, d)
+        assert d['mid-hold'] < 0.03, (hz, d)
+    # the naive shift grows with the period (about V T / 2 in x)
+    assert results[20]['naive'] > results[50]['naive'] > results[100]['naive']
+
+
+def test_confidence_weighting_of_the_estimate(problem, plans):
+    m, plan = problem.model, plans[3]
+    c = TrackingController(m, estimate_weighting='shrink')
+    c.set_reference(plan, 0.0)
+    x = plan.x[0]
+    wide = c.step(1.0, x, 1.0, [0.0195], 1.0, estimate_variance=[1e-3])   # sigma >> P
+    assert abs(wide.p_used[0] - m.p0[0]) < 0.1 * (0.0195 - m.p0[0])
+    assert any('confidence' in r for r in wide.reasons)
+    sharp = c.step(1.02, x, 1.02, [0.0195], 1.02, estimate_variance=[1e-10])
+    assert sharp.p_used[0] == pytest.approx(0.0195, rel=1e-4)
+    with pytest.raises(ValueError, match='estimate_weighting'):
+        c.set_estimate_weighting('median')
+
+
+def test_controller_lead_matches_the_compensated_simulation(problem, flown):
+    """TrackingController with lead = T/2 flies exactly what simulate() predicts."""
+    m, plan = problem.model, flown[3]
+    T = plan.tf / 444                       # 1 ms sim steps, 20 per hold period
+    sim = simulate(plan, m, m.p_ub[None], dt=plan.tf / (444 * 20),
+                   actuators=Actuators(True, True, T))
+    c = TrackingController(m, lead=T / 2)
+    c.set_reference(plan, 0.0)
+    for k in range(0, 444, 37):
+        out = c.step(k * T, sim.x[0, 20 * k], k * T, m.p_ub, k * T)
+        assert np.allclose(out.u_law, sim.u_cmd[0, 20 * k], atol=1e-9)
+
+
+def test_flown_loop_targets(problem, plans, flown):
+    """The issue's targets with the EKF in the loop, 50 Hz, both ends of P, 3 seeds."""
+    m = problem.model
+    settings = LoopSettings.from_flight(problem.flight)
+    article2 = plans[2]
+    worst = {}
+    for key, plan in (('1', plans[1]), ('2', flown[2]), ('3', flown[3]), ('2-article', article2)):
+        devs, term = [], []
+        for p in (m.p_lb, m.p_ub):
+            for seed in (0, 1, 2):
+                r = fly_loop(plan, m, p, settings, seed=seed)
+                assert r.failure is None
+                # no control ever outside its bounds or rate limits as commanded
+                assert np.all(r.u >= m.u_lb - 1e-12) and np.all(r.u <= m.u_ub + 1e-12)
+                rate = np.diff(r.u, axis=0) / r.hold_period
+                assert np.all(rate <= m.rate_ub + 1e-9) and np.all(rate >= m.rate_lb - 1e-9)
+                devs.append(np.max(np.abs(r.x[:, 0] - plan.state(r.t)[:, 0])))
+                kf = int(np.argmin(np.abs(r.t - plan.tf)))
+                term.append((abs(r.x[kf, 2] - 100.0), abs(r.x[kf, 5] - 17.0)))
+        worst[key] = (max(devs), np.max(term, axis=0))
+    assert worst['3'][0] <= 0.3, worst                       # case 3: <= 0.3 m
+    assert worst['3'][1][0] < 1.0 and worst['3'][1][1] < 0.5  # terminal h, V within tolerance
+    assert worst['2'][0] < worst['1'][0], worst               # bounded case 2 beats case 1
+    assert worst['2'][0] < 1.0                                # and does not diverge
+    # the article's unconstrained case 2 loses the aircraft under real actuators
+    assert worst['2-article'][0] > 5.0, worst
+
+
+def test_stress_command_json():
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.cli', 'stress', '--seeds', '0', '1',
+                        '--json'], capture_output=True, text=True, timeout=600,
+                       env=dict(os.environ, MPLBACKEND='Agg'))
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in ('0', '1', '2', '3'):
+        c = out['cases'][key]
+        for field in ('x_dev_max_m', 'x_dev_final_m', 'h_dev_max_m', 'diverged', 'estimate_error_pct'):
+            assert field in c
+        assert c['control_bound_excess'] <= 1e-12 and c['control_rate_excess'] <= 1e-9
+    assert out['cases']['3']['x_dev_max_m'] <= 0.3
+    assert out['cases']['3']['estimate_error_pct'] < 5.0
+    assert out['cases']['2']['diverged'] is False and out['cases']['2-article']['diverged'] is True
+    assert out['cases']['0']['estimate_error_pct'] is None
+    assert math.isfinite(out['cases']['1']['x_dev_max_m'])
