@@ -80,7 +80,7 @@ def cmd_stress(args) -> int:
     problem = _load(args)
     summary = run_stress(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                          estimator=not args.no_estimator,
-                         hold_compensation=not args.no_hold_compensation)
+                         hold_compensation=not args.no_hold_compensation, replan=args.replan)
     if args.json:
         print_json({**summary, "cases": {k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
                                          for k, v in summary["cases"].items()}})
@@ -120,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="feed the true parameter instead of the EKF estimate")
     st.add_argument("--no-hold-compensation", action="store_true",
                     help="take the reference at the sample instant (naive sample and hold)")
+    st.add_argument("--replan", action="store_true",
+                    help="re-plan the rest of the flight once the CD0 estimate has converged")
     common(st)
     st.set_defaults(func=cmd_stress)
 

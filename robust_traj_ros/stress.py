@@ -30,10 +30,10 @@ def _stderr(msg):
 
 def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     m = problem.model
-    ref = plan.state(r.t)
+    ref = r.reference_state()          # the active plan (the original one unless re-planned)
     dev = r.x - ref
     ix, ih = m.state_names.index("x"), m.state_names.index("h")
-    kf = int(np.argmin(np.abs(r.t - plan.tf)))
+    kf = int(np.argmin(np.abs(r.t - r.t_end)))
     terminal = {s.name: float(r.x[kf, i] - s.final) for i, s in enumerate(m.states)
                 if s.final is not None}
     # commanded (applied) controls: bounds and rate limits, per sample
@@ -54,6 +54,8 @@ def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
         "estimate_error_pct": est_err,
         "diverged": bool(r.failure is not None or x_dev_max > DIVERGED_X_M),
         "failure": r.failure, "control_bound_excess": bound_exc, "control_rate_excess": rate_exc,
+        "t_end": r.t_end, "replans": r.replan_events,
+        "x_dev_vs_original_m": float(np.max(np.abs(r.x[:kf + 1, ix] - plan.state(r.t[:kf + 1])[:, ix]))),
     }
 
 
@@ -72,6 +74,8 @@ def solve_flown_plans(problem: Problem, progress: Callable = _stderr) -> dict[st
 
 def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=True,
                plans=None, progress: Callable = _stderr, **loop_changes) -> dict:
+    """Fly every plan at p_lb and p_ub for each seed; ``loop_changes`` override the
+    :class:`LoopSettings` of the problem's flight section (e.g. ``replan=True``)."""
     plans = plans or solve_flown_plans(problem, progress)
     settings = LoopSettings.from_flight(problem.flight, estimator=estimator, **loop_changes)
     if rate_hz is not None:
@@ -79,13 +83,16 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     m = problem.model
     out = {"problem": problem.name, "rate_hz": settings.rate_hz, "seeds": list(seeds),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
+           "replan": settings.replan,
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
         runs = []
         for p in (m.p_lb, m.p_ub):
             for seed in seeds:
-                runs.append(run_metrics(plan, problem, fly_loop(plan, m, p, settings, seed=seed)))
+                ocp = problem.flight_ocp if key in ("2", "3") else problem.ocp
+                runs.append(run_metrics(plan, problem, fly_loop(plan, m, p, settings, seed=seed,
+                                                                ocp_settings=ocp)))
         worst = {
             "x_dev_max_m": max(r["x_dev_max_m"] for r in runs),
             "x_dev_final_m": max(r["x_dev_final_m"] for r in runs),
@@ -111,7 +118,8 @@ def format_stress(summary: dict) -> str:
     lines = [f"{summary['problem']}: {summary['rate_hz']:g} Hz sample and hold"
              f"{' (reference mid-hold)' if summary['hold_compensation'] else ''}, saturation + "
              f"rate limits, noise {summary['noise_std']}, EKF in the loop: "
-             f"{summary['estimator']}; worst of CD0 = p_lb, p_ub x seeds {summary['seeds']}",
+             f"{summary['estimator']}{', re-plan once the estimate converged' if summary.get('replan') else ''}"
+             f"; worst of CD0 = p_lb, p_ub x seeds {summary['seeds']}",
              head, "-" * len(head)]
     for key, c in summary["cases"].items():
         te = c["terminal_error"]

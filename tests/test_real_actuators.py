@@ -149,3 +149,28 @@ def test_stress_command_json():
     assert out['cases']['2']['diverged'] is False and out['cases']['2-article']['diverged'] is True
     assert out['cases']['0']['estimate_error_pct'] is None
     assert math.isfinite(out['cases']['1']['x_dev_max_m'])
+
+
+def test_estimate_driven_replan_of_the_remaining_flight(problem, flown):
+    """Once the EKF has converged, the rest of the flight is re-solved from the predicted
+    state with the estimate as p0 and P shrunk to +-3 sigma; the new plan continues from
+    the applied control, flies within bounds and rate limits and meets the targets."""
+    m, plan = problem.model, flown[3]
+    settings = LoopSettings.from_flight(problem.flight, replan=True)
+    for p in (m.p_lb, m.p_ub):
+        r = fly_loop(plan, m, p, settings, seed=0, ocp_settings=problem.flight_ocp)
+        assert len(r.replan_events) == 1 and r.replan_events[0]['status'] == 'Solve_Succeeded'
+        t_go, new = r.segments[1]
+        assert 1.5 < t_go < plan.tf - 1.0
+        assert new.p_lb[0] >= m.p_lb[0] and new.p_ub[0] <= m.p_ub[0]     # P shrunk inside P
+        assert abs(new.p0[0] - p[0]) < 0.05 * p[0]                        # p0 := the estimate
+        k = int(round(t_go / r.hold_period))
+        assert np.abs(new.x[0] - r.x[k])[[0, 1, 2]].max() < 0.3           # starts where it is
+        rate = np.diff(r.u, axis=0) / r.hold_period
+        assert np.all(rate <= m.rate_ub + 1e-9) and np.all(rate >= m.rate_lb - 1e-9)
+        sel = r.t <= r.t_end + 1e-9
+        assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 0.5
+        kf = int(np.argmin(np.abs(r.t - r.t_end)))
+        assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5
+        # the re-plan is the minimum-time climb for the estimated drag: lower drag, sooner
+        assert (r.t_end < plan.tf) == (p[0] < m.p0[0])

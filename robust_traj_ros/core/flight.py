@@ -35,6 +35,10 @@ class LoopSettings:
     noise_std: dict = field(default_factory=lambda: {"h": 0.05, "V": 0.05})
     physics_dt: float = 0.002
     extra_time: float = 0.0                # fly this long past tf (hold command)
+    replan: bool = False                   # predicted law: re-plan the rest once the
+    #                                        estimate has converged (other laws: ignored)
+    replan_sigma: float = 0.1              # ... when sigma_est < this x P's half width
+    replan_latency: float = 0.5            # s between the decision and the new plan flying
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":
@@ -57,6 +61,24 @@ class FlightResult:
     failure: Optional[str]
     p_true: np.ndarray
     hold_period: float
+    #: (t_start, plan) of every plan flown, the first at t = 0; re-plans follow
+    segments: list = field(default_factory=list)
+    replan_events: list = field(default_factory=list)
+
+    @property
+    def t_end(self) -> float:
+        """End of the last plan flown (the flight's final time)."""
+        t0, plan = self.segments[-1]
+        return t0 + plan.tf
+
+    def reference_state(self) -> np.ndarray:
+        """The nominal state of the plan active at each sample (T, nx)."""
+        ref = np.zeros_like(self.x)
+        for i, (t0, plan) in enumerate(self.segments):
+            t1 = self.segments[i + 1][0] if i + 1 < len(self.segments) else np.inf
+            sel = (self.t >= t0 - 1e-12) & (self.t < t1 - 1e-12)
+            ref[sel] = plan.state(self.t[sel] - t0)
+        return ref
 
 
 def estimator_config(model: Model, **overrides) -> EstimatorConfig:
@@ -73,9 +95,38 @@ def estimator_config(model: Model, **overrides) -> EstimatorConfig:
     return EstimatorConfig(**values)
 
 
+def predict_state(model: Model, plan: Plan, t: float, x, t_go: float, p, lead: float = 0.0,
+                  steps_per_s: int = 200) -> np.ndarray:
+    """x(t_go) predicted from x(t) by RK4 of the model at p under the predicted law (13):
+    where the aircraft will be when a re-plan computed now starts flying."""
+    n = max(1, int(np.ceil((t_go - t) * steps_per_s)))
+    h = (t_go - t) / n
+    x = np.asarray(x, float).copy()
+
+    def f(tt, xx):
+        u = np.clip(plan.control(tt + lead) + plan.predicted_update(tt + lead, p),
+                    model.u_lb, model.u_ub)
+        return np.array(model.f(xx, u, p)).ravel()
+
+    for i in range(n):
+        ti = t + i * h
+        k1 = f(ti, x)
+        k2 = f(ti + h / 2, x + h / 2 * k1)
+        k3 = f(ti + h / 2, x + h / 2 * k2)
+        k4 = f(ti + h, x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
 def fly_loop(plan: Plan, model: Model, p_true, settings: LoopSettings = LoopSettings(),
-             seed: int = 0, estimator_overrides: Optional[dict] = None) -> FlightResult:
-    """Fly ``plan`` once at the true parameter ``p_true`` (np,)."""
+             seed: int = 0, estimator_overrides: Optional[dict] = None,
+             ocp_settings=None) -> FlightResult:
+    """Fly ``plan`` once at the true parameter ``p_true`` (np,).
+
+    With ``settings.replan`` (needs ``ocp_settings``, the settings ``plan`` was solved
+    with), the rest of the flight is re-planned once the estimate's sigma falls below
+    ``replan_sigma`` x P's half width; the new plan flies ``replan_latency`` later (the
+    solve runs off the control loop in the nodes; here it is applied after that delay)."""
     T = 1.0 / settings.rate_hz
     law = settings.law or plan.control_law
     p_true = np.asarray(p_true, float).reshape(model.np)
@@ -96,9 +147,37 @@ def fly_loop(plan: Plan, model: Model, p_true, settings: LoopSettings = LoopSett
     n = int(np.ceil((plan.tf + settings.extra_time) / T - 1e-9))
     ts, xs, us, uls, ps, vs, modes = [], [], [], [], [], [], []
     est, var = None, None
-    for k in range(n + 1):
+    segments, events, pending = [(0.0, plan)], [], None
+    half = np.array([q.half_width for q in model.parameters])
+    k = -1
+    while k < n:      # n grows when a re-plan extends the flight
+        k += 1
         t = k * T
         y = sim.measure()
+        if settings.replan and law == "predicted" and ekf is not None and pending is None \
+                and len(segments) == 1 \
+                and var is not None and np.all(np.sqrt(var) < settings.replan_sigma * half) \
+                and t + settings.replan_latency < plan.tf - 1.0:
+            from .ocp import SolveError  # noqa: PLC0415
+            from .replan import replan_remaining  # noqa: PLC0415
+            t_go = t + settings.replan_latency
+            x_go = predict_state(model, plan, t, y, t_go, est, ctl.lead)
+            try:
+                u_go = plan.control(t_go + ctl.lead) + plan.predicted_update(t_go + ctl.lead, est)
+                new = replan_remaining(model, ocp_settings, plan.case, plan, t_go, x_go,
+                                       est, np.sqrt(var), u_now=u_go)
+                pending = (t_go, new)
+                events.append({"t": t, "t_start": t_go, "status": new.stats.status,
+                               "tf_remaining": new.tf, "p0": new.p0.tolist()})
+            except SolveError as e:
+                events.append({"t": t, "status": e.status, "error": str(e)})
+                pending = (np.inf, None)
+        if pending is not None and pending[1] is not None and t >= pending[0] - 1e-9:
+            ctl.set_reference(pending[1], pending[0])
+            segments.append(pending)
+            n = max(n, int(np.ceil((pending[0] + pending[1].tf + settings.extra_time) / T
+                                   - 1e-9)))
+            pending = (np.inf, None)
         out = ctl.step(t, state=y, state_stamp=t, estimate=est, estimate_stamp=t,
                        estimate_variance=var)
         u = out.u
@@ -117,4 +196,4 @@ def fly_loop(plan: Plan, model: Model, p_true, settings: LoopSettings = LoopSett
         if k < n:
             sim.step(u, T)
     return FlightResult(np.array(ts), np.array(xs), np.array(us), np.array(uls), np.array(ps),
-                        np.array(vs), modes, sim.failure, p_true, T)
+                        np.array(vs), modes, sim.failure, p_true, T, segments, events)

@@ -218,14 +218,28 @@ class Model:
             [fx, ca.jacobian(fx, x), ca.jacobian(fx, u), ca.jacobian(fx, p)],
             ["x", "u", "p"], ["f", "f_x", "f_u", "f_p"])
 
+    def with_initial_state(self, x0: Sequence[float]) -> "Model":
+        """Same model with every initial state fixed to ``x0``, e.g. to re-plan the rest of
+        a flight from the current state. A perturbed flight may already be outside a state
+        bound (say gamma at 31 deg for a 30 deg limit); that bound is then relaxed to the
+        current value, since no plan can start inside it."""
+        x0 = np.asarray(x0, float).reshape(self.nx)
+        states = [State(s.name, s.unit, min(s.lower, float(v)), max(s.upper, float(v)), float(v),
+                        s.final, s.scale) for s, v in zip(self.states, x0)]
+        return self._rebuild(states=states)
+
+    def _rebuild(self, states=None, parameters=None) -> "Model":
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        p = ca.SX.sym("p", self.np)
+        return Model.from_expressions(self.name, x, u, p, self.f(x, u, p),
+                                      states or self.states, self.controls,
+                                      parameters or self.parameters, self.description,
+                                      self.constants)
+
     def with_parameters(self, parameters: Sequence[Parameter]) -> "Model":
         """Same dynamics with different parameter intervals (names must match)."""
         parameters = tuple(parameters)
         if [q.name for q in parameters] != self.parameter_names:
             raise ModelError("with_parameters: names must match the model's parameters")
-        x = ca.SX.sym("x", self.nx)
-        u = ca.SX.sym("u", self.nu)
-        p = ca.SX.sym("p", self.np)
-        return Model.from_expressions(self.name, x, u, p, self.f(x, u, p), self.states,
-                                      self.controls, parameters, self.description,
-                                      self.constants)
+        return self._rebuild(parameters=parameters)

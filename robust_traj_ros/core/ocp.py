@@ -345,6 +345,16 @@ class RobustOCP:
         return _Built(solver, V, lbz, ubz, zscale, np.concatenate(lbg), np.concatenate(ubg),
                       terms)
 
+    def fix_initial_control(self, u0) -> None:
+        """Fix U_0 (normally free) to ``u0``: a re-plan continues from the applied control,
+        so the rate limits see no jump."""
+        b = self._built
+        sl, _ = b.vars.slices["u"]
+        idx = np.arange(sl.start, sl.start + self.model.nu)
+        u0 = np.clip(np.asarray(u0, float).reshape(self.model.nu), self.model.u_lb,
+                     self.model.u_ub)
+        b.lbz[idx] = b.ubz[idx] = u0 / b.zscale[idx]
+
     # ------------------------------------------------------------ initial guess
     def default_guess(self) -> dict[str, np.ndarray]:
         """A guess from the boundary conditions alone (no simulation that may diverge).
