@@ -16,6 +16,7 @@ ENTRY_POINTS = [
     'drag_estimator_node = robust_traj_ros.nodes.drag_estimator:main',
     'controller_node = robust_traj_ros.nodes.controller:main',
     'sim_uav_node = robust_traj_ros.nodes.sim_uav:main',
+    'mavlink_bridge_node = robust_traj_ros.nodes.mavlink_bridge:main',
 ]
 
 setup(
@@ -36,7 +37,8 @@ setup(
         'filterpy',
     ],
     extras_require={
-        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces'],
+        'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces',
+                'mcap', 'mcap-ros2-support'],
         'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'pytest-timeout'],
     },
     python_requires='>=3.10',

@@ -63,3 +63,5 @@ flight:                          # the flown system (robust-traj stress / fly, t
   estimate_weighting: none       # none | shrink (confidence-weighted estimate)
   terminal_weights:              # robust end state: wf_ij S_ij(tf)^2 added to the cost
     h: {CD0: 1.0e-6}
+    chi: {CD0: 1.0e-3}
+    gamma: {CD0: 1.0e-3}

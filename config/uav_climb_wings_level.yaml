@@ -63,4 +63,5 @@ flight:                          # the flown system (robust-traj stress / fly, t
   hold_compensation: true        # reference and update taken at the middle of the hold
   estimate_weighting: none       # none | shrink (confidence-weighted estimate)
   terminal_weights:              # robust end state: wf_ij S_ij(tf)^2 added to the cost
-    h: {CD0: 1.0e-6}
+    h: {CD0: 1.0e-6}             # (chi, gamma terms, as in uav_climb.yaml, cost this
+                                 #  straight climb 0.12 m of x tracking: left out)

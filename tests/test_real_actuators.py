@@ -166,10 +166,14 @@ def test_estimate_driven_replan_of_the_remaining_flight(problem, flown):
         assert abs(new.p0[0] - p[0]) < 0.05 * p[0]                        # p0 := the estimate
         k = int(round(t_go / r.hold_period))
         assert np.abs(new.x[0] - r.x[k])[[0, 1, 2]].max() < 0.3           # starts where it is
+        if r.replan_events[0]['initial_control_fixed']:                   # no control jump
+            assert np.allclose(new.u[0], r.u[k], atol=0.02)
         rate = np.diff(r.u, axis=0) / r.hold_period
         assert np.all(rate <= m.rate_ub + 1e-9) and np.all(rate >= m.rate_lb - 1e-9)
         sel = r.t <= r.t_end + 1e-9
-        assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 0.5
+        # tracks the active plan (0.8 m when the applied control could not be continued and
+        # the rate limiter absorbs the jump; the re-plan is optional for that reason)
+        assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 1.0
         kf = int(np.argmin(np.abs(r.t - r.t_end)))
         assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5
         # the re-plan is the minimum-time climb for the estimated drag: lower drag, sooner

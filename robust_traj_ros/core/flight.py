@@ -168,7 +168,8 @@ def fly_loop(plan: Plan, model: Model, p_true, settings: LoopSettings = LoopSett
                                        est, np.sqrt(var), u_now=u_go)
                 pending = (t_go, new)
                 events.append({"t": t, "t_start": t_go, "status": new.stats.status,
-                               "tf_remaining": new.tf, "p0": new.p0.tolist()})
+                               "tf_remaining": new.tf, "p0": new.p0.tolist(),
+                               **new.config.get("replan", {})})
             except SolveError as e:
                 events.append({"t": t, "status": e.status, "error": str(e)})
                 pending = (np.inf, None)

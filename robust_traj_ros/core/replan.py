@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import OCPSettings
 from .model import Model, Parameter
-from .ocp import Case, RobustOCP
+from .ocp import Case, RobustOCP, SolveError
 from .plan import Plan
 
 
@@ -61,7 +61,20 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
                  tf_lower=min(settings.tf_lower, 0.5 * t_rem),
                  tf_upper=max(settings.tf_upper - t_now, 1.1 * t_rem),
                  tf_guess=t_rem)
+    guess = shifted_guess(plan, t_now, nodes)
     ocp = RobustOCP(m2, st, case)
+    note = {"t_now": t_now, "initial_control_fixed": u_now is not None}
     if u_now is not None:
         ocp.fix_initial_control(u_now)
-    return ocp.solve(ocp._complete_guess(shifted_guess(plan, t_now, nodes)))
+        try:
+            new = ocp.solve(ocp._complete_guess(guess))
+            new.config = {**new.config, "replan": note}
+            return new
+        except SolveError as e:
+            # continuing from the applied control can be infeasible with the worst-case
+            # update constraints; a free initial control is then left to the rate limiter
+            note.update(initial_control_fixed=False, fixed_control_status=e.status)
+            ocp = RobustOCP(m2, st, case)
+    new = ocp.solve(ocp._complete_guess(guess))
+    new.config = {**new.config, "replan": note}
+    return new

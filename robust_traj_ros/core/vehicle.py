@@ -219,7 +219,8 @@ class VehicleSim:
         if not np.all(np.isfinite(xn)):
             return f"non-finite state {xn.tolist()}"
         if self._iv is not None and xn[self._iv] <= self.v_min:
-            return f"airspeed V={xn[self._iv]:.4g} m/s <= v_min={self.v_min} m/s (stall/model singular)"
+            return (f"airspeed V={xn[self._iv]:.4g} m/s <= v_min={self.v_min} m/s "
+                    "(stall; the model is singular at V = 0)")
         return None
 
     def measure(self) -> np.ndarray:
