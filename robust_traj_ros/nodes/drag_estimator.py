@@ -1,0 +1,282 @@
+"""Drag estimator node: the CD0 EKF of :mod:`robust_traj_ros.core.estimator` on ROS topics.
+
+``DragEstimatorNode`` ('drag_estimator') subscribes the UAV state (``/uav/state``,
+``nav_msgs/Odometry``) and the applied controls (``/robust_traj/controls``,
+``sensor_msgs/JointState``) and publishes the estimate and its variance on
+``/robust_traj/parameter_estimate`` (``sensor_msgs/JointState``, names ``[CD0,
+CD0.variance]``), stamped with the time of the state sample it includes.
+
+Pairing states with controls. :meth:`DragEstimator.update` wants, with every state
+sample at t_s, the controls applied *from t_s on*. The controller publishes a control
+stamped with the time it is computed for, and the state and control of one instant can
+arrive in either order, so a state sample is processed only once that is decided: when
+the next state sample or a control stamped later than t_s has arrived. It is paired with
+the latest control stamped at or before t_s (+1 us). This costs one sample of latency (20
+ms at 50 Hz) and removes a one-period control lag that would bias CD0 by several percent
+whenever the thrust lever ramps (0.002 of delta_T per 20 ms is ~0.14 N, 7 % of the drag).
+
+Input checks: messages that fail conversion (NaN, missing names, wrong frame) and state
+samples or controls not newer than the previous one are rejected and counted; warnings
+are throttled. ``/diagnostics`` (1 Hz of the node's clock) reports the estimate, its
+standard deviation and every counter: WARN before the first EKF update and while the
+estimate lies outside the design interval P of the plan, OK otherwise.
+
+Parameters (all read-only; defaults from the problem file): ``config_file``,
+``cd0_initial`` (prior mean, default p0), ``cd0_sigma0`` (prior std, default the half
+width of P, so the prior's 1-sigma band covers P), ``window`` (default 0.5 s, see
+``DEFAULT_WINDOW_S``), ``cd0_min``/``cd0_max`` (clamp range, default P widened by its
+width on each side, floored at 0: [0.0015, 0.0285] for the shipped problem; wide enough
+that an estimate outside P is reported as such rather than hidden by the clamp, narrow
+enough to keep a filter fed bad data bounded; the controller clamps what it uses to P
+anyway), ``v_floor``, ``max_dt``, ``sigma_h``, ``sigma_V``, ``process_noise_std``,
+``rate_model_sigma`` (see :class:`~robust_traj_ros.core.estimator.EstimatorConfig`).
+A ``~/reset`` service (``std_srvs/Trigger``) restarts the filter from the prior.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from typing import Optional
+
+import rclpy
+import rclpy.exceptions
+import rclpy.executors
+import rclpy.logging
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from ..core.config import ConfigError, load_problem
+from ..core.estimator import DragEstimator, EstimatorConfig
+from ..ros import conversions, topics
+from ..ros.conversions import MessageError
+
+PARAMETER = "CD0"
+#: Energy averaging block (EstimatorConfig's own default is 1 s). In the loop the first EKF
+#: update comes after two blocks; until then the predicted law flies on p0. Measured with
+#: the article's case 3 (no update delay): 1 s blocks -> 1.8-2.8 m of x deviation at the
+#: ends of P, 0.5 s -> 0.9-1.1 m (0.9-1.2 m with 0.05 m / 0.05 m/s noise on h and V),
+#: 0.25 s not better on average with noise. The same value as
+#: :func:`robust_traj_ros.core.flight.estimator_config` (the plans of the ``flight``
+#: formulation keep the gains zero for the first ``update_delay`` = 1.5 s).
+DEFAULT_WINDOW_S = 0.5
+_TIME_TOL = 1e-6
+_LOG_THROTTLE_S = 5.0
+
+
+class EstimatorConfigError(ValueError):
+    """Invalid estimator parameters at start-up."""
+
+
+def default_estimator_config(problem, **overrides) -> EstimatorConfig:
+    """The :class:`EstimatorConfig` of a loaded problem (see the module docstring)."""
+    m = problem.model
+    if PARAMETER not in m.parameter_names:
+        raise EstimatorConfigError(f"the problem has no uncertain parameter {PARAMETER!r} "
+                                   f"(uncertain: {m.parameter_names})")
+    from ..core.flight import estimator_config  # noqa: PLC0415 - one source of truth
+
+    return estimator_config(m, **dict({"window": DEFAULT_WINDOW_S}, **overrides))
+
+
+class DragEstimatorNode(Node):
+    """CD0 estimator (see module docstring)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("drag_estimator", **kwargs)
+        self.declare_parameter("config_file", "", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True,
+            description="problem YAML file; '' = the shipped uav_climb.yaml"))
+        try:
+            self.problem = load_problem(self.get_parameter("config_file").value or None)
+        except ConfigError as e:
+            raise EstimatorConfigError(f"config_file: {e}") from e
+        base = default_estimator_config(self.problem)
+        self.param_index = self.problem.model.parameter_names.index(PARAMETER)
+        q = self.problem.model.parameters[self.param_index]
+        self.p_interval = (q.lower, q.upper)
+        descriptions = {
+            "cd0_initial": "prior mean of CD0 (default: the problem's nominal p0)",
+            "cd0_sigma0": "prior standard deviation of CD0 (default: half width of P)",
+            "cd0_min": "clamp range lower end (default: P widened by its width, >= 0)",
+            "cd0_max": "clamp range upper end (default: P widened by its width)",
+            "v_floor": "no learning below this airspeed [m/s]",
+            "max_dt": "a longer gap between samples restarts the energy differencing [s]",
+            "window": "energy averaging block length [s]",
+            "sigma_h": "altitude measurement noise std [m]",
+            "sigma_V": "airspeed measurement noise std [m/s]",
+            "process_noise_std": "random-walk std of CD0 [1/sqrt(s)]",
+            "rate_model_sigma": "white model error of dE/dt [m^2/s^3]",
+        }
+        overrides = {}
+        for name, text in descriptions.items():
+            default = float(getattr(base, name))
+            self.declare_parameter(name, default, ParameterDescriptor(
+                type=ParameterType.PARAMETER_DOUBLE, read_only=True, description=text,
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6,
+                                                         step=0.0)]))
+            overrides[name] = float(self.get_parameter(name).value)
+        try:
+            self.config = default_estimator_config(self.problem, **overrides)
+        except ValueError as e:
+            raise EstimatorConfigError(str(e)) from e
+        self.estimator = DragEstimator(self.config)
+        self.control_names = self.problem.model.control_names
+        self._ci = {n: self.control_names.index(n) for n in ("C_L", "delta_T")}
+        si = self.problem.model.state_names
+        self._si = {n: si.index(n) for n in ("h", "gamma", "V")}
+        self.counters = collections.Counter()
+        self._controls: collections.deque = collections.deque()   # (t, u), increasing t
+        self._pending: collections.deque = collections.deque()    # (t, x), increasing t
+        self._last_state_t: Optional[float] = None
+        self._last_control_t: Optional[float] = None
+        self.last_result = None
+        #: (t, cd0, variance) of every publication (bounded)
+        self.history: collections.deque = collections.deque(maxlen=100000)
+
+        self._pub = self.create_publisher(JointState, topics.ESTIMATE_TOPIC, topics.ESTIMATE_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC,
+                                               topics.DIAGNOSTICS_QOS)
+        self.create_subscription(Odometry, topics.STATE_TOPIC, self._on_state, topics.STATE_QOS)
+        self.create_subscription(JointState, topics.CONTROLS_TOPIC, self._on_controls,
+                                 topics.CONTROLS_QOS)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    # --------------------------------------------------------------- inputs
+    def _reject(self, kind: str, text: str) -> None:
+        self.counters[kind] += 1
+        self.get_logger().warning(f"{text} ({kind}: {self.counters[kind]} so far)",
+                                  throttle_duration_sec=_LOG_THROTTLE_S)
+
+    def _on_controls(self, msg: JointState) -> None:
+        try:
+            t, u = conversions.joint_state_to_controls(msg, self.control_names)
+        except MessageError as e:
+            self._reject("rejected_invalid_controls", f"controls rejected: {e}")
+            return
+        if self._last_control_t is not None and t <= self._last_control_t:
+            self._reject("rejected_out_of_order_controls",
+                         f"controls rejected: stamp {t:.6f} s not after "
+                         f"{self._last_control_t:.6f} s")
+            return
+        self._last_control_t = t
+        self._controls.append((t, u))
+        self.counters["controls"] += 1
+        self._process(decided_before=t - _TIME_TOL)
+
+    def _on_state(self, msg: Odometry) -> None:
+        try:
+            t, x = conversions.odometry_to_state(msg)
+        except MessageError as e:
+            self._reject("rejected_invalid_state", f"state rejected: {e}")
+            return
+        if self._last_state_t is not None and t <= self._last_state_t:
+            self._reject("rejected_out_of_order_state",
+                         f"state rejected: stamp {t:.6f} s not after {self._last_state_t:.6f} s")
+            return
+        self._last_state_t = t
+        self.counters["states"] += 1
+        self._pending.append((t, x))
+        self._process(decided_before=t - _TIME_TOL)
+
+    def _control_at(self, t: float):
+        """Latest control stamped at or before t (+tolerance), or None."""
+        best = None
+        for tc, u in self._controls:
+            if tc <= t + _TIME_TOL:
+                best = u
+            else:
+                break
+        return best
+
+    def _process(self, decided_before: float) -> None:
+        """Process the pending state samples older than ``decided_before``."""
+        while self._pending and self._pending[0][0] < decided_before:
+            t, x = self._pending.popleft()
+            u = self._control_at(t)
+            if u is None:
+                self.counters["waiting_for_controls"] += 1
+                self._publish(t)     # the prior: the estimator is alive
+                continue
+            self.last_result = self.estimator.update(
+                t, x[self._si["h"]], x[self._si["V"]], u[self._ci["C_L"]],
+                u[self._ci["delta_T"]], gamma=x[self._si["gamma"]])
+            if self.last_result.reason.startswith("rejected"):
+                self._reject("rejected_by_filter", f"sample rejected: {self.last_result.reason}")
+            self._publish(t)
+            # drop controls no longer needed (keep the one in effect at t)
+            while len(self._controls) > 1 and self._controls[1][0] <= t + _TIME_TOL:
+                self._controls.popleft()
+
+    def _publish(self, t: float) -> None:
+        cd0, var = self.estimator.cd0, self.estimator.variance
+        self.history.append((t, cd0, var))
+        self._pub.publish(conversions.estimate_to_joint_state(t, [cd0], [var], [PARAMETER]))
+        self.counters["published"] += 1
+
+    def _on_reset(self, request, response):
+        self.estimator.reset()
+        self._pending.clear()
+        self._controls.clear()
+        self._last_state_t = self._last_control_t = None
+        response.success = True
+        response.message = f"estimator reset to CD0 = {self.estimator.cd0:.6g}"
+        self.get_logger().info(response.message)
+        return response
+
+    # ---------------------------------------------------------- diagnostics
+    def _publish_diagnostics(self) -> None:
+        est = self.estimator
+        stats = dict(est.stats)
+        lo, hi = self.p_interval
+        if stats.get("updates", 0) == 0:
+            level, text = DiagnosticStatus.WARN, "no EKF update yet (no informative data)"
+        elif not (lo <= est.cd0 <= hi):
+            level, text = DiagnosticStatus.WARN, (f"estimate {est.cd0:.5g} outside the design "
+                                                  f"interval P = [{lo}, {hi}]")
+        else:
+            level = DiagnosticStatus.OK
+            text = f"CD0 = {est.cd0:.5g} +- {math.sqrt(est.variance):.2g}"
+        st = DiagnosticStatus(level=level, name="drag_estimator: CD0 EKF", message=text,
+                              hardware_id="robust_traj_ros")
+        values = {"cd0": f"{est.cd0:.9g}", "sigma": f"{math.sqrt(est.variance):.3g}",
+                  "last_reason": self.last_result.reason if self.last_result else "none"}
+        values.update({f"filter_{k}": v for k, v in stats.items()})
+        values.update(dict(self.counters))
+        st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[st])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    try:
+        try:
+            node = DragEstimatorNode()
+        except (EstimatorConfigError, rclpy.exceptions.InvalidParameterValueException,
+                rclpy.exceptions.ParameterException) as e:
+            rclpy.logging.get_logger("drag_estimator").fatal(f"invalid parameters: {e}")
+            return 1
+        executor = rclpy.executors.SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+    finally:
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

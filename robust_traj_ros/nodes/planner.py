@@ -1,0 +1,506 @@
+"""Planner node: solves the robust OCP and publishes the plan (``docs/ros_interfaces.md``).
+
+``PlannerNode`` ('planner') loads a problem file, solves the chosen case at start, and
+re-solves on ``/planner/replan`` (``std_srvs/Trigger``) and on every change of a solve
+parameter. Solves run on a worker thread, warm-started from the last good plan, so the
+executor keeps spinning (the service answers at once: 'replan started' or 'busy').
+
+Publications
+
+* ``/robust_traj/reference`` (``trajectory_msgs/JointTrajectory``, latched): the plan;
+  ``header.stamp`` is the time of t = 0 of the plan. It is fixed at the first publication
+  (parameter ``start_time``; < 0 means "now" at that moment plus ``start_delay``, default
+  0; with ``min_subscribers`` > 0 the first publication waits until that many subscribers
+  of the reference are matched) and kept by every re-plan, so
+  the controller's plan clock never jumps: a re-plan replaces the reference of the same
+  flight.
+* ``/robust_traj/reference_path`` (``nav_msgs/Path``, latched): the nominal (x, y, h) poses.
+* ``/diagnostics``: level OK with tf, cost, solve time and iterations after a successful
+  solve, ERROR with IPOPT's status and iteration count after a failed one, and OK
+  "solving" while a solve runs.
+
+Solve parameters (a change re-solves): ``case`` (0..3), ``nodes`` (N, 10..2000), ``method``,
+``sensitivity_weight`` (w of cost (1) for (``sensitivity_state``, the first uncertain
+parameter): the article weights S_x only, so one scalar tunes its robustness/time
+trade-off; the rest of the weight matrix stays as in the config), ``gain_lower`` /
+``gain_upper`` (bounds (11)/(30)), ``final_time_upper``, ``max_iter`` and ``formulation``
+(``flight``, default: the config's ``ocp`` with its ``flight`` options, the plans meant to
+be flown by a sampled, rate-limited loop with the estimator in it; ``article``: ``ocp``
+alone). Read-only: ``config_file``, ``sensitivity_state``, ``start_time``,
+``start_delay``, ``min_subscribers``.
+
+A failed solve publishes nothing on the reference: the last good plan stays latched
+(transient local) and in use. Parameters are range-checked by their descriptors and by
+``_validate`` (cross checks) both at start (the node refuses to start) and live (the
+``SetParametersResult`` carries the reason).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import rclpy
+import rclpy.exceptions
+import rclpy.executors
+import rclpy.logging
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Path as PathMsg
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from ..core.config import METHODS, ConfigError, OCPSettings, Problem, load_problem
+from ..core.ocp import Case, RobustOCP, SolveError
+from ..core.plan import Plan
+from ..ros import conversions, topics
+
+#: Parameters whose change triggers a re-solve.
+SOLVE_PARAMETERS = ("case", "nodes", "method", "sensitivity_weight", "gain_lower",
+                    "gain_upper", "final_time_upper", "max_iter", "formulation")
+#: ``flight``: the config's ``ocp`` plus its ``flight`` options (the plans that fly:
+#: bounded case 2 updates, gain-rate limit, update delay, terminal weights);
+#: ``article``: the ``ocp`` section alone (the article's formulation).
+FORMULATIONS = ("flight", "article")
+NODES_RANGE = (10, 2000)
+MAX_ITER_RANGE = (1, 100000)
+
+
+class PlannerConfigError(ValueError):
+    """Invalid planner parameters at start-up."""
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    case: int
+    nodes: int
+    method: str
+    sensitivity_weight: float
+    gain_lower: float
+    gain_upper: float
+    final_time_upper: float
+    max_iter: int
+    formulation: str = "flight"
+    reason: str = ""
+
+    def key(self) -> tuple:
+        return (self.case, self.nodes, self.method, self.sensitivity_weight, self.gain_lower,
+                self.gain_upper, self.final_time_upper, self.max_iter, self.formulation)
+
+
+def _float_range(lo: float, hi: float) -> list:
+    return [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+
+
+def _int_range(lo: int, hi: int) -> list:
+    return [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+
+
+class PlannerNode(Node):
+    """Robust OCP planner (see module docstring)."""
+
+    def __init__(self, **kwargs):
+        kwargs.setdefault("automatically_declare_parameters_from_overrides", False)
+        super().__init__("planner", **kwargs)
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._pending: Optional[SolveRequest] = None
+        self._busy = False
+        self._shutdown = False
+        self._result = None                # (request, plan | exception) handed to the executor
+        self.plan: Optional[Plan] = None   # last good plan (published)
+        self.start_time: Optional[float] = None    # [s] ROS time of t = 0 of the plan
+        self.solves = 0
+        self.failures = 0
+        self.plans_published = 0
+        self.last_status: Optional[str] = None
+        self.last_error: Optional[SolveError] = None
+        self._ocp_cache: dict = {}
+
+        self.problem = self._declare_parameters()
+        self._validate_all()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+
+        self._ref_pub = self.create_publisher(JointTrajectory, topics.REFERENCE_TOPIC,
+                                              topics.REFERENCE_QOS)
+        self._path_pub = self.create_publisher(PathMsg, topics.REFERENCE_PATH_TOPIC,
+                                               topics.REFERENCE_PATH_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC,
+                                               topics.DIAGNOSTICS_QOS)
+        self._srv = self.create_service(Trigger, topics.REPLAN_SERVICE, self._on_replan)
+        self._done_gc = self.create_guard_condition(self._on_solve_done)
+        # Publication deferred until a clock is available (use_sim_time before /clock):
+        # retried on a steady (wall) timer, which runs whether or not simulated time moves.
+        self._deferred_timer = None
+        self._worker = threading.Thread(target=self._worker_loop, name="planner-solver",
+                                        daemon=True)
+        self._worker.start()
+        self.request_solve("start")
+
+    # ------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> Problem:
+        self.declare_parameter("config_file", "", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True,
+            description="problem YAML file; '' = the shipped uav_climb.yaml"))
+        cfg = self.get_parameter("config_file").value
+        try:
+            pb = load_problem(cfg or None)
+        except ConfigError as e:
+            raise PlannerConfigError(f"config_file: {e}") from e
+        m, o = pb.model, pb.ocp
+        w = np.zeros((m.nx, m.np)) if o.weights is None else np.asarray(o.weights, float)
+        self.declare_parameter("sensitivity_state", "x" if "x" in m.state_names
+                               else m.state_names[0], ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, read_only=True,
+            description=f"state i of the weight w_i0 set by sensitivity_weight; one of "
+                        f"{m.state_names}"))
+        sname = self.get_parameter("sensitivity_state").value
+        if sname not in m.state_names:
+            raise PlannerConfigError(f"sensitivity_state: {sname!r} is not one of "
+                                     f"{m.state_names}")
+        self._w_index = (m.state_names.index(sname), 0)
+        self._base_weights = w
+        self.declare_parameter("formulation", "flight", ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING,
+            description="flight: the config's ocp + flight options (plans for a sampled, "
+                        "rate-limited loop with the estimator in it); article: ocp alone",
+            additional_constraints="one of " + ", ".join(FORMULATIONS)))
+        self.declare_parameter("case", 3, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, integer_range=_int_range(0, 3),
+            description="OCP case of spec Table 3: 0 min tf, 1 open-loop sensitivity, "
+                        "2 closed-loop (feedback), 3 predicted feedback"))
+        self.declare_parameter("nodes", int(min(max(o.nodes, NODES_RANGE[0]), NODES_RANGE[1])),
+                               ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, integer_range=_int_range(*NODES_RANGE),
+            description="number N of collocation intervals"))
+        self.declare_parameter("method", o.method, ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING,
+            description=f"transcription, one of {list(METHODS)}"))
+        self.declare_parameter("sensitivity_weight", float(w[self._w_index]), ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, floating_point_range=_float_range(0.0, 1e12),
+            description=f"w_ij of cost (1) for (state {sname}, parameter "
+                        f"{m.parameter_names[0]}); the other weights come from the config"))
+        self.declare_parameter("gain_lower", float(o.gain_lower), ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, floating_point_range=_float_range(-1e6, 0.0),
+            description="element-wise lower gain bound K_lb of (11)/(30)"))
+        self.declare_parameter("gain_upper", float(o.gain_upper), ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, floating_point_range=_float_range(0.0, 1e6),
+            description="element-wise upper gain bound K_ub of (11)/(30)"))
+        self.declare_parameter("final_time_upper", float(o.tf_upper), ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE,
+            floating_point_range=_float_range(o.tf_lower, 1e9),
+            description="upper bound of the free final time tf [s]"))
+        max_iter = int(o.solver.get("max_iter", 3000))
+        self.declare_parameter("max_iter", max_iter, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, integer_range=_int_range(*MAX_ITER_RANGE),
+            description="IPOPT iteration limit"))
+        self.declare_parameter("start_time", -1.0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, read_only=True,
+            description="time [s, ROS clock] of t = 0 of the plan; < 0: the time of the first "
+                        "publication + start_delay. Re-plans keep it."))
+        self.declare_parameter("min_subscribers", 0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, read_only=True,
+            integer_range=_int_range(0, 1000),
+            description="the first publication waits until this many subscribers of the "
+                        "reference are matched (then t = 0 is stamped), so that a plan that "
+                        "starts soon after its publication is not missed by a late-discovered "
+                        "controller"))
+        self.declare_parameter("start_delay", 0.0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_DOUBLE, read_only=True,
+            floating_point_range=_float_range(0.0, 3600.0),
+            description="with start_time < 0: t = 0 of the plan is this long after the first "
+                        "publication [s], so that subscribers have the plan before it starts"))
+        return pb
+
+    def _values(self, overrides: Optional[dict] = None) -> dict:
+        vals = {n: self.get_parameter(n).value for n in SOLVE_PARAMETERS}
+        vals.update(overrides or {})
+        return vals
+
+    def _validate(self, vals: dict) -> Optional[str]:
+        """Cross checks beyond the descriptors' ranges; None if valid, else the reason."""
+        if vals["formulation"] not in FORMULATIONS:
+            return f"formulation: {vals['formulation']!r} is not one of {list(FORMULATIONS)}"
+        if vals["method"] not in METHODS:
+            return f"method: {vals['method']!r} is not one of {list(METHODS)}"
+        for name in ("sensitivity_weight", "gain_lower", "gain_upper", "final_time_upper"):
+            v = vals[name]
+            if not isinstance(v, float) or not math.isfinite(v):
+                return f"{name}: must be a finite number, got {v!r}"
+        if vals["gain_lower"] > vals["gain_upper"]:
+            return (f"gain_lower ({vals['gain_lower']}) must be <= gain_upper "
+                    f"({vals['gain_upper']})")
+        if vals["final_time_upper"] < self.problem.ocp.tf_lower:
+            return (f"final_time_upper: {vals['final_time_upper']} is below the config's "
+                    f"final_time.lower {self.problem.ocp.tf_lower}")
+        delay = self.problem.flight.update_delay
+        if vals["formulation"] == "flight" and vals["final_time_upper"] < delay:
+            return (f"final_time_upper: {vals['final_time_upper']} is below the flight "
+                    f"formulation's update_delay {delay} s")
+        if not (NODES_RANGE[0] <= vals["nodes"] <= NODES_RANGE[1]):
+            return f"nodes: {vals['nodes']} outside [{NODES_RANGE[0]}, {NODES_RANGE[1]}]"
+        if not (0 <= vals["case"] <= 3):
+            return f"case: {vals['case']} outside [0, 3]"
+        return None
+
+    def _validate_all(self) -> None:
+        reason = self._validate(self._values())
+        if reason is not None:
+            raise PlannerConfigError(reason)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        changes = {p.name: p.value for p in params if p.name in SOLVE_PARAMETERS}
+        if not changes:
+            return SetParametersResult(successful=True)
+        reason = self._validate(self._values(changes))
+        if reason is not None:
+            self.get_logger().warning(f"rejected parameter change: {reason}")
+            return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params) -> None:
+        changed = [p.name for p in params if p.name in SOLVE_PARAMETERS]
+        if changed:
+            self.request_solve("parameter change: " + ", ".join(changed), force=True)
+
+    def solve_request(self, reason: str = "") -> SolveRequest:
+        v = self._values()
+        return SolveRequest(int(v["case"]), int(v["nodes"]), str(v["method"]),
+                            float(v["sensitivity_weight"]), float(v["gain_lower"]),
+                            float(v["gain_upper"]), float(v["final_time_upper"]),
+                            int(v["max_iter"]), str(v["formulation"]), reason)
+
+    # ----------------------------------------------------------------- solve
+    @property
+    def busy(self) -> bool:
+        with self._lock:
+            return self._busy or self._pending is not None
+
+    def request_solve(self, reason: str, force: bool = False) -> bool:
+        """Queue a solve with the current parameters. Without ``force`` a busy planner
+        refuses (returns False); with it the request replaces any queued one and runs
+        after the current solve."""
+        req = self.solve_request(reason)
+        with self._lock:
+            if (self._busy or self._pending is not None) and not force:
+                return False
+            self._pending = req
+            self._wake.notify_all()
+        return True
+
+    def _on_replan(self, request, response):
+        if self.request_solve("replan service"):
+            response.success = True
+            response.message = "replan started"
+        else:
+            response.success = False
+            response.message = "busy: a solve is running"
+        return response
+
+    def _settings(self, req: SolveRequest) -> OCPSettings:
+        w = self._base_weights.copy()
+        w[self._w_index] = req.sensitivity_weight
+        solver = dict(self.problem.ocp.solver)
+        solver["max_iter"] = req.max_iter
+        tf_guess = self.problem.ocp.tf_guess
+        if tf_guess is not None:
+            tf_guess = min(max(tf_guess, self.problem.ocp.tf_lower), req.final_time_upper)
+        base = self.problem.flight_ocp if req.formulation == "flight" else self.problem.ocp
+        return base.with_(nodes=req.nodes, method=req.method, weights=w,
+                                      gain_lower=req.gain_lower, gain_upper=req.gain_upper,
+                                      tf_upper=req.final_time_upper, tf_guess=tf_guess,
+                                      solver=solver)
+
+    def _ocp(self, req: SolveRequest) -> RobustOCP:
+        key = req.key()
+        ocp = self._ocp_cache.get(key)
+        if ocp is None:
+            ocp = RobustOCP(self.problem.model, self._settings(req), Case(req.case))
+            self._ocp_cache = {key: ocp}      # keep one (each holds a compiled NLP)
+        return ocp
+
+    def _worker_loop(self) -> None:
+        while True:
+            with self._lock:
+                while self._pending is None and not self._shutdown:
+                    self._wake.wait()
+                if self._shutdown:
+                    return
+                req, self._pending = self._pending, None
+                self._busy = True
+                guess = self.plan
+            self._result = None
+            self._publish_diag_solving(req)
+            t0 = time.perf_counter()
+            try:
+                plan = self._ocp(req).solve(guess=guess)
+                outcome = plan
+            except SolveError as e:
+                outcome = e
+            except Exception as e:  # noqa: BLE001 - reported, the node keeps running
+                outcome = SolveError(f"{type(e).__name__}: {e}", "exception", -1,
+                                     time.perf_counter() - t0)
+                self.get_logger().error("solver raised:\n" + traceback.format_exc())
+            with self._lock:
+                self._result = (req, outcome, time.perf_counter() - t0)
+            try:
+                self._done_gc.trigger()
+            except Exception:  # noqa: BLE001 - node destroyed during a solve
+                return
+
+    def _on_solve_done(self) -> None:
+        with self._lock:
+            res, self._result = self._result, None
+        if res is None:
+            return
+        req, outcome, wall = res
+        self.solves += 1
+        if isinstance(outcome, SolveError):
+            self.failures += 1
+            self.last_status = outcome.status
+            self.last_error = outcome
+            self.get_logger().error(
+                f"case {req.case} solve failed ({req.reason}): IPOPT status {outcome.status}, "
+                f"{outcome.iterations} iterations, {wall:.2f} s; keeping the last good plan"
+                + ("" if self.plan is not None else " (none yet)"))
+            self._publish_diag(DiagnosticStatus.ERROR, f"solve failed: {outcome.status}", req, [
+                ("status", outcome.status), ("iterations", outcome.iterations),
+                ("solve_time_s", f"{wall:.3f}"),
+                ("reference", "last good plan kept" if self.plan is not None else "none")])
+        else:
+            plan = outcome
+            self.plan = plan
+            self.last_status = plan.stats.status
+            self.last_error = None
+            self.get_logger().info(
+                f"case {req.case} solved ({req.reason}): tf = {plan.tf:.4f} s, cost = "
+                f"{plan.cost['total']:.6g}, {plan.stats.iterations} iterations, "
+                f"{wall:.2f} s ({plan.stats.status})")
+            self._publish_plan()
+        with self._lock:
+            self._busy = False
+
+    # --------------------------------------------------------------- publish
+    def _now_available(self) -> Optional[Time]:
+        now = self.get_clock().now()
+        if now.nanoseconds == 0:      # use_sim_time and no /clock received yet
+            return None
+        return now
+
+    def _publish_plan(self) -> None:
+        if self.plan is None:
+            return
+        if self.start_time is None:
+            need = int(self.get_parameter("min_subscribers").value)
+            have = self._ref_pub.get_subscription_count()
+            if have < need:
+                if self._deferred_timer is None:
+                    self.get_logger().info(f"plan ready; waiting for {need} subscriber(s) of "
+                                           f"{topics.REFERENCE_TOPIC} (have {have})")
+                    self._deferred_timer = self.create_timer(
+                        0.05, self._retry_publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+                return
+            st = float(self.get_parameter("start_time").value)
+            if st >= 0:
+                self.start_time = st
+            else:
+                now = self._now_available()
+                if now is None:
+                    if self._deferred_timer is None:
+                        self.get_logger().info("plan ready; waiting for a clock to stamp it")
+                        self._deferred_timer = self.create_timer(
+                            0.05, self._retry_publish,
+                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+                    return
+                self.start_time = now.nanoseconds * 1e-9 + float(
+                    self.get_parameter("start_delay").value)
+        stamp = self.start_time
+        self._ref_pub.publish(conversions.plan_to_trajectory(self.plan, stamp))
+        self._path_pub.publish(conversions.plan_to_path(self.plan, stamp))
+        self.plans_published += 1
+        p = self.plan
+        self._publish_diag(DiagnosticStatus.OK, f"plan published (case {p.case})", None, [
+            ("status", p.stats.status), ("iterations", p.stats.iterations),
+            ("tf", f"{p.tf:.6f}"), ("cost", f"{p.cost['total']:.9g}"),
+            ("cost_mayer", f"{p.cost['mayer']:.9g}"),
+            ("cost_sensitivity", f"{p.cost['sensitivity']:.9g}"),
+            ("solve_time_s", f"{p.stats.solve_time_s:.3f}"), ("case", p.case),
+            ("nodes", p.N), ("method", p.method),
+            ("start_time", f"{self.start_time:.9f}")])
+
+    def _retry_publish(self) -> None:
+        if self._now_available() is None or self._ref_pub.get_subscription_count() < int(
+                self.get_parameter("min_subscribers").value):
+            return
+        self.destroy_timer(self._deferred_timer)
+        self._deferred_timer = None
+        self._publish_plan()
+
+    def _publish_diag_solving(self, req: SolveRequest) -> None:
+        self._publish_diag(DiagnosticStatus.OK, f"solving case {req.case} ({req.reason})", req,
+                           [])
+
+    def _publish_diag(self, level, message: str, req: Optional[SolveRequest], values) -> None:
+        st = DiagnosticStatus(level=level, name="planner: robust OCP", message=message,
+                              hardware_id="robust_traj_ros")
+        base = [("solves", self.solves), ("failures", self.failures),
+                ("plans_published", self.plans_published)]
+        if req is not None:
+            base += [("case", req.case), ("nodes", req.nodes), ("method", req.method),
+                     ("reason", req.reason)]
+        seen = set()
+        for k, v in list(values) + base:
+            if k in seen:
+                continue
+            seen.add(k)
+            st.values.append(KeyValue(key=str(k), value=str(v)))
+        msg = DiagnosticArray(status=[st])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        try:
+            self._diag_pub.publish(msg)
+        except Exception:  # noqa: BLE001 - during shutdown
+            pass
+
+    def destroy_node(self):
+        with self._lock:
+            self._shutdown = True
+            self._wake.notify_all()
+        self._worker.join(timeout=30.0)
+        return super().destroy_node()
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    try:
+        try:
+            node = PlannerNode()
+        except (PlannerConfigError, rclpy.exceptions.InvalidParameterValueException,
+                rclpy.exceptions.ParameterException) as e:
+            rclpy.logging.get_logger("planner").fatal(f"invalid parameters: {e}")
+            return 1
+        executor = rclpy.executors.SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+    finally:
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
