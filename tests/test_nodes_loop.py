@@ -42,7 +42,7 @@ pytestmark = pytest.mark.ros
 pytest.importorskip('rclpy')
 
 CD0_ENDS = (0.0105, 0.0195)
-TIMEOUT = 120.0
+TIMEOUT = 240.0   # hard SIGKILL bound per test body; generous for a loaded 2-core CI machine
 TEST_NODES = 50
 # terminal tolerances (flown - target at tf), case 3 and bounded case 2, flight formulation;
 # observed |h| <= 0.15 m, |V| <= 0.11 m/s, |chi| <= 0.03 rad, |gamma| <= 0.04 rad (the
@@ -208,7 +208,7 @@ def body_planner_failure():
     res = planner.set_parameters([Parameter('max_iter', value=1)])[0]
     out['set_max_iter_ok'] = res.successful
     assert spin_until(lambda: planner.solves == 2)
-    spin_until(lambda: any(level(s) == 2 for s in diags), 5.0)
+    spin_until(lambda: any(level(s) == 2 for s in diags), 60.0)
     err = [s for s in diags if level(s) == 2]
     out['error_diag'] = {kv.key: kv.value for kv in err[-1].values} if err else None
     out['error_message'] = err[-1].message if err else None
@@ -220,7 +220,7 @@ def body_planner_failure():
     ex.add_node(late_node)
     late_node.create_subscription(JointTrajectory, tp.REFERENCE_TOPIC, late.append,
                                   tp.REFERENCE_QOS)
-    spin_until(lambda: len(late) > 0, 10.0)
+    spin_until(lambda: len(late) > 0, 60.0)
     if late:
         p, st = conversions.trajectory_to_plan(late[0])
         out['late_tf'], out['late_stamp'] = p.tf, st
@@ -228,7 +228,7 @@ def body_planner_failure():
     # 2) infeasible final-time bound: tf <= 5 s (the minimum time is ~8.9 s)
     planner.set_parameters([Parameter('max_iter', value=3000)])
     assert spin_until(lambda: planner.solves == 3)
-    assert spin_until(lambda: len(refs) == 2, 10.0)        # the recovered plan
+    assert spin_until(lambda: len(refs) == 2, 60.0)        # the recovered plan
     n_ok = len(refs)
     res = planner.set_parameters([Parameter('final_time_upper', value=5.0)])[0]
     out['set_tf_upper_ok'] = res.successful

@@ -262,13 +262,18 @@ def test_hold_after_tf_and_before_start(model, plan3):
     assert before[0].reasons == ('before the plan start (t0 = 1000.000 s): holding the initial '
                                  'nominal control',)
     assert np.array_equal(before[0].u_law, plan3.u[0])
-    assert after[0].reasons == (f'plan finished (tf = {plan3.tf:.6g} s): holding the final '
-                                'nominal control',)
-    assert all(np.array_equal(o.u_law, plan3.u[-1]) for o in after)
+    assert after[0].reasons == (f'plan finished (tf = {plan3.tf:.6g} s): holding trimmed '
+                                'steady flight at the final state',)
+    # the defined hold command: level-flight trim at the final state (V = 17 m/s, gamma = 0),
+    # written out from the model equations: L = m g, mu = 0, T = D
+    q = 0.5 * 1.225 * 17.0**2 * 0.7
+    cl = 6.0 * 9.81 / q
+    trim = np.array([cl, 0.0, q * (0.015 + 0.02 * cl**2) / 70.632])
+    assert all(np.allclose(o.u_law, trim, atol=1e-6) for o in after), after[0].u_law
     # said once: the mode string changes on the first hold tick only
     assert after[0].mode_changed and not any(o.mode_changed for o in after[1:])
     # rate-limited convergence to the defined hold command (12 s is enough at Table 2 rates)
-    assert np.allclose(after[-1].u, np.clip(plan3.u[-1], model.u_lb, model.u_ub), atol=1e-12)
+    assert np.allclose(after[-1].u, trim, atol=1e-6)
 
 
 def test_plan_without_gains_runs_open_loop(model):

@@ -24,9 +24,11 @@ the situation does):
 * estimate stale (age > ``estimate_timeout``) or invalid: the last valid
   estimate is kept (p0 if none); an estimate outside the plan's interval P is
   clamped to P;
-* ``tau`` after the plan's tf: mode ``hold``, command = the plan's final
-  nominal control; before the plan's start: ``hold`` on the initial nominal
-  control (both saturated and rate-limited like every command);
+* ``tau`` after the plan's tf: mode ``hold``, command = trimmed steady flight
+  at the plan's final state (:func:`~.trim.trim_control`; for the UAV wings
+  level, lift = weight, thrust = drag); before the plan's start: ``hold`` on
+  the initial nominal control (both saturated and rate-limited like every
+  command);
 * a plan without gains (cases 0, 1) runs ``open_loop`` whatever law is asked;
 * ``p_fixed``: the predicted law uses this fixed parameter instead of the estimate.
 
@@ -45,6 +47,7 @@ import numpy as np
 from .model import Model
 from .plan import Plan, PlanFileError
 from .simulate import LAWS, control_update
+from .trim import trim_control
 
 MODE_WAITING = 'waiting_for_reference'
 MODE_OPEN_LOOP = 'open_loop'
@@ -218,6 +221,14 @@ class TrackingController:
             raise PlanMismatchError(f'reference: start time t0 must be finite, got {t0!r}')
         self._plan = plan
         self._t0 = float(t0)
+        # end-of-plan hold: trimmed steady flight at the plan's final state (for the UAV:
+        # wings level, lift = weight, thrust = drag). Holding the final nominal control
+        # instead would keep the manoeuvre's last, pitching-down command and dive.
+        try:
+            u_end = trim_control(m, plan.x[-1], plan.p0)
+            self._u_end = u_end if np.all(np.isfinite(u_end)) else plan.u[-1].copy()
+        except Exception:  # noqa: BLE001 - a failed trim must not reject a valid plan
+            self._u_end = plan.u[-1].copy()
 
     def reset(self) -> None:
         """Forget the previous output (the rate limiter restarts) and the estimate."""
@@ -330,9 +341,9 @@ class TrackingController:
             cmd = plan.u[0].copy()
         elif tau > plan.tf:
             mode = MODE_HOLD
-            reasons.append(f'plan finished (tf = {plan.tf:.6g} s): holding the final nominal '
-                           'control')
-            cmd = plan.u[-1].copy()
+            reasons.append(f'plan finished (tf = {plan.tf:.6g} s): holding trimmed steady '
+                           'flight at the final state')
+            cmd = self._u_end.copy()
         else:
             law = self._mode
             if law != MODE_OPEN_LOOP and plan.K is None:
