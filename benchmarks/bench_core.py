@@ -14,7 +14,6 @@ import statistics
 import sys
 import time
 
-import numpy as np
 
 from robust_traj_ros.core.config import load_problem
 from robust_traj_ros.core.ocp import Case, RobustOCP

@@ -371,7 +371,6 @@ def summarize(b: Bringup) -> dict[str, Any]:
     Xn = plan.state(np.clip(tau, 0.0, plan.tf))
     dev = X - Xn
     names = m.state_names
-    ix = names.index("x")
     max_dev = {n: float(np.max(np.abs(dev[inside, i]))) for i, n in enumerate(names)}
     xf = _interp(tau, X, plan.tf)
     final_error = {s.name: float(xf[i] - s.final) for i, s in enumerate(m.states)

@@ -10,7 +10,6 @@ estimate is there). The result is a plan whose t = 0 is "now"."""
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Optional
 
 import numpy as np
 

@@ -51,19 +51,17 @@ import sys
 from typing import Optional
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
+from .runner import run_node
 from ..core.config import ConfigError, load_problem
 from ..core.tracking import PlanMismatchError, TrackingController
 from ..ros import topics
@@ -333,26 +331,9 @@ class ControllerNode(Node):
         self.pub_diag.publish(msg)
 
 
-def main(args=None) -> Optional[int]:
+def main(args=None) -> int:
     """Entry point ``controller_node``; takes ``--ros-args`` (-p, --params-file)."""
-    rclpy.init(args=args)
-    node = None
-    rc = None
-    try:
-        node = ControllerNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ControllerConfigError as e:
-        get_logger(NODE_NAME).fatal(str(e))
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return run_node(ControllerNode, NODE_NAME, (ControllerConfigError,), args)
 
 
 if __name__ == '__main__':

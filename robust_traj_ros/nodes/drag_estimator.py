@@ -39,10 +39,6 @@ import collections
 import math
 from typing import Optional
 
-import rclpy
-import rclpy.exceptions
-import rclpy.executors
-import rclpy.logging
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
@@ -50,6 +46,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from .runner import run_node
 from ..core.config import ConfigError, load_problem
 from ..core.estimator import DragEstimator, EstimatorConfig
 from ..ros import conversions, topics
@@ -255,27 +252,8 @@ class DragEstimatorNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    try:
-        try:
-            node = DragEstimatorNode()
-        except (EstimatorConfigError, rclpy.exceptions.InvalidParameterValueException,
-                rclpy.exceptions.ParameterException) as e:
-            rclpy.logging.get_logger("drag_estimator").fatal(f"invalid parameters: {e}")
-            return 1
-        executor = rclpy.executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-            pass
-        finally:
-            executor.shutdown()
-            node.destroy_node()
-    finally:
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    """Entry point ``drag_estimator_node``; takes ``--ros-args`` (-p, --params-file)."""
+    return run_node(DragEstimatorNode, "drag_estimator", (EstimatorConfigError,), args)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ from rclpy.node import Node
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from .runner import run_node
 from ..core.config import METHODS, ConfigError, OCPSettings, Problem, load_problem
 from ..core.ocp import Case, RobustOCP, SolveError
 from ..core.plan import Plan
@@ -390,7 +391,7 @@ class PlannerNode(Node):
             self._busy = False
 
     # --------------------------------------------------------------- publish
-    def _now_available(self) -> Optional[Time]:
+    def _now_available(self) -> Optional["rclpy.time.Time"]:
         now = self.get_clock().now()
         if now.nanoseconds == 0:      # use_sim_time and no /clock received yet
             return None
@@ -479,27 +480,8 @@ class PlannerNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    try:
-        try:
-            node = PlannerNode()
-        except (PlannerConfigError, rclpy.exceptions.InvalidParameterValueException,
-                rclpy.exceptions.ParameterException) as e:
-            rclpy.logging.get_logger("planner").fatal(f"invalid parameters: {e}")
-            return 1
-        executor = rclpy.executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-            pass
-        finally:
-            executor.shutdown()
-            node.destroy_node()
-    finally:
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    """Entry point ``planner_node``; takes ``--ros-args`` (-p, --params-file)."""
+    return run_node(PlannerNode, "planner", (PlannerConfigError,), args)
 
 
 if __name__ == "__main__":

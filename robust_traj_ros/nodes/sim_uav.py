@@ -51,10 +51,6 @@ import time
 from typing import Optional
 
 import numpy as np
-import rclpy
-import rclpy.exceptions
-import rclpy.executors
-import rclpy.logging
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
@@ -63,6 +59,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from .runner import run_node
 from ..core.config import ConfigError, load_problem
 from ..core.vehicle import VehicleError, VehicleSim, trim_control
 from ..ros import conversions, topics
@@ -319,27 +316,8 @@ class SimUavNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    try:
-        try:
-            node = SimUavNode()
-        except (SimConfigError, rclpy.exceptions.InvalidParameterValueException,
-                rclpy.exceptions.ParameterException) as e:
-            rclpy.logging.get_logger("sim_uav").fatal(f"invalid parameters: {e}")
-            return 1
-        executor = rclpy.executors.SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-            pass
-        finally:
-            executor.shutdown()
-            node.destroy_node()
-    finally:
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    """Entry point ``sim_uav_node``; takes ``--ros-args`` (-p, --params-file)."""
+    return run_node(SimUavNode, "sim_uav", (SimConfigError,), args)
 
 
 if __name__ == "__main__":
