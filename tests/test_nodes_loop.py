@@ -131,9 +131,11 @@ def body_case2_and_lockstep_vs_core():
         b = s.pop('_bringup')
         controls = np.array(s.pop('controls'))
         plan, m = b.planner_plan, b.model
-        # the same hold compensation as the controller node (reference taken mid-hold)
+        # the same hold compensation as the controller node (reference taken mid-hold) and
+        # the same RK4 step as the sim node (500 Hz): case 2 saturates, and a saturating
+        # feedback loop amplifies the difference between two integration steps
         sim = simulate(plan, m, [[kw['true_cd0']]], law=b.mode,
-                       actuators=Actuators(rate_limit=True, hold_period=b.period), dt=1e-3,
+                       actuators=Actuators(rate_limit=True, hold_period=b.period), dt=0.002,
                        lead=b.controller.core.lead)
         s['lead'] = b.controller.core.lead
         dev = deviation_from_plan(plan, sim)
