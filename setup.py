@@ -39,7 +39,9 @@ setup(
     extras_require={
         'ros': ['ros-jazzy-rclpy[fastrtps]', 'ros-jazzy-common-interfaces',
                 'mcap', 'mcap-ros2-support'],
-        'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'pytest-timeout'],
+        'mavlink': ['pymavlink>=2.4.40'],
+        'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'pytest-timeout',
+                 'pymavlink>=2.4.40', 'mavsdk>=4.1,<5', 'pyserial'],
     },
     python_requires='>=3.10',
     zip_safe=True,

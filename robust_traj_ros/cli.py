@@ -126,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     st.set_defaults(func=cmd_stress)
 
     try:
+        from .mavlink.sitl import add_sitl_subcommand  # noqa: PLC0415
+    except ImportError:  # sitl needs pymavlink (extra 'mavlink')
+        add_sitl_subcommand = None
+    if add_sitl_subcommand is not None:
+        add_sitl_subcommand(sub)
+
+    try:
         from .fly import add_fly_subcommand  # noqa: PLC0415
     except ImportError:  # fly needs rclpy; solve/compare do not
         add_fly_subcommand = None

@@ -42,6 +42,11 @@ _robust_traj_bootstrap() (
             echo "bootstrap: pip install failed (full log: $log)" >&2
             exit 1
         fi
+        # MAVProxy, a MAVLink ground station the tests drive non-interactively; without
+        # --no-deps it pulls GUI stacks (opencv, wxPython) that the tests never use
+        if ! "$venv/bin/python" -m pip install -q --no-deps 'MAVProxy>=1.8' >>"$log" 2>&1; then
+            echo "bootstrap: MAVProxy not installed (its test will skip)" >&2
+        fi
         rm -f "$venv"/.installed-*
         touch "$stamp"
         echo "bootstrap: done"

@@ -1,0 +1,188 @@
+"""Incoming-traffic validation and signing of robust_traj_ros/mavlink/link.py, over UDP loopback.
+
+Each test opens a receiving link (``udpin:127.0.0.1:<free port>``, source filter for the
+vehicle 1/1) and raw sockets or sending links on loopback, and checks what is accepted and
+how every dropped datagram is counted.
+"""
+
+import math
+import os
+import socket
+import struct
+import time
+
+import pytest
+
+pytest.importorskip('pymavlink')
+
+from robust_traj_ros.mavlink.link import (MavlinkLink, SigningKeyError,  # noqa: E402
+                                          load_signing_key, mavlink)
+
+KEY = bytes(range(32))
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(('127.0.0.1', 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def drain(link, want=None, timeout=1.0):
+    """Poll until ``want(msgs)`` or the timeout; return every accepted message."""
+    out = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        out += link.poll(0.02)
+        if want is not None and want(out):
+            break
+    return out
+
+
+@pytest.fixture
+def pair():
+    port = free_port()
+    rx = MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)])
+    vehicle = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    yield rx, vehicle, raw, ('127.0.0.1', port)
+    raw.close()
+    rx.close()
+    vehicle.close()
+
+
+def heartbeat(link):
+    ml = mavlink()
+    return link.mav.heartbeat_encode(ml.MAV_TYPE_FIXED_WING, ml.MAV_AUTOPILOT_PX4, 1, 0, 4)
+
+
+def packed(link, msg) -> bytes:
+    return msg.pack(link.mav)
+
+
+def test_valid_traffic_is_accepted(pair):
+    rx, vehicle, _, _ = pair
+    vehicle.send(heartbeat(vehicle))
+    vehicle.send(vehicle.mav.attitude_encode(10, 0.1, 0.2, 0.3, 0, 0, 0))
+    msgs = drain(rx, lambda m: len(m) >= 2)
+    assert [m.get_type() for m in msgs] == ['HEARTBEAT', 'ATTITUDE']
+    assert rx.counters['accepted'] == 2 and rx.counters['bad_data'] == 0
+
+
+def test_bad_traffic_is_dropped_and_counted(pair):
+    rx, vehicle, raw, addr = pair
+    good = packed(vehicle, vehicle.mav.attitude_encode(10, 0.1, 0.2, 0.3, 0, 0, 0))
+    # random bytes without a MAVLink start byte
+    raw.sendto(bytes([0x11, 0x22, 0x33] * 20), addr)
+    # bad CRC: flip the last CRC byte of a valid packet
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    raw.sendto(bytes(bad_crc), addr)
+    # truncated packet: the first 15 bytes only; the next valid datagram must still parse
+    raw.sendto(good[:15], addr)
+    raw.sendto(good, addr)
+    # wrong source (sysid 7) and wrong component (1/200)
+    for s, c in ((7, 1), (1, 200)):
+        other = MavlinkLink(f'udpout:127.0.0.1:{addr[1]}', s, c)
+        other.send(heartbeat(other))
+        other.close()
+    # NaN and inf in fields that are used
+    vehicle.send(vehicle.mav.attitude_encode(11, math.nan, 0.0, 0.0, 0, 0, 0))
+    vehicle.send(vehicle.mav.local_position_ned_encode(11, 0.0, math.inf, -30.0, 17.0, 0, 0))
+    # a message id the dialect does not know (MAVLink 2 header, msgid 0x00EEEE)
+    unknown = struct.pack('<BBBBBBBBBB', 0xFD, 1, 0, 0, 0, 1, 1, 0xEE, 0xEE, 0x00) + b'\x00' * 3
+    raw.sendto(unknown, addr)
+    msgs = drain(rx, timeout=1.0)
+    c = rx.counters
+    assert [m.get_type() for m in msgs] == ['ATTITUDE']          # only the intact packet
+    assert msgs[0].time_boot_ms == 10
+    assert c['bad_data'] >= 2                                     # random bytes + bad CRC
+    assert c['truncated'] == 1
+    assert c['unexpected_source'] == 2
+    assert c['non_finite'] == 2
+    assert c['unknown_message'] == 1
+    assert c['datagrams'] == 9
+
+
+def test_flood_is_bounded_and_survived(pair):
+    rx, vehicle, raw, addr = pair
+    rx.max_datagrams = 200
+    junk = os.urandom(64)
+    n = 3000
+    for i in range(n):
+        raw.sendto(junk if i % 3 else b'\xfd' + os.urandom(30), addr)
+    first = rx.poll(0.2)
+    assert first == [] and rx.counters['datagrams'] <= 200       # bounded per poll
+    total = drain(rx, timeout=2.0)
+    vehicle.send(heartbeat(vehicle))
+    after = drain(rx, lambda m: any(x.get_type() == 'HEARTBEAT' for x in m), timeout=2.0)
+    assert total == [] and any(x.get_type() == 'HEARTBEAT' for x in after)
+    assert rx.counters['accepted'] == 1
+    # the kernel drops what overflows the socket buffer; what arrived was parsed and dropped
+    assert 200 < rx.counters['datagrams'] <= n + 1
+    assert rx.counters['bad_data'] + rx.counters['truncated'] >= rx.counters['datagrams'] - 1
+    assert rx.mav.buf_len() == 0                                  # no partial data kept
+
+
+def test_udp_server_replies_only_to_trusted_peers(pair):
+    rx, vehicle, raw, addr = pair
+    raw.bind(('127.0.0.1', 0))
+    raw.settimeout(0.3)
+    raw.sendto(b'garbage that is no MAVLink', addr)        # a stray sender
+    vehicle.send(heartbeat(vehicle))
+    drain(rx, lambda m: len(m) >= 1)
+    rx.send(rx.mav.heartbeat_encode(18, 8, 0, 0, 4))
+    got = drain(vehicle, lambda m: len(m) >= 1)
+    assert [m.get_type() for m in got] == ['HEARTBEAT']       # the vehicle gets our packets
+    with pytest.raises(socket.timeout):
+        raw.recvfrom(2048)                                     # the stray sender does not
+    assert [p[1] for p in rx.peers] == [vehicle.conn.port.getsockname()[1]]
+
+
+def test_signing_refuses_unsigned_and_wrong_key():
+    port = free_port()
+    rx = MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)], signing_key=KEY)
+    unsigned = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1)
+    wrong = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1, signing_key=bytes(32))
+    right = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1, signing_key=KEY)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        unsigned.send(heartbeat(unsigned))
+        wrong.send(heartbeat(wrong))
+        assert drain(rx, timeout=0.5) == []
+        assert rx.counters['bad_signature'] == 2 and rx.counters['accepted'] == 0
+        msg = heartbeat(right)
+        buf = msg.pack(right.mav)
+        right.conn.write(buf)
+        got = drain(rx, lambda m: len(m) >= 1)
+        assert [m.get_type() for m in got] == ['HEARTBEAT']
+        # a replayed signed packet (same timestamp) is refused
+        raw.sendto(bytes(buf), ('127.0.0.1', port))
+        assert drain(rx, timeout=0.4) == [] and rx.counters['bad_signature'] == 3
+        # our own outgoing packets are signed
+        assert right.mav.signing.sign_outgoing and rx.mav.signing.sign_outgoing
+    finally:
+        for ln in (rx, unsigned, wrong, right):
+            ln.close()
+        raw.close()
+
+
+def test_load_signing_key(tmp_path):
+    raw = tmp_path / 'key.bin'
+    raw.write_bytes(KEY)
+    raw.chmod(0o600)
+    assert load_signing_key(raw) == (KEY, [])
+    hexf = tmp_path / 'key.hex'
+    hexf.write_text(KEY.hex().upper()[:32] + '\n  ' + KEY.hex()[32:] + '\n')
+    hexf.chmod(0o644)
+    key, warnings = load_signing_key(hexf)
+    assert key == KEY and warnings and 'chmod 600' in warnings[0]
+    for bad in (b'\x01' * 31, b'zz' * 32, b'\x01' * 33):
+        p = tmp_path / 'bad'
+        p.write_bytes(bad)
+        with pytest.raises(SigningKeyError) as ei:
+            load_signing_key(p)
+        assert bad.hex() not in str(ei.value) and '0101' not in str(ei.value)
+    with pytest.raises(SigningKeyError, match='cannot read'):
+        load_signing_key(tmp_path / 'missing')
