@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(st)
     st.set_defaults(func=cmd_stress)
 
+    from .campaign.cli import add_campaign_subcommand  # noqa: PLC0415 (imports no Dask)
+    add_campaign_subcommand(sub)
+
     try:
         from .mavlink.sitl import add_sitl_subcommand  # noqa: PLC0415
     except ImportError:  # sitl needs pymavlink (extra 'mavlink')
