@@ -383,8 +383,11 @@ def summarize(b: Bringup) -> dict[str, Any]:
     ct = np.array([tt for tt, _ in log.controls]) if log.controls else np.zeros(0)
     rate_excess = 0.0
     if len(cu) > 1:
-        r = np.diff(cu, axis=0) / np.diff(ct)[:, None]
-        rate_excess = float(np.max(np.maximum(r - m.rate_ub, 0) + np.maximum(m.rate_lb - r, 0)))
+        dt = np.diff(ct)
+        keep = dt > 0     # a re-created controller may publish twice with one stamp
+        r = np.diff(cu, axis=0)[keep] / dt[keep][:, None]
+        rate_excess = float(np.max(np.maximum(r - m.rate_ub, 0) + np.maximum(m.rate_lb - r, 0),
+                                   initial=0.0))
     est = log.estimates
     cd0_i = m.parameter_names.index("CD0")
     cd0_est = float(est[-1][1][cd0_i]) if est else None

@@ -322,6 +322,13 @@ class DragEstimator:
                 self.stats["rejected_nan"] += 1
                 return self._result(t, False, f"rejected: non-finite input {name}={value!r}", False)
         t, h, V, C_L, delta_T = (float(values[n]) for n in ("t", "h", "V", "C_L", "delta_T"))
+        # finite but physically absurd values would overflow the filter's squares
+        for name, value, bound in (("h", h, 1e6), ("V", V, 1e4), ("C_L", C_L, 1e3),
+                                   ("delta_T", delta_T, 1e3)):
+            if abs(value) > bound:
+                self.stats["rejected_nan"] += 1
+                return self._result(t, False, f"rejected: implausible input {name}={value!r} "
+                                    f"(|{name}| <= {bound:g})", False)
 
         if self._last_t is not None and t <= self._last_t:
             self.stats["rejected_out_of_order"] += 1

@@ -11,7 +11,7 @@ constant                   name                            QoS
 ``STATE_TOPIC``            ``/uav/state``                  ``STATE_QOS``
 ``CONTROLS_TOPIC``         ``/robust_traj/controls``       ``CONTROLS_QOS``
 ``CONTROLLER_MODE_TOPIC``  ``/robust_traj/controller_mode`` ``CONTROLLER_MODE_QOS`` (latched)
-``ESTIMATE_TOPIC``         ``/robust_traj/parameter_estimate`` ``ESTIMATE_QOS``
+``ESTIMATE_TOPIC``         ``/robust_traj/parameter_estimate`` ``ESTIMATE_QOS`` (latched)
 ``CLOCK_TOPIC``            ``/clock``                      ``CLOCK_QOS``
 ``DIAGNOSTICS_TOPIC``      ``/diagnostics``                ``DIAGNOSTICS_QOS``
 ``REPLAN_SERVICE``         ``/planner/replan``             (service, ``std_srvs/Trigger``)
@@ -71,8 +71,10 @@ STATE_QOS = _qos(10, DurabilityPolicy.VOLATILE)
 CONTROLS_QOS = _qos(10, DurabilityPolicy.VOLATILE)
 #: Controller mode (std_msgs/String, published on change): reliable, transient local, depth 1.
 CONTROLLER_MODE_QOS = _qos(1, DurabilityPolicy.TRANSIENT_LOCAL)
-#: Parameter estimate (sensor_msgs/JointState): reliable, volatile, depth 10.
-ESTIMATE_QOS = _qos(10, DurabilityPolicy.VOLATILE)
+#: Parameter estimate (sensor_msgs/JointState): reliable, transient local, depth 1, so a
+#: controller that (re)joins mid-flight flies on the current estimate from its first tick
+#: instead of p0 (a restart used to jump by 17 rate-limit steps in C_L).
+ESTIMATE_QOS = _qos(1, DurabilityPolicy.TRANSIENT_LOCAL)
 #: /clock publisher: reliable, volatile (compatible with rclpy's best-effort
 #: /clock subscription of use_sim_time).
 CLOCK_QOS = _qos(10, DurabilityPolicy.VOLATILE)

@@ -1,0 +1,50 @@
+"""Short soak (robust_traj_ros/soak.py): 120 s of simulated time, the climb flown back to
+back (13 manoeuvres) by one long-lived controller and estimator, re-solved every 4th
+manoeuvre and re-sent through the reference message in between, estimator reset each
+time, true CD0 cycling through P. The full 30-minute run is benchmarks/soak.py.
+
+Bounds (measured when written: RSS +1.1 MiB after 2 warm-up manoeuvres over 90 s;
+tick p99 / median ~10 (the ticks with an EKF block update, 1 in 25, dominate the p99);
+x dev <= 0.32 m):
+* RSS growth after warm-up < 16 MiB (a leak of one plan or one tick's arrays per
+  manoeuvre / per tick would exceed it: 6000 ticks x 3 kB = 18 MB);
+* Python heap (tracemalloc) growth over the last manoeuvres < 2 MiB;
+* tick wall-time p99 <= 50 x median, and no slowdown: the median of the last third of
+  the ticks <= 2 x the median of the first third;
+* no non-finite command or state, no simulation failure, every manoeuvre within 0.5 m.
+"""
+
+import tracemalloc
+
+import numpy as np
+
+from robust_traj_ros.soak import run_soak
+
+
+def test_soak_short():
+    r = run_soak(120.0, resolve_every=4, nodes=30, seed=1, warmup_manoeuvres=2)
+    print('\n' + r.table())
+    assert r.sim_s >= 120.0 and r.manoeuvres >= 13
+    assert r.nonfinite == 0 and not r.failures
+    assert max(r.x_dev) < 0.5
+    assert (r.rss_end - r.rss_warm) < 16 * 2**20
+    lat = r.latency()
+    assert lat["p99_ms"] <= 50 * lat["median_ms"]
+    w = r.tick_wall
+    third = w.size // 3
+    assert np.median(w[-third:]) <= 2.0 * np.median(w[:third])
+    assert r.speedup > 1.0          # faster than real time
+
+
+def test_soak_python_heap_does_not_grow():
+    """tracemalloc over 6 manoeuvres after 3 warm-up ones (re-sent plan, no re-solve)."""
+    run_soak(27.0, resolve_every=0, nodes=20, seed=2)          # warm caches (CasADi, numpy)
+    tracemalloc.start()
+    try:
+        run_soak(27.0, resolve_every=0, nodes=20, seed=2)
+        a, _ = tracemalloc.get_traced_memory()
+        run_soak(54.0, resolve_every=0, nodes=20, seed=2)
+        b, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert b - a < 2 * 2**20, f'Python heap grew by {(b - a) / 2**20:.2f} MiB'
