@@ -42,6 +42,7 @@ setup(
                 'mcap', 'mcap-ros2-support'],
         'mavlink': ['pymavlink>=2.4.40'],
         'campaign': ['dask[distributed]', 'pyarrow', 'tqdm'],
+        'bench': ['rockit-meco'],
         'campaign-slurm': ['dask[distributed]', 'pyarrow', 'tqdm', 'dask-jobqueue'],
         'test': ['pytest', 'hypothesis', 'colcon-common-extensions', 'pytest-timeout',
                  'pymavlink>=2.4.40', 'mavsdk>=4.1,<5', 'pyserial',

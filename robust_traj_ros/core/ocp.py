@@ -24,9 +24,12 @@ nodes their rate can exceed the limits. All symbols are SX; IPOPT solves the NLP
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import os
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Callable, Optional
 
@@ -119,6 +122,28 @@ def _reshape_rows(v: ca.SX, rows: int, cols: int) -> ca.SX:
 
 
 @dataclass
+class _Shared:
+    """The symbolic part of a build, shared by every OCP of the same structure.
+
+    The NLP depends on the model's dynamics, the grid, the case, the weights and the
+    options. The nominal parameter p0, the worst-case offsets and the variable and
+    constraint scales (which depend on P and the tf limit) are NLP parameters; bounds,
+    the initial state and the tf limits are variable bounds. An OCP that differs only
+    in those (a re-plan, a changed estimate) reuses the solver.
+    """
+
+    nlp: dict
+    solver: ca.Function
+    lo: np.ndarray      # constraint bounds before row scaling
+    hi: np.ndarray
+    gidx: np.ndarray    # row -> entry of the scale table (see RobustOCP._scale_table)
+    terms: ca.Function  # (z, params) -> (mayer, sensitivity)
+    opts: dict
+    warm_solver: Optional[ca.Function] = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+@dataclass
 class _Built:
     solver: ca.Function
     vars: _Vars
@@ -127,7 +152,40 @@ class _Built:
     zscale: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    terms: ca.Function  # z -> (mayer, sensitivity)
+    terms: ca.Function  # (z, params) -> (mayer, sensitivity)
+    params: np.ndarray  # [p0, worst-case offsets (row-major), variable scales, row scales]
+    shared: _Shared
+    key: str = ""
+    gscale: Optional[np.ndarray] = None
+
+
+# Built solvers by structure key (see _Shared), least recently used first. Bounded: an
+# entry holds one SX NLP and its IPOPT instance(s), ~70 MB for case 3 at N = 100 and
+# ~140 MB at N = 200 (measured). ROBUST_TRAJ_OCP_CACHE=<entries> sets the bound; 0 turns
+# the cache off (every OCP builds its own solver, as before).
+_SHARED_CACHE: "dict[str, _Shared]" = {}
+_SHARED_CACHE_MAX = int(os.environ.get("ROBUST_TRAJ_OCP_CACHE", "6"))
+_DROP_IMPLIED = False  # True: leave out nominal rate rows implied by (14),(15); measured: no gain
+_RATE_FORM = "split"   # "ratio": one row N du / tf; fewer rows but other local optima (measured)
+_CACHE_LOCK = threading.Lock()
+
+#: IPOPT options of the warm re-solve (:meth:`RobustOCP.resolve`): start from the
+#: previous primal-dual solution, with a small barrier parameter and bound push
+WARM_START_OPTIONS = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-9,
+    "warm_start_bound_frac": 1e-9,
+    "warm_start_slack_bound_push": 1e-9,
+    "warm_start_slack_bound_frac": 1e-9,
+    "warm_start_mult_bound_push": 1e-9,
+    "mu_init": 1e-6,
+}
+
+
+def clear_build_cache() -> None:
+    """Forget every cached NLP solver (the next OCP of each structure is built anew)."""
+    with _CACHE_LOCK:
+        _SHARED_CACHE.clear()
 
 
 class RobustOCP:
@@ -152,6 +210,7 @@ class RobustOCP:
             pass
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
+        self._last: Optional[dict] = None   # primal-dual solution of the last solve
         self._built = self._build()
 
     # ---------------------------------------------------------------- helpers
@@ -174,11 +233,107 @@ class RobustOCP:
 
     # ------------------------------------------------------------------ build
     def _build(self) -> _Built:
+        V, lbz, ubz, zscale, sc = self._declare()
+        deltas = self.worst_case_deltas()
+        opts = self._ipopt_options()
+        key = self._structure_key(len(deltas), opts)
+        with _CACHE_LOCK:
+            shared = _SHARED_CACHE.pop(key, None)
+            if shared is not None:
+                _SHARED_CACHE[key] = shared              # most recently used last
+        if shared is None:
+            nlp, lo, hi, gidx, terms = self._graph(V, len(zscale), len(deltas))
+            solver = ca.nlpsol(f"robust_ocp_case{int(self.case)}", "ipopt", nlp, opts)
+            shared = _Shared(nlp, solver, lo, hi, gidx, terms, opts)
+            if _SHARED_CACHE_MAX > 0:
+                with _CACHE_LOCK:
+                    while len(_SHARED_CACHE) >= _SHARED_CACHE_MAX:
+                        _SHARED_CACHE.pop(next(iter(_SHARED_CACHE)))
+                    shared = _SHARED_CACHE.setdefault(key, shared)
+        gscale = self._scale_table(sc)[shared.gidx]
+        params = np.concatenate([self.model.p0, deltas.ravel(), zscale, gscale])
+        return _Built(shared.solver, V, lbz, ubz, zscale, shared.lo / gscale,
+                      shared.hi / gscale, shared.terms, params, shared, key, gscale)
+
+    def _scale_table(self, sc: dict) -> np.ndarray:
+        """Row scales of the constraints: [x scales, u scales, S scales (row-major),
+        K scale, 1]; rows refer to entries by index (built-in per structure)."""
+        return np.concatenate([sc["xs"], sc["us"], np.ravel(sc["S_scale"]), [sc["K_scale"]],
+                               [1.0]])
+
+    def _nominal_rates_implied(self) -> bool:
+        """True if the worst-case rate limits (14),(15) imply the nominal ones.
+
+        The updated controls u + K S d are linear in the offset d, so if d = 0 is a convex
+        combination of the imposed offsets (always for np = 1 and for ``vertices``; for
+        ``bounds`` with np > 1 when p_lb - p0 and p_ub - p0 are anti-parallel), every
+        linear constraint on them that holds at the worst cases holds at the nominal: the
+        nominal rate rows are redundant and left out (same feasible set, smaller KKT).
+        Private switch ``_DROP_IMPLIED`` (measured in benchmarks/run_all.py).
+        """
+        case = self.case
+        if not _DROP_IMPLIED or not (case == Case.PREDICTED or (
+                case == Case.CLOSED_LOOP and self.settings.bounded_updates)):
+            return False
+        d = self.worst_case_deltas()
+        if self.settings.worst_case == "vertices" or self.model.np == 1:
+            return bool(np.all(d.min(axis=0) <= 0) and np.all(d.max(axis=0) >= 0))
+        lo, hi = d[0], d[1]
+        if not (np.all(lo <= 0) and np.all(hi >= 0)):
+            return False
+        # anti-parallel: lo = -c hi for one c > 0
+        c = -lo @ hi / max(hi @ hi, 1e-300)
+        return bool(c > 0 and np.allclose(lo, -c * hi, rtol=1e-12, atol=0.0))
+
+    def _ipopt_options(self) -> dict:
+        sopts = dict(self.solver_options)
+        opts = {
+            "ipopt.print_level": int(sopts.pop("print_level", 0)),
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "error_on_fail": False,
+        }
+        case_opts = {}
+        for key, val in sopts.items():
+            head, _, rest = key.partition(".")
+            if head.startswith("case") and head[4:].isdigit() and rest:
+                # per-case IPOPT option "case<N>.<option>" (e.g. case1.mu_init), applied
+                # to that case only, after the common ones
+                if int(head[4:]) == int(self.case):
+                    case_opts[rest] = val
+                continue
+            opts[key if "." in key else f"ipopt.{key}"] = val
+        for key, val in case_opts.items():
+            if key == "print_level":
+                opts["ipopt.print_level"] = int(val)
+            else:
+                opts[key if "." in key else f"ipopt.{key}"] = val
+        return opts
+
+    def _structure_key(self, n_deltas: int, opts: dict) -> str:
+        """Hash of everything the NLP's expressions depend on (not bounds, scales, p0, P)."""
+        m, st = self.model, self.settings
+        hsh = hashlib.sha256()
+        x0s, xfs, tfs = ca.SX.sym("x0", m.nx), ca.SX.sym("xf", m.nx), ca.SX.sym("tf")
+        mayer = ca.Function("mayer", [x0s, xfs, tfs], [self.mayer(x0s, xfs, tfs)])
+        arr = lambda a: np.ascontiguousarray(np.asarray(a, float)).tobytes()  # noqa: E731
+        for part in (m.f.serialize(), mayer.serialize(), ca.__version__,
+                     repr((self.N, self.method, int(self.case), st.gain_lower, st.gain_upper,
+                           n_deltas, st.bounded_updates, st.gain_rate_limit, _RATE_FORM,
+                           self._nominal_rates_implied(),
+                           m.nx, m.nu, m.np, sorted(opts.items(), key=str)))):
+            hsh.update(str(part).encode())
+        for a in (self.weights, m.rate_lb, m.rate_ub, m.u_lb, m.u_ub,
+                  [] if st.terminal_weights is None else st.terminal_weights):
+            hsh.update(arr(a))
+            hsh.update(b"|")
+        return hsh.hexdigest()
+
+    def _declare(self):
+        """Decision variables, their bounds and scales (numbers only, no expressions)."""
         m, N, case = self.model, self.N, self.case
         nx, nu, npar = m.nx, m.nu, m.np
         hs = self.method == "hermite-simpson"
-        derivs = m.derivatives()
-        p0 = ca.DM(m.p0)
         xs = np.array([s.scale for s in m.states])
         us = np.array([c.scale for c in m.controls])
         dp = np.array([q.half_width for q in m.parameters])
@@ -186,8 +341,8 @@ class RobustOCP:
         K_scale = max(abs(self.settings.gain_lower), abs(self.settings.gain_upper), 1e-3)
 
         V = _Vars()
-        tf = V.add("tf", (1,), self.settings.tf_lower, self.settings.tf_upper,
-                   max(1.0, self.settings.tf_upper / 2))[0]
+        V.add("tf", (1,), self.settings.tf_lower, self.settings.tf_upper,
+              max(1.0, self.settings.tf_upper / 2))
         x_lb = np.tile(m.x_lb, (N + 1, 1))
         x_ub = np.tile(m.x_ub, (N + 1, 1))
         for i, s in enumerate(m.states):
@@ -195,28 +350,60 @@ class RobustOCP:
                 x_lb[0, i] = x_ub[0, i] = s.initial
             if s.final is not None:
                 x_lb[N, i] = x_ub[N, i] = s.final
-        X = V.add("x", (N + 1, nx), x_lb, x_ub, xs)
+        V.add("x", (N + 1, nx), x_lb, x_ub, xs)
         u_lb = np.tile(m.u_lb, (N + 1, 1))
         u_ub = np.tile(m.u_ub, (N + 1, 1))
         for j, c in enumerate(m.controls):
             if c.fixed is not None:   # nominal control held (e.g. wings level)
                 u_lb[:, j] = u_ub[:, j] = c.fixed
-        U = V.add("u", (N + 1, nu), u_lb, u_ub, us)
+        V.add("u", (N + 1, nu), u_lb, u_ub, us)
         if hs:
-            Xm = V.add("x_mid", (N, nx), np.tile(m.x_lb, (N, 1)), np.tile(m.x_ub, (N, 1)), xs)
+            V.add("x_mid", (N, nx), np.tile(m.x_lb, (N, 1)), np.tile(m.x_ub, (N, 1)), xs)
         if case.has_sensitivity:
             S_lb = np.full((N + 1, nx, npar), -np.inf)
             S_ub = np.full((N + 1, nx, npar), np.inf)
             S_lb[0] = S_ub[0] = 0.0                   # S(t0) = dx(t0)/dp = 0, (3)/(10)
-            S = V.add("S", (N + 1, nx, npar), S_lb, S_ub, S_scale)
+            V.add("S", (N + 1, nx, npar), S_lb, S_ub, S_scale)
             if hs:
-                Sm = V.add("S_mid", (N, nx, npar), -np.inf, np.inf, S_scale)
+                V.add("S_mid", (N, nx, npar), -np.inf, np.inf, S_scale)
         if case.has_gains:
             K_lb = np.full((N + 1, nu, nx), self.settings.gain_lower)
             K_ub = np.full((N + 1, nu, nx), self.settings.gain_upper)
             K_lb[:self.delay_nodes()] = K_ub[:self.delay_nodes()] = 0.0   # estimator-aware
-            K = V.add("K", (N + 1, nu, nx), K_lb, K_ub, K_scale)  # gain bounds (11)/(30)
-        z, lbz, ubz, zscale = V.vector()
+            V.add("K", (N + 1, nu, nx), K_lb, K_ub, K_scale)  # gain bounds (11)/(30)
+        _, lbz, ubz, zscale = V.vector()
+        return V, lbz, ubz, zscale, dict(xs=xs, us=us, S_scale=S_scale, K_scale=K_scale)
+
+    def _graph(self, V: _Vars, nz: int, n_deltas: int):
+        """The NLP's expressions, the constraint bounds before scaling and the row-scale
+        indices into :meth:`_scale_table`. Parameters: [p0, worst-case offsets, variable
+        scales, row scales]."""
+        m, N, case = self.model, self.N, self.case
+        nx, nu, npar = m.nx, m.nu, m.np
+        hs = self.method == "hermite-simpson"
+        derivs = m.derivatives()
+        # scale-table indices (see _scale_table)
+        xs = np.arange(nx)
+        us = nx + np.arange(nu)
+        S_scale = nx + nu + np.arange(nx * npar).reshape(nx, npar)
+        K_scale = nx + nu + nx * npar
+        z = ca.vertcat(*V.syms)
+        Pz = ca.SX.sym("zscale", nz)
+        zp = z * Pz                                   # physical values
+
+        def block(name):
+            sl, _ = V.slices[name]
+            return zp[sl.start:sl.stop]
+
+        tf = block("tf")[0]
+        X, U = block("x"), block("u")
+        Xm = block("x_mid") if hs else None
+        S = block("S") if case.has_sensitivity else None
+        Sm = block("S_mid") if (hs and case.has_sensitivity) else None
+        K = block("K") if case.has_gains else None
+        Pp = ca.SX.sym("params", npar * (1 + n_deltas))    # [p0, worst-case offsets]
+        p0 = Pp[:npar]
+        deltas = [Pp[npar * (1 + i):npar * (2 + i)] for i in range(n_deltas)]
 
         def row(M, k, width):
             return M[k * width:(k + 1) * width]
@@ -242,17 +429,22 @@ class RobustOCP:
             A = fx + fu @ Kmat if Kmat is not None else fx     # (9): f_x + f_u K_x
             return f, A @ Smat + fp
 
-        g, lbg, ubg = [], [], []
+        g, lbg, ubg, gidx = [], [], [], []
+        one = K_scale + 1
 
-        def constrain(expr, lo, hi, scale=1.0):
-            """Append lo <= expr <= hi, divided element-wise by a (broadcast) scale."""
+        def constrain(expr, lo, hi, scale=one):
+            """Append lo <= expr <= hi, to be divided element-wise by a (broadcast) scale,
+            given as indices into the scale table."""
             shape = expr.shape
-            col = lambda a: np.broadcast_to(np.asarray(a, float).reshape(  # noqa: E731
-                np.shape(a) if np.ndim(a) != 1 else (-1, 1)), shape).ravel(order="F")
-            sc = col(scale)
-            g.append(ca.vec(expr) / ca.DM(sc))
-            lbg.append(col(lo) / sc)
-            ubg.append(col(hi) / sc)
+
+            def col(a, dtype=float):
+                a = np.asarray(a, dtype)
+                return np.broadcast_to(a.reshape(np.shape(a) if np.ndim(a) != 1 else (-1, 1)),
+                                       shape).ravel(order="F")
+            g.append(ca.vec(expr))
+            gidx.append(col(scale, int))
+            lbg.append(col(lo))
+            ubg.append(col(hi))
 
         h = tf / N
         sens_cost = 0
@@ -266,6 +458,16 @@ class RobustOCP:
             f, Sd = rhs(xk(k), uk(k), Sk_, Kk_)
             node.append((f, Sd, Sk_, Kk_))
 
+        finite = np.isfinite(m.rate_lb) | np.isfinite(m.rate_ub)
+        ridx = np.flatnonzero(finite)
+
+        def rate_limit(dv):
+            """h r_lb <= dv <= h r_ub for the rate-limited controls (h = tf / N)."""
+            if _RATE_FORM == "ratio":     # one ranged row: N dv / tf in [r_lb, r_ub]
+                constrain(N * dv / tf, m.rate_lb[ridx], m.rate_ub[ridx], one)
+            else:                         # two one-sided rows, linear for fixed tf
+                constrain(dv - h * ca.DM(m.rate_ub[ridx]), -np.inf, 0, us[ridx])
+                constrain(dv - h * ca.DM(m.rate_lb[ridx]), 0, np.inf, us[ridx])
         for k in range(N):
             f0, Sd0, S0, K0 = node[k]
             f1, Sd1, S1, K1 = node[k + 1]
@@ -287,13 +489,11 @@ class RobustOCP:
                     constrain(Smid - (S0 + S1) / 2 - h / 8 * (Sd0 - Sd1), 0, 0, S_scale)
                     constrain(S1 - S0 - h / 6 * (Sd0 + 4 * Sdm + Sd1), 0, 0, S_scale)
                     sens_cost += h / 6 * (pen(S0) + 4 * pen(Smid) + pen(S1))
-            # control-rate limits between nodes (Table 2), initial controls free
+            # control-rate limits between nodes (Table 2), initial controls free; implied by
+            # the worst-case ones when the nominal is a convex combination of the worst cases
             du = uk(k + 1) - uk(k)
-            finite = np.isfinite(m.rate_lb) | np.isfinite(m.rate_ub)
-            if np.any(finite):
-                idx = np.flatnonzero(finite)
-                constrain(du[idx.tolist()] - h * ca.DM(m.rate_ub[idx]), -np.inf, 0, us[idx])
-                constrain(du[idx.tolist()] - h * ca.DM(m.rate_lb[idx]), 0, np.inf, us[idx])
+            if ridx.size and not self._nominal_rates_implied():
+                rate_limit(du[ridx.tolist()])
 
         if case.has_gains and self.settings.gain_rate_limit is not None:
             # gain-rate limit: |K_{k+1} - K_k| <= kdot_max h element-wise (real actuators
@@ -310,19 +510,14 @@ class RobustOCP:
             # gain G = K S interpolated linearly (Plan.update_gain), they hold between nodes.
             # For case 2 with bounded updates the same constraints bound the feedback (8)
             # for the predicted deviation S (p - p0) of the worst cases.
-            for delta in self.worst_case_deltas():
-                d = ca.DM(delta)
+            for d in deltas:
                 up = [uk(k) + node[k][3] @ node[k][2] @ d for k in range(N + 1)]
                 for k in range(N + 1):
                     constrain(up[k], m.u_lb, m.u_ub, us)
                 for k in range(N):
                     dup = up[k + 1] - up[k]
-                    idx = np.flatnonzero(np.isfinite(m.rate_lb) | np.isfinite(m.rate_ub))
-                    if idx.size:
-                        constrain(dup[idx.tolist()] - h * ca.DM(m.rate_ub[idx]), -np.inf, 0,
-                                  us[idx])
-                        constrain(dup[idx.tolist()] - h * ca.DM(m.rate_lb[idx]), 0, np.inf,
-                                  us[idx])
+                    if ridx.size:
+                        rate_limit(dup[ridx.tolist()])
 
         mayer = self.mayer(xk(0), xk(N), tf)
         if case.has_sensitivity and self.settings.terminal_weights is not None:
@@ -330,20 +525,12 @@ class RobustOCP:
             Wf = ca.DM(np.asarray(self.settings.terminal_weights, float).reshape(nx, npar))
             sens_cost = sens_cost + ca.sum1(ca.sum2(Wf * Sk(N) ** 2))
         J = mayer + (sens_cost if case.has_sensitivity else 0)
-        gvec = ca.vertcat(*g)
-        nlp = {"x": z, "f": J, "g": gvec}
-        opts = {
-            "ipopt.print_level": int(self.solver_options.pop("print_level", 0)),
-            "print_time": False,
-            "ipopt.sb": "yes",
-            "error_on_fail": False,
-        }
-        for key, val in self.solver_options.items():
-            opts[key if "." in key else f"ipopt.{key}"] = val
-        solver = ca.nlpsol(f"robust_ocp_case{int(case)}", "ipopt", nlp, opts)
-        terms = ca.Function("terms", [z], [mayer, sens_cost if case.has_sensitivity else 0])
-        return _Built(solver, V, lbz, ubz, zscale, np.concatenate(lbg), np.concatenate(ubg),
-                      terms)
+        gidx = np.concatenate(gidx)
+        Pg = ca.SX.sym("gscale", len(gidx))
+        P = ca.vertcat(Pp, Pz, Pg)
+        nlp = {"x": z, "p": P, "f": J, "g": ca.vertcat(*g) / Pg}
+        terms = ca.Function("terms", [z, P], [mayer, sens_cost if case.has_sensitivity else 0])
+        return nlp, np.concatenate(lbg), np.concatenate(ubg), gidx, terms
 
     def fix_initial_control(self, u0) -> None:
         """Fix U_0 (normally free) to ``u0``: a re-plan continues from the applied control,
@@ -444,20 +631,90 @@ class RobustOCP:
             guess = self.guess_from_plan(guess)
         guess = self._complete_guess(guess)
         z0 = np.clip(b.vars.pack(guess, b.zscale), b.lbz, b.ubz)
-        t0 = time.perf_counter()
-        sol = b.solver(x0=z0, lbx=b.lbz, ubx=b.ubz, lbg=b.lbg, ubg=b.ubg)
-        wall = time.perf_counter() - t0
-        st = b.solver.stats()
+        return self._run(b.solver, z0)
+
+    def _run(self, solver: ca.Function, z0: np.ndarray, lam_x0=None, lam_g0=None) -> Plan:
+        b = self._built
+        args = dict(x0=z0, lbx=b.lbz, ubx=b.ubz, lbg=b.lbg, ubg=b.ubg, p=b.params)
+        if lam_x0 is not None:
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        with b.shared.lock:           # one IPOPT instance per structure: one solve at a time
+            t0 = time.perf_counter()
+            sol = solver(**args)
+            wall = time.perf_counter() - t0
+            st = solver.stats()
         status = st.get("return_status", "unknown")
         iters = int(st.get("iter_count", -1))
         if status not in _SUCCESS:
             raise SolveError(f"case {int(self.case)} OCP did not converge", status, iters, wall)
         zopt = np.array(sol["x"]).ravel()
+        # primal-dual solution, kept for a warm re-solve (resolve)
+        self._last = {"z": zopt, "lam_x": np.array(sol["lam_x"]).ravel(),
+                      "lam_g": np.array(sol["lam_g"]).ravel()}
         vals = b.vars.unpack(zopt, b.zscale)
-        mayer, sens = (float(v) for v in b.terms(zopt))
+        mayer, sens = (float(v) for v in b.terms(zopt, b.params))
         stats = SolverStats(status=status, iterations=iters, solve_time_s=wall,
                             success=True)
         return self._make_plan(vals, mayer, sens, stats)
+
+    # ------------------------------------------------------------- re-solve
+    def warm_solver(self) -> ca.Function:
+        """The IPOPT instance of :meth:`resolve` (built on first use, shared like the
+        cold one by every OCP of the same structure)."""
+        sh = self._built.shared
+        if sh.warm_solver is None:
+            opts = dict(sh.opts)
+            for key, val in WARM_START_OPTIONS.items():
+                opts[f"ipopt.{key}"] = val
+            solver = ca.nlpsol(f"robust_ocp_case{int(self.case)}_warm", "ipopt", sh.nlp, opts)
+            with _CACHE_LOCK:
+                if sh.warm_solver is None:
+                    sh.warm_solver = solver
+        return sh.warm_solver
+
+    def resolve(self, x0=None, parameters=None, u0=None, guess=None) -> Plan:
+        """Re-solve after the initial state or the parameter estimate changed, warm-started
+        from this OCP's previous primal-dual solution (IPOPT ``warm_start_init_point``).
+
+        ``x0``: new initial state (every state's initial value fixed to it, bounds relaxed
+        to contain it, as :meth:`Model.with_initial_state`); ``parameters``: new list of
+        :class:`~.model.Parameter` (nominal p0 and interval P, e.g. the estimate and its
+        confidence, see :func:`~.replan.shrunk_parameters`); ``u0``: fix the initial
+        control (:meth:`fix_initial_control`); ``guess``: a primal guess (Plan or dict)
+        instead of the previous solution (multipliers are still the previous ones).
+        The NLP is not rebuilt: only bounds and parameters change (the variable and row
+        scales stay those of this OCP). A changed model resets the bounds, so pass ``u0``
+        again if the initial control was fixed. Without a previous solve this is
+        :meth:`solve`.
+        """
+        last = self._last
+        model = self.model
+        if x0 is not None:
+            model = model.with_initial_state(x0)
+        if parameters is not None:
+            model = model.with_parameters(parameters)
+        if model is not self.model:
+            V, lbz, ubz, _, _ = _rebound(self, model)
+            b = self._built
+            if V.slices != b.vars.slices:
+                raise ValueError("resolve: the new model changes the NLP's layout")
+            self.model = model
+            b.lbz, b.ubz = lbz, ubz
+            b.params = np.concatenate([model.p0, self.worst_case_deltas().ravel(), b.zscale,
+                                       b.gscale])
+        if u0 is not None:
+            self.fix_initial_control(u0)
+        if last is None:
+            return self.solve(guess)
+        b = self._built
+        if guess is None:
+            z0 = last["z"]
+        else:
+            if isinstance(guess, Plan):
+                guess = self.guess_from_plan(guess)
+            z0 = b.vars.pack(self._complete_guess(guess), b.zscale)
+        z0 = np.clip(z0, b.lbz, b.ubz)
+        return self._run(self.warm_solver(), z0, last["lam_x"], last["lam_g"])
 
     def _make_plan(self, vals, mayer, sens, stats) -> Plan:
         m, N = self.model, self.N
@@ -498,6 +755,21 @@ class RobustOCP:
             parameter_names=m.parameter_names, p0=m.p0, p_lb=m.p_lb, p_ub=m.p_ub,
             cost={"total": mayer + sens, "mayer": mayer, "sensitivity": sens},
             stats=stats, **mid)
+
+
+def _rebound(ocp: "RobustOCP", model: Model):
+    """Variable bounds of ``ocp`` for another model of the same structure (scales kept:
+    they are part of the NLP's expressions)."""
+    saved = ocp.model
+    ocp.model = model
+    try:
+        V, lbz, ubz, zscale, sc = ocp._declare()
+    finally:
+        ocp.model = saved
+    b = ocp._built
+    lbz = lbz * zscale / b.zscale     # re-scale the bounds with the built scales
+    ubz = ubz * zscale / b.zscale
+    return V, lbz, ubz, b.zscale, sc
 
 
 def discrete_sensitivity(model: Model, t, X, U, K=None) -> np.ndarray:

@@ -1,0 +1,445 @@
+#!/usr/bin/env python3
+"""The performance benchmark suite (issue 5): one command, a table of medians, JSON.
+
+    OPENBLAS_NUM_THREADS=1 /work/venv/bin/python benchmarks/run_all.py [--repeats 3]
+        [--nodes 50 100 200 400] [--sections solves np weights levers replan control rockit]
+        [--json benchmarks/results/run_all.json]
+
+Sections:
+
+* ``solves``: each case 0-3 at each N, cold: case 0 from the default guess, cases 1-3
+  from case 0's plan (the shipped strategy). ``solve`` is the IPOPT call (wall, and
+  CPU time of this process, which the other users of the machine disturb less),
+  ``build`` the NLP construction (first in the process, then from the in-process
+  structure cache), ``total`` = build + solve of case 0 + build + solve of case k with
+  an empty cache ("from nothing" in a fresh process);
+* ``np``: np = 1, 2, 3 uncertain parameters (CD0; + m; + Tmax: config/uav_climb_np3.yaml);
+* ``weights``: the number of penalized sensitivities (x; x, h; x, h, V);
+* ``levers``: IPOPT / formulation variants at N = 100 against the reference;
+* ``replan``: case 3 re-solved after the CD0 estimate or the initial state changed,
+  warm (primal-dual, :meth:`RobustOCP.resolve`) and cold, and core.replan.replan_remaining;
+* ``control``: control_update vs fast_control_update vs TrackingController.step per call;
+* ``rockit``: the same problem in rockit (cases 0, 1; benchmarks/bench_rockit.py),
+  our time / rockit's time.
+
+Every row carries the 1-minute load average when it was measured (``load``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from robust_traj_ros.core import ocp as ocp_mod  # noqa: E402
+from robust_traj_ros.core.config import load_problem, problem_from_dict  # noqa: E402
+from robust_traj_ros.core.ocp import Case, RobustOCP, SolveError, clear_build_cache  # noqa: E402
+
+CONFIG = HERE.parent / "config"
+
+
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def med(v):
+    return statistics.median(v) if v else float("nan")
+
+
+def timed(fn):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def solve_row(problem, settings, case, base, repeats, label="", solver_options=None,
+              total=True):
+    """Median solve of one case (cases 1-3 from ``base``, case 0 cold)."""
+    m = problem.model
+    row = {"label": label, "N": settings.nodes, "case": int(case), "load_start": load()}
+    if total:   # from nothing: empty structure cache, build + solve case 0 (+ case k)
+        clear_build_cache()
+        o0, b0, _ = timed(lambda: RobustOCP(m, settings, 0, solver_options=solver_options))
+        p0, s0, _ = timed(lambda: o0.solve())
+        tot = b0 + s0
+        if case != 0:
+            ok, bk, _ = timed(lambda: RobustOCP(m, settings, case, solver_options=solver_options))
+            _, sk, _ = timed(lambda: ok.solve(p0))
+            tot += bk + sk
+            row["build_first_s"] = bk
+        else:
+            row["build_first_s"] = b0
+        row["total_from_nothing_s"] = tot
+    walls, cpus, builds, plan = [], [], [], None
+    try:
+        for _ in range(repeats):
+            o, b, _ = timed(lambda: RobustOCP(m, settings, case, solver_options=solver_options))
+            builds.append(b)
+            plan, w, c = timed(lambda: o.solve(None if case == 0 else base))
+            walls.append(plan.stats.solve_time_s)
+            cpus.append(c)
+    except SolveError as e:
+        row.update(status=e.status, iterations=e.iterations, solve_s=e.solve_time_s,
+                   load=load())
+        return row, None
+    it = plan.stats.iterations
+    row.update(status=plan.stats.status, iterations=it, solve_s=med(walls), cpu_s=med(cpus),
+               per_iter_ms=1e3 * med(walls) / max(it, 1), build_cached_s=med(builds),
+               tf=plan.tf, cost=plan.cost["total"], load=load())
+    return row, plan
+
+
+def section_solves(problem, nodes, repeats, out):
+    rows = []
+    for N in nodes:
+        st = problem.ocp.with_(nodes=N)
+        base = RobustOCP(problem.model, st, 0).solve()
+        for case in Case:
+            r, _ = solve_row(problem, st, case, base, repeats)
+            rows.append(r)
+            print(fmt_solve(r), flush=True)
+    out["solves"] = rows
+
+
+def np_problems():
+    import yaml  # noqa: PLC0415
+    raw3 = yaml.safe_load((CONFIG / "uav_climb_np3.yaml").read_text())
+    raw2 = json.loads(json.dumps(raw3))
+    del raw2["uncertain"]["Tmax"]
+    raw2["name"] = "uav_climb_np2"
+    return {1: load_problem(CONFIG / "uav_climb.yaml"),
+            2: problem_from_dict(raw2, "np2 (m, CD0)"),
+            3: load_problem(CONFIG / "uav_climb_np3.yaml")}
+
+
+def section_np(repeats, out, N=100):
+    rows = []
+    for npar, pb in np_problems().items():
+        st = pb.ocp.with_(nodes=N)
+        base = RobustOCP(pb.model, st, 0).solve()
+        for case in (1, 2, 3):
+            r, _ = solve_row(pb, st, case, base, repeats, label=f"np={npar}", total=False)
+            r["np"] = npar
+            rows.append(r)
+            print(fmt_solve(r), flush=True)
+    out["np"] = rows
+
+
+def section_weights(problem, repeats, out, N=100):
+    rows = []
+    names = problem.model.state_names
+    st0 = problem.ocp.with_(nodes=N)
+    base = RobustOCP(problem.model, st0, 0).solve()
+    # the same weight per unit of predicted deviation over P: w (S * half width)^2
+    sets = {"x": {"x": 2e-6}, "x,h": {"x": 2e-6, "h": 2e-6},
+            "x,h,V": {"x": 2e-6, "h": 2e-6, "V": 2e-6 * 25}}
+    for label, ws in sets.items():
+        w = np.zeros((problem.model.nx, problem.model.np))
+        for s, v in ws.items():
+            w[names.index(s), 0] = v
+        st = st0.with_(weights=w)
+        for case in (1, 2, 3):
+            r, _ = solve_row(problem, st, case, base, repeats, label=f"w on {label}",
+                             total=False)
+            r["penalized"] = len(ws)
+            rows.append(r)
+            print(fmt_solve(r), flush=True)
+    out["weights"] = rows
+
+
+LEVERS = {
+    "reference (config)": {},
+    "mu_init 0.1": {"mu_init": 0.1},
+    "mu_init 1e-2": {"mu_init": 1e-2},
+    "mu_strategy adaptive": {"mu_strategy": "adaptive"},
+    "MUMPS AMD ordering": {"mumps_pivot_order": 0},
+    "MUMPS PORD ordering": {"mumps_pivot_order": 4},
+    "MUMPS no scaling": {"mumps_permuting_scaling": 0, "mumps_scaling": 0},
+    "tol 1e-6": {"tol": 1e-6},
+}
+
+
+def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
+                                                         "uav_climb_wings_level.yaml")):
+    rows = []
+    for cfg in configs:
+        pb = load_problem(CONFIG / cfg)
+        st = pb.ocp.with_(nodes=N)
+        base = RobustOCP(pb.model, st, 0).solve()
+        ref = {}
+        for label, opts in LEVERS.items():
+            for case in Case:
+                r, plan = solve_row(pb, st, case, base, repeats, label=label,
+                                    solver_options=opts, total=False)
+                r["config"] = cfg
+                if label.startswith("reference"):
+                    ref[int(case)] = r
+                elif "tf" in r and int(case) in ref:
+                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
+                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
+                                          / ref[int(case)]["cost"])
+                rows.append(r)
+                print(cfg, fmt_solve(r), flush=True)
+        # formulation lever: rate limits as one ranged row N du / tf (private switch)
+        ocp_mod._RATE_FORM = "ratio"
+        try:
+            for case in Case:
+                r, _ = solve_row(pb, st, case, base, repeats, label="rate rows N du/tf",
+                                 total=False)
+                r["config"] = cfg
+                if "tf" in r:
+                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
+                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
+                                          / ref[int(case)]["cost"])
+                rows.append(r)
+                print(cfg, fmt_solve(r), flush=True)
+        finally:
+            ocp_mod._RATE_FORM = "split"
+    # exact vs limited-memory Hessian (case 0, 1 only: case 3 takes ~2850 iterations)
+    pb = load_problem(CONFIG / "uav_climb.yaml")
+    st = pb.ocp.with_(nodes=N)
+    base = RobustOCP(pb.model, st, 0).solve()
+    for case in (0, 1):
+        r, _ = solve_row(pb, st, case, base, 1, label="limited-memory Hessian",
+                         solver_options={"hessian_approximation": "limited-memory",
+                                         "max_iter": 1000}, total=False)
+        r["config"] = "uav_climb.yaml"
+        rows.append(r)
+        print(fmt_solve(r), flush=True)
+    out["levers"] = rows
+
+
+def section_replan(problem, repeats, out, N=100):
+    from robust_traj_ros.core.replan import replan_remaining, shrunk_parameters  # noqa: PLC0415
+    from robust_traj_ros.core.simulate import simulate  # noqa: PLC0415
+
+    m = problem.model
+    st = problem.ocp.with_(nodes=N)
+    base = RobustOCP(m, st, 0).solve()
+    o = RobustOCP(m, st, 3)
+    plan3 = o.solve(base)
+    _, wbuild, _ = timed(o.warm_solver)
+    last = dict(o._last)
+    x0 = plan3.x[0].copy()
+    scen = {
+        "CD0 estimate +10 %, P shrunk to +-3 sigma": dict(
+            parameters=shrunk_parameters(m, [0.0165], [0.0005])),
+        "CD0 estimate -10 %, P shrunk to +-3 sigma": dict(
+            parameters=shrunk_parameters(m, [0.0135], [0.0005])),
+        "initial state h +0.5 m, V -0.2 m/s": dict(x0=x0 + np.array([0, 0, 0.5, 0, 0, -0.2])),
+        "unchanged (re-solve)": {},
+    }
+    rows = []
+    for label, kw in scen.items():
+        walls, cpus, its = [], [], []
+        for _ in range(repeats):
+            ow = RobustOCP(m, st, 3)
+            ow._last = dict(last)
+            pw, _, c = timed(lambda: ow.resolve(**kw))
+            walls.append(pw.stats.solve_time_s)
+            cpus.append(c)
+            its.append(pw.stats.iterations)
+        mm = m
+        if "x0" in kw:
+            mm = mm.with_initial_state(kw["x0"])
+        if "parameters" in kw:
+            mm = mm.with_parameters(kw["parameters"])
+        oc = RobustOCP(mm, st, 3)
+        pc, _, cc = timed(lambda: oc.solve(plan3))
+        r = {"label": label, "N": N, "warm_iterations": int(med(its)), "warm_solve_s": med(walls),
+             "warm_cpu_s": med(cpus), "warm_tf": pw.tf, "warm_cost": pw.cost["total"],
+             "cold_iterations": pc.stats.iterations, "cold_solve_s": pc.stats.solve_time_s,
+             "cold_cpu_s": cc, "cold_tf": pc.tf, "cold_cost": pc.cost["total"],
+             "tf_rel_diff": abs(pw.tf - pc.tf) / pc.tf,
+             "cost_rel_diff": abs(pw.cost["total"] - pc.cost["total"]) / pc.cost["total"],
+             "warm_solver_build_s": wbuild, "load": load()}
+        rows.append(r)
+        print(f"replan {label:45s} warm {r['warm_iterations']:3d} it {r['warm_solve_s']:.3f} s"
+              f" | cold {r['cold_iterations']:3d} it {r['cold_solve_s']:.3f} s"
+              f" | tf rel {r['tf_rel_diff']:.1e} load {r['load']}", flush=True)
+    # core.replan.replan_remaining mid-flight (t = 3 s, CD0 = 0.0165 true, estimate known)
+    sim = simulate(plan3, m, np.array([[0.0165]]))
+    k = int(np.argmin(np.abs(sim.t - 3.0)))
+    fst = problem.ocp.with_(nodes=N)
+    for label, clear in (("replan_remaining (new structure: build + solve)", True),
+                         ("replan_remaining (structure cached)", False)):
+        if clear:
+            clear_build_cache()
+        new, w, c = timed(lambda: replan_remaining(m, fst, 3, plan3, 3.0, sim.x[0, k],
+                                                   [0.0165], [0.0005]))
+        r = {"label": label, "N": new.N, "warm_iterations": new.stats.iterations,
+             "warm_solve_s": new.stats.solve_time_s, "total_s": w, "cpu_s": c, "load": load()}
+        rows.append(r)
+        print(f"replan {label:45s} {new.stats.iterations:3d} it solve {new.stats.solve_time_s:.3f}"
+              f" s, total {w:.3f} s (N = {new.N}) load {r['load']}", flush=True)
+    out["replan"] = rows
+
+
+def section_control(problem, out, n=20000):
+    from robust_traj_ros.core.fast_control import fast_control_update  # noqa: PLC0415
+    from robust_traj_ros.core.simulate import control_update  # noqa: PLC0415
+    from robust_traj_ros.core.tracking import TrackingController  # noqa: PLC0415
+
+    m = problem.model
+    base = RobustOCP(m, problem.ocp, 0).solve()
+    plan = RobustOCP(m, problem.ocp, 3).solve(base)
+    xs = plan.state(np.linspace(0, plan.tf, 977)) + 0.01
+    pe = np.array([[0.016]])
+
+    def per_call(fn):
+        reps = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for i in range(n):
+                fn(i)
+            reps.append((time.perf_counter() - t0) / n * 1e6)
+        return med(reps)
+
+    def tick(c, i):
+        """50 Hz ticks inside the plan: the reference restarts every 400 ticks (8 s)."""
+        if i % 400 == 0:
+            c.set_reference(plan, 0.02 * i)
+        return c.step(0.02 * i, xs[i % 977], None, [0.016], None)
+
+    rows = []
+    for law in ("predicted", "feedback", "open_loop"):
+        a = per_call(lambda i: control_update(plan, law, (0.02 * i) % plan.tf, x=xs[i % 977][None],
+                                              p_est=pe, lead=0.01))
+        b = per_call(lambda i: fast_control_update(plan, law, (0.02 * i) % plan.tf,
+                                                   x=xs[i % 977][None], p_est=pe, lead=0.01))
+        c = TrackingController(m, mode=law, lead=0.01, state_timeout=1e9)
+        s = per_call(lambda i: tick(c, i))
+        r = {"law": law, "control_update_us": a, "fast_control_update_us": b,
+             "step_us": s, "load": load()}
+        # the step with the fast update swapped in (what tracking.py would do)
+        import robust_traj_ros.core.tracking as trk  # noqa: PLC0415
+        orig = trk.control_update
+        trk.control_update = fast_control_update
+        try:
+            c = TrackingController(m, mode=law, lead=0.01, state_timeout=1e9)
+            r["step_with_fast_update_us"] = per_call(lambda i: tick(c, i))
+        finally:
+            trk.control_update = orig
+        rows.append(r)
+        print(f"control {law:10s} control_update {a:7.1f} us  fast {b:6.1f} us  step {s:7.1f} us"
+              f"  step+fast {r['step_with_fast_update_us']:7.1f} us  load {r['load']}", flush=True)
+    out["control"] = rows
+
+
+TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # recommended for uav_climb.yaml
+
+
+def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
+    """Ours vs rockit with the config's IPOPT options, and with the tuned ones (both)."""
+    rows = []
+    for label, pb in (("config", problem),
+                      ("tuned", problem.with_ocp(solver={**problem.ocp.solver, **TUNED}))):
+        rows += _rockit_rows(pb, repeats, nodes, expand, label)
+    out["rockit"] = rows
+
+
+def _rockit_rows(problem, repeats, nodes, expand, label):
+    import bench_rockit  # noqa: PLC0415
+    rows = []
+    for N in nodes:
+        st = problem.ocp.with_(nodes=N)
+        o0 = RobustOCP(problem.model, st, 0)
+        g0 = o0.default_guess()
+        ours0, _ = solve_row(problem, st, 0, None, repeats, total=False)
+        plan0 = o0.solve()
+        o1 = RobustOCP(problem.model, st, 1)
+        g1 = o1._complete_guess(o1.guess_from_plan(plan0))
+        ours1, _ = solve_row(problem, st, 1, plan0, repeats, total=False)
+        for ex in expand:
+            for case, g, ours in ((0, g0, ours0), (1, g1, ours1)):
+                r = bench_rockit.solve_rockit(problem, N, case, g, repeats, expand=ex)
+                r.update(options=label, ours_solve_s=ours["solve_s"], ours_cpu_s=ours["cpu_s"],
+                         ours_iterations=ours["iterations"], ours_tf=ours["tf"],
+                         ratio_wall=ours["solve_s"] / r["solve_s"],
+                         ratio_cpu=ours["cpu_s"] / r["cpu_s"], load=load())
+                rows.append(r)
+                print(f"rockit [{label}] N={N} case {case} expand={ex}: "
+                      f"rockit {r['solve_s']:.3f} s "
+                      f"{r['iterations']} it (tf {r['tf']:.4f}) | ours {ours['solve_s']:.3f} s "
+                      f"{ours['iterations']} it (tf {ours['tf']:.4f}) | ours/rockit "
+                      f"{r['ratio_wall']:.2f} (cpu {r['ratio_cpu']:.2f}) load {r['load']}",
+                      flush=True)
+    return rows
+
+
+def fmt_solve(r):
+    if "cpu_s" not in r:
+        return (f"{r.get('label', ''):24s} N={r['N']:4d} case {r['case']} FAILED "
+                f"{r.get('status')} ({r.get('iterations')} it)")
+    tot = r.get("total_from_nothing_s")
+    return (f"{r.get('label', ''):24s} N={r['N']:4d} case {r['case']} it {r['iterations']:4d} "
+            f"solve {r['solve_s']:7.3f} s cpu {r['cpu_s']:7.3f} s {r['per_iter_ms']:6.2f} ms/it "
+            f"build {r['build_cached_s']:6.3f} s"
+            + (f" (first {r['build_first_s']:.2f} s) total {tot:6.2f} s" if tot else "")
+            + f" tf {r['tf']:.6f} J {r['cost']:.6f} load {r['load']}")
+
+
+def machine():
+    import casadi  # noqa: PLC0415
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "casadi": casadi.__version__, "nproc": os.cpu_count(),
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--sections", nargs="+",
+                    default=["solves", "np", "weights", "levers", "replan", "control",
+                             "rockit"])
+    ap.add_argument("--rockit-expanded-only", action="store_true",
+                    help="skip rockit's default MX variant (its build takes minutes)")
+    ap.add_argument("--lever-repeats", type=int, default=1,
+                    help="repeats of each lever variant (default 1: many variants)")
+    ap.add_argument("--json", default=str(HERE / "results" / "run_all.json"))
+    args = ap.parse_args(argv)
+    problem = load_problem(CONFIG / "uav_climb.yaml")
+    out = {"machine": machine(), "repeats": args.repeats, "started": time.ctime(),
+           "load_start": os.getloadavg()}
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for sec in args.sections:
+        t0 = time.perf_counter()
+        if sec == "solves":
+            section_solves(problem, args.nodes, args.repeats, out)
+        elif sec == "np":
+            section_np(args.repeats, out)
+        elif sec == "weights":
+            section_weights(problem, args.repeats, out)
+        elif sec == "levers":
+            section_levers(problem, args.lever_repeats, out)
+        elif sec == "replan":
+            section_replan(problem, args.repeats, out)
+        elif sec == "control":
+            section_control(problem, out)
+        elif sec == "rockit":
+            section_rockit(problem, args.repeats, out,
+                           expand=(True,) if args.rockit_expanded_only else (True, False))
+        else:
+            raise SystemExit(f"unknown section {sec!r}")
+        print(f"[{sec}: {time.perf_counter() - t0:.0f} s]", file=sys.stderr, flush=True)
+        out["load_end"] = os.getloadavg()
+        path.write_text(json.dumps(out, indent=2, default=float))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,70 @@
+# Benchmark variant of uav_climb.yaml: np = 3 uncertain parameters (m, Tmax, CD0).
+# Only S_x/dCD0 is penalized, as in the shipped config; (14),(15) at p_lb and p_ub.
+# Angles are in degrees here (deg, deg/s) and converted to radians on load.
+# Every number of the problem lives in this file; loading validates each field.
+format: robust_traj_ros/problem/1
+name: uav_climb_np3
+model: fixed_wing_point_mass
+
+constants:            # Table 1 (SI units)
+  m: 6.0              # kg
+  g: 9.81             # m/s^2
+  rho: 1.225          # kg/m^3
+  Tmax: 70.632        # N
+  S: 0.7              # m^2
+  CD0: 0.015          # -   (nominal; uncertain below)
+  k: 0.02             # -
+
+uncertain:            # p, nominal p0 and interval P (spec section 4: CD0 +-30 %)
+  m:    {nominal: 6.0, lower: 5.7, upper: 6.3, unit: kg}         # +-5 %
+  Tmax: {nominal: 70.632, lower: 67.1, upper: 74.164, unit: N}  # +-5 %
+  CD0:  {nominal: 0.015, lower: 0.0105, upper: 0.0195, unit: "-"}
+
+states:               # Table 2; initial/final: a number or "free"
+  x:     {unit: m,   lower: 0,   upper: .inf, initial: 0,  final: free, scale: 100}
+  y:     {unit: m,   lower: 0,   upper: .inf, initial: 0,  final: free, scale: 10}
+  h:     {unit: m,   lower: 0,   upper: .inf, initial: 30, final: 100,  scale: 100}
+  chi:   {unit: deg, lower: -60, upper: 60,   initial: 0,  final: 0,    scale: 30}
+  gamma: {unit: deg, lower: -30, upper: 30,   initial: 0,  final: 0,    scale: 30}
+  V:     {unit: m/s, lower: 0,   upper: 20,   initial: 17, final: 17,   scale: 20}
+
+controls:             # Table 2; rate limits per second; initial controls are free
+  C_L:     {unit: "-", lower: 0,   upper: 1,  rate: [-0.1, 0.1], scale: 1}
+  mu:      {unit: deg, lower: -30, upper: 30, rate: [-30, 30],   scale: 30}
+  delta_T: {unit: "-", lower: 0,   upper: 1,  rate: [-0.1, 0.1], scale: 1}
+
+final_time: {lower: 1.0, upper: 10.0, guess: 9.0}   # s, tf <= 10 s
+
+ocp:
+  nodes: 100                     # N collocation intervals
+  method: trapezoidal            # trapezoidal (article) | hermite-simpson
+  # w_ij of cost (1): state -> parameter -> weight [1/(unit_x/unit_p)^2/s]
+  sensitivity_weights:
+    x: {CD0: 2.0e-6}
+  gain_bounds: {lower: -0.5, upper: 0.5}   # (30), element-wise on K(t)
+  worst_case: bounds             # (14),(15) at p_lb and p_ub | vertices (all box corners)
+
+solver:
+  max_iter: 3000
+  tol: 1.0e-8
+  acceptable_tol: 1.0e-6
+  print_level: 0
+  mu_init: 1.0e-3       # warm starts (cases 1-3 start from case 0) need a small barrier; also robust cold
+
+validation:                      # spec section 6
+  sim_dt: 0.001                  # s, fixed-step RK4 of the independent simulation
+  monte_carlo_samples: 20
+  seed: 1
+  estimate_error: 0.05           # case 3 fed an estimate off by 5 % of CD0
+
+flight:                          # the flown system (robust-traj stress / fly, the nodes)
+  bounded_updates: true          # worst-case update constraints (14),(15) on case 2 too
+  gain_rate_limit: 0.5           # |dK/dt| <= 0.5 per second, element-wise
+  update_delay: 1.5              # s: gains zero until the CD0 estimate has converged
+  rate_hz: 50                    # controller rate, sample and hold
+  hold_compensation: true        # reference and update taken at the middle of the hold
+  estimate_weighting: none       # none | shrink (confidence-weighted estimate)
+  terminal_weights:              # robust end state: wf_ij S_ij(tf)^2 added to the cost
+    h: {CD0: 1.0e-6}
+    chi: {CD0: 1.0e-3}
+    gamma: {CD0: 1.0e-3}

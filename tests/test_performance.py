@@ -1,0 +1,195 @@
+"""Correctness of the speed levers (issue 5). No wall-clock asserts: each lever must give
+the same plan (tf, cost) as the reference formulation; the timings are in
+benchmarks/run_all.py and docs/performance.md."""
+
+import numpy as np
+import pytest
+
+from robust_traj_ros.core import ocp as ocp_mod
+from robust_traj_ros.core.fast_control import PlanTables, fast_control_update
+from robust_traj_ros.core.ocp import RobustOCP, clear_build_cache
+from robust_traj_ros.core.replan import shrunk_parameters
+from robust_traj_ros.core.simulate import control_update
+
+N = 30
+REL = 1e-6
+
+
+def same(a, b, rel=REL):
+    assert a.tf == pytest.approx(b.tf, rel=rel)
+    assert a.cost["total"] == pytest.approx(b.cost["total"], rel=rel)
+    assert a.cost["sensitivity"] == pytest.approx(b.cost["sensitivity"], rel=max(rel, 1e-4),
+                                                  abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def small(problem):
+    st = problem.ocp.with_(nodes=N)
+    plans = {0: RobustOCP(problem.model, st, 0).solve()}
+    for c in (1, 2, 3):
+        plans[c] = RobustOCP(problem.model, st, c).solve(plans[0])
+    return st, plans
+
+
+# ------------------------------------------------------------ structure cache
+def test_cached_build_is_the_same_solver_and_the_same_plan(problem, small):
+    st, plans = small
+    a = RobustOCP(problem.model, st, 3)
+    b = RobustOCP(problem.model, st, 3)
+    assert a._built.shared is b._built.shared              # built once
+    assert a._built.lbz is not b._built.lbz               # bounds are per instance
+    clear_build_cache()
+    c = RobustOCP(problem.model, st, 3)
+    assert c._built.shared is not a._built.shared
+    pa, pc = a.solve(plans[0]), c.solve(plans[0])
+    assert pa.tf == pc.tf and pa.cost == pc.cost            # bit-identical
+    np.testing.assert_array_equal(pa.K, pc.K)
+
+
+def test_cache_is_bounded_lru_and_can_be_turned_off(problem, small, monkeypatch):
+    st, _ = small
+    m = problem.model
+    clear_build_cache()
+    monkeypatch.setattr(ocp_mod, "_SHARED_CACHE_MAX", 2)
+    a = RobustOCP(m, st, 0)._built.shared
+    b = RobustOCP(m, st, 1)._built.shared
+    assert RobustOCP(m, st, 0)._built.shared is a          # hit: 0 becomes most recent
+    RobustOCP(m, st, 2)                                    # evicts 1, the least recent
+    assert RobustOCP(m, st, 0)._built.shared is a
+    assert RobustOCP(m, st, 1)._built.shared is not b
+    monkeypatch.setattr(ocp_mod, "_SHARED_CACHE_MAX", 0)
+    clear_build_cache()
+    assert RobustOCP(m, st, 0)._built.shared is not RobustOCP(m, st, 0)._built.shared
+    assert not ocp_mod._SHARED_CACHE
+
+
+def test_cache_key_separates_structures_and_shares_bounds_only_changes(problem, small):
+    st, _ = small
+    m = problem.model
+    base = RobustOCP(m, st, 3)._built
+    w = np.array(st.weights) * 2
+    assert RobustOCP(m, st.with_(weights=w), 3)._built.shared is not base.shared
+    assert RobustOCP(m, st, 2)._built.shared is not base.shared
+    assert RobustOCP(m, st.with_(nodes=N + 1), 3)._built.shared is not base.shared
+    # another initial state, final time limit or p0: bounds / parameters, same NLP
+    m2 = m.with_initial_state([0, 0, 31, 0, 0, 17]).with_parameters(
+        shrunk_parameters(m, [0.016], [0.001]))
+    same_S_scale = m.with_initial_state([0, 0, 31, 0, 0, 17])
+    assert RobustOCP(same_S_scale, st, 3)._built.shared is base.shared
+    assert RobustOCP(m2, st.with_(tf_upper=st.tf_upper), 3)._built.params[0] == \
+        pytest.approx(0.016)
+
+
+def test_parameter_change_through_the_cache_equals_a_fresh_build(problem, small):
+    """p0 and the worst-case offsets are NLP parameters: a cache hit with other values
+    solves the same problem as a build from scratch."""
+    st, plans = small
+    m = problem.model
+    RobustOCP(m, st, 3)                                    # populate the cache
+    m2 = m.with_parameters(shrunk_parameters(m, [0.0165], [0.001]))
+    hit = RobustOCP(m2, st, 3)
+    p_hit = hit.solve(plans[3])
+    clear_build_cache()
+    p_new = RobustOCP(m2, st, 3).solve(plans[3])
+    assert p_hit.tf == p_new.tf and p_hit.cost == p_new.cost
+    assert p_hit.p0[0] == pytest.approx(0.0165)
+
+
+# --------------------------------------------------------------- warm re-solve
+@pytest.mark.parametrize("change", ["cd0", "x0", "none"])
+def test_warm_resolve_converges_to_the_cold_solution(problem, small, change):
+    st, plans = small
+    m = problem.model
+    ocp = RobustOCP(m, st, 3)
+    ocp.solve(plans[0])
+    kw, mm = {}, m
+    if change == "cd0":
+        kw = {"parameters": shrunk_parameters(m, [0.0165], [0.0005])}
+        mm = m.with_parameters(kw["parameters"])
+    elif change == "x0":
+        kw = {"x0": plans[3].x[0] + np.array([0, 0, 0.5, 0, 0, -0.2])}
+        mm = m.with_initial_state(kw["x0"])
+    warm = ocp.resolve(**kw)
+    cold = RobustOCP(mm, st, 3).solve(plans[0])
+    same(warm, cold)
+    np.testing.assert_allclose(warm.p0, mm.p0)
+    np.testing.assert_allclose(warm.x[0], [s.initial for s in mm.states], atol=1e-9)
+    if change == "none":
+        assert warm.stats.iterations <= 5
+
+
+def test_resolve_without_a_previous_solve_is_solve(problem, small):
+    st, plans = small
+    a = RobustOCP(problem.model, st, 0).resolve()
+    same(a, plans[0])
+
+
+# ----------------------------------------------------------- solver options
+TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # docs/performance.md
+
+
+@pytest.mark.parametrize("opts", [{"mumps_pivot_order": 0}, TUNED])
+def test_option_variants_reach_the_same_optimum(problem, plans, opts):
+    """At the shipped N = 100 (on coarse grids the problem has several local optima, and
+    the barrier's start decides which one a cold case 0 finds)."""
+    st = problem.ocp
+    p0 = RobustOCP(problem.model, st, 0, solver_options=opts).solve()
+    same(p0, plans[0])
+    for c in (1, 2, 3):
+        same(RobustOCP(problem.model, st, c, solver_options=opts).solve(plans[0]), plans[c])
+
+
+def test_per_case_options_apply_to_their_case_only(problem):
+    st = problem.ocp.with_(nodes=5, solver={**problem.ocp.solver, **TUNED})
+    for c in range(4):
+        o = RobustOCP(problem.model, st, c)._ipopt_options()
+        assert o["ipopt.mu_init"] == (1e-2 if c in (0, 1) else problem.ocp.solver["mu_init"])
+        assert not any(k.startswith("case") for k in o)
+
+
+def test_rate_form_switch_is_the_same_feasible_set(problem, small):
+    """The measured (and rejected) lever: rate limits as one row N du / tf. Warm-started
+    from the reference optimum it stays there (same feasible set and cost)."""
+    st, plans = small
+    ocp_mod._RATE_FORM = "ratio"
+    try:
+        p = RobustOCP(problem.model, st, 0).solve(plans[0])
+    finally:
+        ocp_mod._RATE_FORM = "split"
+    same(p, plans[0])
+
+
+# ------------------------------------------------------------ control update
+@pytest.mark.parametrize("method", ["trapezoidal", "hermite-simpson"])
+def test_fast_control_update_equals_control_update_exactly(problem, small, method):
+    st, plans = small
+    if method == "trapezoidal":
+        plan = plans[3]
+    else:
+        plan = RobustOCP(problem.model, st.with_(method=method, nodes=12), 3).solve(plans[0])
+    rng = np.random.default_rng(5)
+    tab = PlanTables.of(plan)
+    assert PlanTables.of(plan) is tab                       # cached on the plan
+    for law in ("open_loop", "feedback", "predicted"):
+        for _ in range(400):
+            t = float(rng.uniform(-0.3, plan.tf + 0.3))
+            if rng.uniform() < 0.05:
+                t = float(plan.t[rng.integers(len(plan.t))])   # exactly on a node
+            lead = float(rng.choice([0.0, 0.01, 0.5]))
+            x = plan.state(min(max(t, 0.0), plan.tf)) + rng.normal(size=6) * 0.3
+            p = rng.uniform(0.01, 0.02, size=(1, 1))
+            ref = control_update(plan, law, t, x=x[None], p_est=p, lead=lead)
+            got = fast_control_update(plan, law, t, x=x[None], p_est=p, lead=lead)
+            assert got.shape == ref.shape
+            np.testing.assert_array_equal(got, ref)
+
+
+def test_fast_tables_follow_a_replaced_plan_array(small):
+    _, plans = small
+    import copy
+    plan = copy.deepcopy(plans[3])
+    a = fast_control_update(plan, "predicted", 1.0, p_est=[[0.018]])
+    plan.K = plan.K * 0.5
+    b = fast_control_update(plan, "predicted", 1.0, p_est=[[0.018]])
+    np.testing.assert_array_equal(b, control_update(plan, "predicted", 1.0, p_est=[[0.018]]))
+    assert not np.array_equal(a, b)
