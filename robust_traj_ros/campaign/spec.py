@@ -39,7 +39,7 @@ import numpy as np
 import yaml
 
 from ..core.config import (ConfigError, Problem, check_choice, check_int, check_number,
-                           find_config, problem_from_dict)
+                           find_config, load_yaml_file, problem_from_dict)
 from ..core.uav import CONSTANT_NAMES
 
 SPEC_FORMAT = "robust_traj_ros/campaign/1"
@@ -742,18 +742,4 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
 
 def load_spec(path) -> CampaignSpec:
     """Read and validate a campaign spec file; errors name the file and the field."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"cannot read campaign spec {path}: {e.strerror}") from e
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: invalid YAML: {e}") from e
-    if raw is None:
-        raise ConfigError(f"{path}: the file is empty")
-    try:
-        return spec_from_dict(raw, source=str(path))
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from e
+    return load_yaml_file(path, spec_from_dict, "campaign spec")

@@ -399,13 +399,14 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
     return Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)), flight)
 
 
-def load_problem(path: os.PathLike | str | None = None) -> Problem:
-    """Load and validate a problem file (default: the shipped ``uav_climb.yaml``)."""
-    path = Path(path) if path is not None else find_config("uav_climb.yaml")
+def load_yaml_file(path: os.PathLike | str, parse, what: str = "config file"):
+    """Read a YAML file and validate it with ``parse(raw, source=...)``; every error is a
+    :class:`ConfigError` that names the file (and, from ``parse``, the field)."""
+    path = Path(path)
     try:
-        text = Path(path).read_text()
+        text = path.read_text()
     except OSError as e:
-        raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
+        raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from e
     try:
         raw = yaml.safe_load(text)
     except yaml.YAMLError as e:
@@ -413,9 +414,15 @@ def load_problem(path: os.PathLike | str | None = None) -> Problem:
     if raw is None:
         raise ConfigError(f"{path}: the file is empty")
     try:
-        return problem_from_dict(raw, source=str(path))
+        return parse(raw, source=str(path))
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from e
+
+
+def load_problem(path: os.PathLike | str | None = None) -> Problem:
+    """Load and validate a problem file (default: the shipped ``uav_climb.yaml``)."""
+    path = Path(path) if path is not None else find_config("uav_climb.yaml")
+    return load_yaml_file(path, problem_from_dict)
 
 
 def config_dirs() -> list[Path]:
