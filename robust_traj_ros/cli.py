@@ -11,22 +11,27 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .core.config import ConfigError, METHODS, load_problem
 from .core.ocp import RobustOCP, SolveError
 
 
-def _json_safe(o):
+def json_safe(o):
+    """Plain JSON values: NaN/inf -> null, numpy scalars -> Python numbers, keys -> str."""
+    if isinstance(o, (np.floating, np.integer)):
+        o = o.item()
     if isinstance(o, float) and not math.isfinite(o):
         return None
     if isinstance(o, dict):
-        return {k: _json_safe(v) for k, v in o.items()}
+        return {str(k): json_safe(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_json_safe(v) for v in o]
+        return [json_safe(v) for v in o]
     return o
 
 
 def print_json(obj) -> None:
-    print(json.dumps(_json_safe(obj), indent=2))
+    print(json.dumps(json_safe(obj), indent=2))
 
 
 def _load(args):

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json as _json
 import math
 import os
 import sys
@@ -173,18 +172,6 @@ def plot_flight(b, out_dir: Path) -> list[Path]:
 
 
 # --------------------------------------------------------------------- CLI
-def _json_safe(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {str(k): _json_safe(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_json_safe(v) for v in o]
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    return o
-
-
 def format_summary(s: dict) -> str:
     """The summary as readable text."""
     deg = 180 / math.pi
@@ -278,7 +265,8 @@ def run_fly(args) -> int:
         print(f"robust-traj fly: invalid arguments: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(_json.dumps(_json_safe(summary), indent=2))
+        from .cli import print_json  # noqa: PLC0415 (cli imports this module lazily)
+        print_json(summary)
     else:
         print(format_summary(summary))
     return 4 if summary.get("sim_failure") else 0

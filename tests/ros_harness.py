@@ -37,6 +37,7 @@ import itertools
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -152,3 +153,12 @@ if __name__ == '__main__':
     sys.stderr.flush()
     # skip interpreter teardown: DDS/rclpy finalizers can hang after the result is out
     os._exit(rc)
+
+
+def free_port() -> int:
+    """A free UDP port on 127.0.0.1 (loopback only), for MAVLink endpoints in tests."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(('127.0.0.1', 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port

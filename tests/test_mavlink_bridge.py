@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_harness import run_ros
+from ros_harness import free_port, run_ros
 
 pytestmark = pytest.mark.ros
 pytest.importorskip('rclpy')
@@ -31,14 +31,6 @@ pytest.importorskip('pymavlink')
 D = math.radians
 CD0 = 0.0195
 LIMITS_DEG = {'roll': 35.0, 'pitch_min': -40.0, 'pitch_max': 45.0}
-
-
-def free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(('127.0.0.1', 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 # ===================================================================== helpers (child side)

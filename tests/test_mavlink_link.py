@@ -15,18 +15,11 @@ import pytest
 
 pytest.importorskip('pymavlink')
 
+from ros_harness import free_port  # noqa: E402
 from robust_traj_ros.mavlink.link import (MavlinkLink, SigningKeyError,  # noqa: E402
                                           load_signing_key, mavlink)
 
 KEY = bytes(range(32))
-
-
-def free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(('127.0.0.1', 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def drain(link, want=None, timeout=1.0):

@@ -16,7 +16,6 @@ Tolerances (MAVSDK):
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -27,7 +26,7 @@ import pytest
 
 pytest.importorskip('pymavlink')
 
-from ros_harness import run_ros  # noqa: E402
+from ros_harness import free_port, run_ros  # noqa: E402
 
 from robust_traj_ros.mavlink.link import MavlinkLink, mavlink  # noqa: E402
 from robust_traj_ros.mavlink.mapping import euler_to_quaternion  # noqa: E402
@@ -35,14 +34,6 @@ from robust_traj_ros.mavlink.offboard import custom_mode_for  # noqa: E402
 from robust_traj_ros.mavlink.sitl import SimVehicle, SitlConfig  # noqa: E402
 
 D = math.radians
-
-
-def free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(('127.0.0.1', 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Gcs:
