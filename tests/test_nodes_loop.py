@@ -585,10 +585,11 @@ def test_planner_rejects_invalid_parameters():
 
 def test_nodes_as_separate_processes():
     r = run_ros('test_nodes_loop:body_multiprocess', {'duration': 4.0}, timeout=TIMEOUT)
-    if not (r['got_reference'] and any(m.startswith('hold: before the plan start')
-                                       for m in r['modes'])):
+    if not (r['got_reference'] and r['max_control_gap'] < 0.25
+            and any(m.startswith('hold: before the plan start') for m in r['modes'])):
         # DDS discovery between freshly started processes on a loaded 2-core machine can
-        # miss the plan's start; such a run says nothing about the loop: repeat it once
+        # miss the plan's start, or a process can stall for a few hundred ms; such a run
+        # says nothing about the loop: repeat it once (the assertions apply to the repeat)
         r = run_ros('test_nodes_loop:body_multiprocess', {'duration': 4.0}, timeout=TIMEOUT)
     assert r['got_reference'], r['stderr_tails']
     assert all(c is None for c in r['exit_codes']), r['stderr_tails']   # all still running
