@@ -47,6 +47,12 @@ solver:
   acceptable_tol: 1.0e-6
   print_level: 0
   mu_init: 1.0e-3       # warm starts (cases 1-3 start from case 0) need a small barrier; also robust cold
+  # Speed (issue 5, docs/performance.md "Levers"); every line keeps the optimum (tf, cost
+  # within 1e-9 relative) at N = 50-400:
+  mumps_mem_percent: 50 # MUMPS workspace 1.5x its estimate, not 11x: no page faults per factorization
+  case0.mu_init: 1.0e-2 # per-case barrier start: case 0 87 -> 35 iterations from the default guess
+  case1.mu_init: 1.0e-2 # case 1 111 -> 51 iterations from case 0's plan
+  case2.mumps_pivtol: 1.0e-8   # case 2: fewer delayed pivots, 17 -> 9 ms per iteration
 
 validation:                      # spec section 6
   sim_dt: 0.001                  # s, fixed-step RK4 of the independent simulation

@@ -126,17 +126,27 @@ def test_resolve_without_a_previous_solve_is_solve(problem, small):
 
 # ----------------------------------------------------------- solver options
 TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # docs/performance.md
+# the speed options of config/uav_climb.yaml (issue 5): without them IPOPT must find the
+# same optimum (the reference of the "same optimum" claim)
+SPEED_KEYS = ("mumps_mem_percent", "case0.mu_init", "case1.mu_init", "case2.mumps_pivtol")
 
 
-@pytest.mark.parametrize("opts", [{"mumps_pivot_order": 0}, TUNED])
-def test_option_variants_reach_the_same_optimum(problem, plans, opts):
+def test_shipped_config_carries_the_speed_options(problem):
+    assert all(k in problem.ocp.solver for k in SPEED_KEYS)
+
+
+@pytest.mark.parametrize("variant", ["untuned", "pivot_order"])
+def test_option_variants_reach_the_same_optimum(problem, plans, variant):
     """At the shipped N = 100 (on coarse grids the problem has several local optima, and
     the barrier's start decides which one a cold case 0 finds)."""
-    st = problem.ocp
-    p0 = RobustOCP(problem.model, st, 0, solver_options=opts).solve()
+    solver = {k: v for k, v in problem.ocp.solver.items() if k not in SPEED_KEYS}
+    if variant == "pivot_order":
+        solver = {**problem.ocp.solver, "mumps_pivot_order": 0}
+    st = problem.ocp.with_(solver=solver)
+    p0 = RobustOCP(problem.model, st, 0).solve()
     same(p0, plans[0])
-    for c in (1, 2, 3):
-        same(RobustOCP(problem.model, st, c, solver_options=opts).solve(plans[0]), plans[c])
+    for c in (1, 2, 3):     # each variant's own chain: case 0, then the case from it
+        same(RobustOCP(problem.model, st, c).solve(p0), plans[c])
 
 
 def test_per_case_options_apply_to_their_case_only(problem):
@@ -144,6 +154,7 @@ def test_per_case_options_apply_to_their_case_only(problem):
     for c in range(4):
         o = RobustOCP(problem.model, st, c)._ipopt_options()
         assert o["ipopt.mu_init"] == (1e-2 if c in (0, 1) else problem.ocp.solver["mu_init"])
+        assert ("ipopt.mumps_pivtol" in o) == (c == 2)
         assert not any(k.startswith("case") for k in o)
 
 
