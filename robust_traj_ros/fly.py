@@ -11,7 +11,11 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   ``t`` in plan time);
 * ``controls_within_bounds``, ``controls_max_rate_excess`` (applied controls vs Table 2);
 * ``figures`` (PNG files, with ``out_dir``) and ``recording`` (MCAP file, topics and
-  message counts, with ``record_dir``).
+  message counts, with ``record_dir``);
+* ``wall_time_phases``: wall and CPU seconds (``{"wall_s", "cpu_s"}``) of ``startup``
+  (process start to :func:`fly`: interpreter, imports; Linux only), ``bringup`` (node
+  modules and nodes), ``plan`` (until the controller holds the first plan), ``flight``,
+  ``summary``, ``plots`` and ``close``; CPU time counts every thread of the process.
 
 ``add_fly_subcommand(subparsers)`` and ``run_fly(args)`` plug it into the ``robust-traj``
 command line: ``robust-traj fly [--case N] [--mode open_loop|feedback|predicted]
@@ -27,6 +31,7 @@ import contextlib
 import math
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -37,6 +42,37 @@ LAW_CHOICES = ("open_loop", "feedback", "predicted")
 
 def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def _process_age() -> Optional[float]:
+    """Wall seconds since this process started (Linux /proc), or None."""
+    try:
+        with open("/proc/self/stat") as fh:
+            start_ticks = float(fh.read().rsplit(")", 1)[1].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+class _Phases:
+    """Wall and CPU time (the whole process, every thread) of consecutive phases.
+
+    The first phase, ``startup``, is the time from the process's start to the creation of
+    this object (interpreter, imports, argument parsing), when it can be read (Linux).
+    """
+
+    def __init__(self):
+        self.phases: dict[str, dict[str, float]] = {}
+        age = _process_age()
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        if age is not None:
+            self.phases["startup"] = {"wall_s": age, "cpu_s": self._cpu}
+
+    def mark(self, name: str) -> None:
+        """End the phase ``name`` now (it began at the previous mark)."""
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.phases[name] = {"wall_s": wall - self._wall, "cpu_s": cpu - self._cpu}
+        self._wall, self._cpu = wall, cpu
 
 
 def fly(case: int = 3, mode: Optional[str] = None, true_cd0: Optional[float] = None,
@@ -50,23 +86,31 @@ def fly(case: int = 3, mode: Optional[str] = None, true_cd0: Optional[float] = N
     (SI units), default noise-free. Extra keyword arguments go to
     :class:`~robust_traj_ros.bringup.Bringup` (e.g. ``estimator_params``).
     """
+    ph = _Phases()
     from .bringup import Bringup  # noqa: PLC0415
 
     say = (lambda m: None) if json else _progress
     b = Bringup(case=case, mode=mode, true_cd0=true_cd0, config=config,
                 record_dir=record_dir, noise_std=noise_std, seed=seed, **bringup_kw)
+    ph.mark("bringup")
     try:
         say(f"fly: case {b.case}, law {b.mode}, true CD0 = {b.true_cd0:g}; solving ...")
         b.wait_for_plan()
+        ph.mark("plan")
         say(f"fly: plan tf = {b.plan.tf:.3f} s (solve {b.wall_solve_s:.1f} s wall); flying ...")
         b.fly(margin=margin)
+        ph.mark("flight")
         summary = b.summary()
+        ph.mark("summary")
         figures = []
         if out_dir is not None:
             figures = plot_flight(b, Path(out_dir))
         summary["figures"] = [str(p) for p in figures]
+        ph.mark("plots")
     finally:
         b.close()
+    ph.mark("close")
+    summary["wall_time_phases"] = ph.phases
     if record_dir is not None and b.recorder is not None:
         rec = b.recorder
         summary["recording"] = {
