@@ -132,13 +132,24 @@ def _unit(u: str) -> str:
     return {"rad": "deg", "rad/s": "deg/s"}.get(u, u)
 
 
+#: zlib level 1: a third of the encoding time of the default 6, files ~10 % larger
+_PNG = {"compress_level": 1}
+
+
+def _figure(figsize, margins):
+    """A bare Agg figure (no pyplot: no backend switching, no figure manager) with fixed
+    subplot margins instead of a tight_layout pass (which draws the figure once more)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(**margins)
+    return fig
+
+
 def plot_flight(b, out_dir: Path) -> list[Path]:
     """PNG figures of a finished flight: states, controls, parameter estimate."""
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
     out_dir.mkdir(parents=True, exist_ok=True)
     m, plan, log = b.model, b.plan, b.log
     t = np.asarray(log.t) - b.start_time
@@ -147,7 +158,9 @@ def plot_flight(b, out_dir: Path) -> list[Path]:
     title = (f"case {b.case}, {b.mode}, true CD0 = {b.true_cd0:g}")
     paths = []
 
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig = _figure((13, 6.5), dict(left=0.06, right=0.99, bottom=0.08, top=0.92,
+                                  wspace=0.28, hspace=0.12))
+    axes = fig.subplots(2, 3, sharex=True)
     Xp = plan.state(tp)
     for i, (s, ax) in enumerate(zip(m.states, axes.ravel())):
         f = _DEG.get(s.unit, 1.0)
@@ -161,12 +174,12 @@ def plot_flight(b, out_dir: Path) -> list[Path]:
         ax.set_xlabel("plan time t [s]")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"states: {title}")
-    fig.tight_layout()
     paths.append(out_dir / "states.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    fig.savefig(paths[-1], dpi=110, pil_kwargs=_PNG)
 
-    fig, axes = plt.subplots(1, m.nu, figsize=(13, 3.6), sharex=True)
+    fig = _figure((13, 3.6), dict(left=0.06, right=0.99, bottom=0.15, top=0.86,
+                                  wspace=0.28))
+    axes = fig.subplots(1, m.nu, sharex=True)
     Up = plan.control(tp)
     ct = np.array([c[0] for c in log.controls]) - b.start_time if log.controls else np.zeros(0)
     cu = np.array([c[1] for c in log.controls]) if log.controls else np.zeros((0, m.nu))
@@ -182,12 +195,11 @@ def plot_flight(b, out_dir: Path) -> list[Path]:
         ax.grid(alpha=0.3)
     np.atleast_1d(axes)[0].legend(fontsize=8)
     fig.suptitle(f"controls: {title}")
-    fig.tight_layout()
     paths.append(out_dir / "controls.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    fig.savefig(paths[-1], dpi=110, pil_kwargs=_PNG)
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = _figure((8, 4), dict(left=0.11, right=0.98, bottom=0.13, top=0.92))
+    ax = fig.subplots()
     q = m.parameters[m.parameter_names.index("CD0")]
     ax.axhspan(q.lower, q.upper, color="0.9", label="design interval P")
     ax.axhline(b.true_cd0, color="k", lw=1.5, label="true CD0")
@@ -208,10 +220,8 @@ def plot_flight(b, out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"drag estimate: {title}")
-    fig.tight_layout()
     paths.append(out_dir / "estimate.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    fig.savefig(paths[-1], dpi=110, pil_kwargs=_PNG)
     return paths
 
 
