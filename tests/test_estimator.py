@@ -309,3 +309,40 @@ def test_core_estimator_imports_no_ros():
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
     assert subprocess.run([sys.executable, "-c", code], env=env, cwd=root).returncode == 0
+
+
+def test_scalar_ekf_is_filterpy_bit_for_bit():
+    """The in-module 1-state EKF computes exactly what filterpy's ExtendedKalmanFilter
+    computes (the estimator used filterpy; it no longer imports it, see the module doc)."""
+    kalman = pytest.importorskip('filterpy.kalman')
+    from robust_traj_ros.core.estimator import _ScalarEKF
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        ref, ours = kalman.ExtendedKalmanFilter(dim_x=1, dim_z=1), _ScalarEKF()
+        x0, p0 = rng.uniform(0.001, 0.05), rng.uniform(1e-8, 1e-3)
+        for f in (ref, ours):
+            f.F = np.eye(1)
+            f.x = np.array([[x0]])
+            f.P = np.array([[p0]])
+        for _ in range(30):
+            q = np.array([[rng.uniform(0.0, 1e-6) * rng.uniform(0.01, 0.1)]])
+            a, c = rng.normal(0.0, 5.0), rng.normal(-400.0, 100.0)
+            z = np.array([[rng.normal(0.0, 10.0)]])
+            r = np.array([[rng.uniform(1e-3, 10.0) ** 2]])
+            for f in (ref, ours):
+                f.Q = q
+                f.predict()
+                f.update(z, lambda x: np.array([[c]]), lambda x: np.array([[a + c * x[0, 0]]]),
+                         R=r)
+            assert ours.x.tobytes() == ref.x.tobytes()
+            assert ours.P.tobytes() == ref.P.tobytes()
+
+
+def test_estimator_does_not_import_filterpy():
+    code = ('import sys; import robust_traj_ros.core.estimator as e; e.DragEstimator('
+            'e.EstimatorConfig()); print("filterpy" in sys.modules, "scipy.stats" in '
+            'sys.modules)')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    assert out == ['False', 'False']
