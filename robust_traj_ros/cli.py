@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -149,10 +150,26 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _exit_now(rc: int) -> None:
+    """End the process without the interpreter's teardown (freeing every module, CasADi's
+    NLPs and solvers, the middleware's libraries: ~0.4 s after a ``fly``), once the output
+    is flushed. Only when nothing else needs the exit: no other live thread and no
+    coverage measurement (which writes its data at exit)."""
+    import logging  # noqa: PLC0415
+    import threading  # noqa: PLC0415
+
+    if "coverage" in sys.modules or threading.active_count() > 1:
+        return
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        rc = args.func(args)
     except ConfigError as e:
         print(f"robust-traj: configuration error: {e}", file=sys.stderr)
         return 2
@@ -161,6 +178,9 @@ def main(argv=None) -> int:
         return 3
     except KeyboardInterrupt:
         return 130
+    if argv is None and getattr(args, "exit_now", False):
+        _exit_now(rc)       # the process's own command line (robust-traj fly ...) only
+    return rc
 
 
 if __name__ == "__main__":

@@ -278,7 +278,9 @@ def add_fly_subcommand(subparsers) -> argparse.ArgumentParser:
                    help="measurement noise std, one value for all states or one per state")
     p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    p.set_defaults(func=run_fly)
+    # the closed loop's resources are released by the time the summary is printed; the
+    # console command then exits without the interpreter's teardown (cli._exit_now)
+    p.set_defaults(func=run_fly, exit_now=True)
     return p
 
 
