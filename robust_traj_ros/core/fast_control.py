@@ -77,8 +77,11 @@ class PlanTables:
         y0, f0, f1 = self.x[k], self.xd[k], self.xd[k + 1]
         if self.hs:
             fm = self.xdm[k]
+            # s**3 as Plan._poly takes it, on an array: numpy's array power may use a
+            # vectorized pow (SVML on AVX512) that differs from the scalar one in the last bit
+            s3 = (np.array([s]) ** 3)[0]
             return (y0 + f0 * s + 0.5 * (-3 * f0 + 4 * fm - f1) * s**2 / h
-                    + (2 * f0 - 4 * fm + 2 * f1) * s**3 / (3 * h**2))
+                    + (2 * f0 - 4 * fm + 2 * f1) * s3 / (3 * h**2))
         return y0 + f0 * s + (f1 - f0) * s**2 / (2 * h)
 
 
