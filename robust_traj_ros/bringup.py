@@ -396,15 +396,19 @@ class Bringup:
 
     # ------------------------------------------------------------------ run
     def spin_wall(self, seconds: float, until=None) -> bool:
-        """Spin on wall time (the clock does not move) until ``until()`` or the timeout."""
+        """Spin on wall time (the clock does not move) until ``until()`` or the timeout.
+
+        The executor blocks until something happens (a message, the planner's guard
+        condition when a solve is done) or until the next re-publication of the clock,
+        4 times a second: no polling while the planner's thread solves."""
         end = time.monotonic() + seconds
         next_clock = 0.0
-        while time.monotonic() < end:
-            if time.monotonic() >= next_clock:
+        while (now := time.monotonic()) < end:
+            if now >= next_clock:
                 # late joiners get the (unchanged) clock; rarely, not to starve the solver
                 self.sim._publish_clock()
-                next_clock = time.monotonic() + 0.25
-            self.executor.spin_once(timeout_sec=0.05)
+                next_clock = now + 0.25
+            self.executor.spin_once(timeout_sec=max(0.0, min(next_clock, end) - now))
             drain(self.executor)
             if until is not None and until():
                 return True
