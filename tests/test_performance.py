@@ -182,7 +182,7 @@ def test_fast_control_update_equals_control_update_exactly(problem, small, metho
     tab = PlanTables.of(plan)
     assert PlanTables.of(plan) is tab                       # cached on the plan
     for law in ("open_loop", "feedback", "predicted"):
-        for _ in range(400):
+        for _ in range(1500):     # 400 missed the 1-in-1500 last-bit s**3 difference (HS)
             t = float(rng.uniform(-0.3, plan.tf + 0.3))
             if rng.uniform() < 0.05:
                 t = float(plan.t[rng.integers(len(plan.t))])   # exactly on a node

@@ -441,3 +441,155 @@ def test_closed_loop_predicted_rejects_drag_error(model):
         e_pred = abs(x_pred[-1, 0] - ref[0])
         e_ol = abs(x_ol[-1, 0] - ref[0])
         assert e_pred < 0.5 * e_ol, (p_true, e_pred, e_ol)
+
+
+# ------------------------------------------- fast path == the general (reference) path
+def _same_array(a, b):
+    if a is None or b is None:
+        return a is None and b is None
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _same_output(a: ControlOutput, b: ControlOutput):
+    """Equal field by field; floats and arrays bit for bit (signed zeros too)."""
+    for f in ('t', 'tau'):
+        va, vb = getattr(a, f), getattr(b, f)
+        assert type(va) is type(vb) and (va is None or
+                                         np.float64(va).tobytes() == np.float64(vb).tobytes()), f
+    for f in ('mode', 'reasons', 'valid', 'mode_changed'):
+        assert getattr(a, f) == getattr(b, f), (f, a, b)
+    assert a.mode_string == b.mode_string
+    for f in ('u', 'u_law', 'p_used', 'saturated', 'rate_limited'):
+        assert _same_array(getattr(a, f), getattr(b, f)), (f, a, b)
+
+
+def _plan_np3(plan, rng):
+    """``plan`` with two more (synthetic) uncertain parameters, for the model of
+    config/uav_climb_np3.yaml: exercises (13) with a (1, 3) @ (3, nu) contraction."""
+    import copy
+    from pathlib import Path
+
+    from robust_traj_ros.core.config import load_problem
+    m3 = load_problem(Path(__file__).resolve().parents[1] / 'config' / 'uav_climb_np3.yaml').model
+    p = copy.deepcopy(plan)
+    extra = rng.normal(size=p.S.shape[:2] + (2,)) * np.abs(p.S).max()
+    p.S = np.concatenate([p.S, extra], axis=2)
+    p.Sdot = np.concatenate([p.Sdot, np.gradient(extra, p.t, axis=0)], axis=2)
+    if p.S_mid is not None:
+        p.S_mid = 0.5 * (p.S[1:] + p.S[:-1])
+        p.Sdot_mid = 0.5 * (p.Sdot[1:] + p.Sdot[:-1])
+    p.parameter_names = list(m3.parameter_names)
+    p.p0, p.p_lb, p.p_ub = m3.p0.copy(), m3.p_lb.copy(), m3.p_ub.copy()
+    return m3, p
+
+
+def _random_ticks(model, plan, seed, n):
+    """Drive a controller's ``step`` and another's ``_step_reference`` (with
+    simulate.control_update) alike; random times (before, inside, after the plan, held,
+    backwards), states, estimates, stamps, variances (some NaN, wrong size, stale, future,
+    out of P, exactly p0), settings changes. Returns how many ticks took the fast path."""
+    rng = np.random.default_rng(seed)
+    laws = ['open_loop', 'feedback', 'predicted']
+    kw = dict(mode=str(rng.choice(laws)), lead=float(rng.choice([0.0, 0.01])),
+              estimate_weighting=str(rng.choice(['none', 'shrink'])),
+              state_timeout=0.25, estimate_timeout=float(rng.choice([0.5, 2.0])))
+    fast, ref = TrackingController(model, **kw), TrackingController(model, **kw)
+    slow_calls = []
+    general = fast._slow
+
+    def counted(*a):
+        slow_calls.append(1)
+        return general(*a)
+
+    fast._slow = counted
+    both = (fast, ref)
+    lo, hi = plan.p_lb, plan.p_ub
+    t0 = 50.0
+    t = t0 - 0.3
+    for i in range(n):
+        if i == 5 or rng.uniform() < 0.002 or t - t0 > plan.tf + 0.3:
+            t0 = t + float(rng.uniform(-1, 1))
+            for c in both:
+                c.set_reference(plan, t0)
+        u = rng.uniform()
+        if u < 0.003:
+            for c in both:
+                c.reset()
+        elif u < 0.008:
+            law = str(rng.choice(laws))
+            for c in both:
+                c.set_mode(law)
+        elif u < 0.013:
+            pf = None if rng.uniform() < 0.5 else rng.uniform(model.p_lb, model.p_ub).tolist()
+            for c in both:
+                c.set_fixed_parameter(pf)
+        elif u < 0.018:
+            w = str(rng.choice(['none', 'shrink']))
+            for c in both:
+                c.set_estimate_weighting(w)
+        elif u < 0.02:
+            lead = float(rng.choice([0.0, 0.01, 0.5]))
+            for c in both:
+                c.set_lead(lead)
+        t += 0.02 if rng.uniform() < 0.9 else float(rng.choice([0.0, -0.05, 0.5, 3.0]))
+        tau = min(max(t - t0, 0.0), plan.tf)
+        x = plan.state(tau) + rng.normal(size=model.nx) * 0.05
+        u = rng.uniform()
+        if u < 0.03:
+            x = None
+        elif u < 0.05:
+            x[2] = np.nan
+        elif u < 0.06:
+            x = x[:4]
+        elif u < 0.08:
+            x = x.tolist()
+        x_stamp = {0: None, 1: t - 0.01, 2: t - 0.01, 3: t - 0.01, 4: t - 1.0, 5: t + 1.0,
+                   6: math.nan, 7: 'x'}[int(rng.integers(8))]
+        e = rng.uniform(lo, hi)
+        u = rng.uniform()
+        if u < 0.1:
+            e = None
+        elif u < 0.13:
+            e = rng.uniform(2 * lo - hi, 2 * hi - lo)
+        elif u < 0.15:
+            e = np.full(model.np, np.nan)
+        elif u < 0.16:
+            e = e.tolist()
+        elif u < 0.17:
+            e = plan.p0.copy()
+        elif u < 0.18:
+            e = np.append(e, 1.0)
+        e_stamp = {0: None, 1: t, 2: t, 3: t, 4: t - 0.3, 5: t - 5.0, 6: math.nan}[
+            int(rng.integers(7))]
+        u = rng.uniform()
+        var = None if u < 0.3 else 10 ** rng.uniform(-12, -4, size=model.np)
+        if 0.3 <= u < 0.33:
+            var = -var
+        a = fast.step(t, x, x_stamp, e, e_stamp, var)
+        b = ref._step_reference(t, x, x_stamp, e, e_stamp, var)
+        _same_output(a, b)
+        assert _same_array(fast.last_output, ref.last_output)
+        assert _same_array(fast.last_estimate, ref.last_estimate)
+        assert fast._est_stamp == ref._est_stamp or (fast._est_stamp != fast._est_stamp and
+                                                     ref._est_stamp != ref._est_stamp)
+    return n - len(slow_calls)
+
+
+@pytest.mark.parametrize('case, method, np3', [(3, 'trapezoidal', False),
+                                               (2, 'trapezoidal', False),
+                                               (1, 'trapezoidal', False),
+                                               (3, 'hermite-simpson', False),
+                                               (3, 'trapezoidal', True)])
+def test_step_fast_path_equals_the_reference_path(model, case, method, np3):
+    """step (fast path where its checks pass, else the general one on fast_control_update)
+    gives what _step_reference with simulate.control_update gives: the same commands
+    bit for bit, modes, reasons, flags and internal state, on thousands of random ticks."""
+    plan = get_plan(case, method)
+    m = model
+    if np3:
+        m, plan = _plan_np3(plan, np.random.default_rng(case))
+    n, fast = 0, 0
+    for seed in range(3):
+        fast += _random_ticks(m, plan, seed, 1500)
+        n += 1500
+    assert 0.3 * n < fast < n          # both paths exercised

@@ -7,7 +7,10 @@ the current :class:`~robust_traj_ros.core.plan.Plan` (started at absolute time
 1. the reference is the plan's own interpolant at ``tau = t - t0``;
 2. the law (``open_loop``, update (8) ``feedback`` or update (13)
    ``predicted``) is :func:`robust_traj_ros.core.simulate.control_update`,
-   the same function the independent simulation uses;
+   the same function the independent simulation uses (bit for bit: a tick
+   whose inputs are valid and fresh takes a fast path on per-plan tables
+   that does the same floating-point operations, every other tick the
+   general path, :meth:`TrackingController._step_reference`);
 3. the command is saturated to the control bounds and rate-limited against
    the previous output with the model's rate limits (Table 2) times the
    actual elapsed period; the first output is only saturated (the initial
