@@ -104,6 +104,7 @@ def _interval(names: Sequence[str], lb: np.ndarray, ub: np.ndarray) -> str:
 
 
 _new = object.__new__
+_mul, _add, _matmul = np.multiply, np.add, np.matmul
 
 
 def _make_output(t, u, mode, reasons, valid, tau, u_law, p_used, saturated, rate_limited,
@@ -231,8 +232,13 @@ class TrackingController:
         self.set_estimate_weighting(estimate_weighting)
         self._u_lb, self._u_ub = model.u_lb, model.u_ub
         self._r_lb, self._r_ub = model.rate_lb, model.rate_ub
-        self._lb_list, self._ub_list = model.u_lb.tolist(), model.u_ub.tolist()
-        self._rlb_list, self._rub_list = model.rate_lb.tolist(), model.rate_ub.tolist()
+        # per control (lb, ub, rate lb, rate ub) as floats, for step's fast path
+        self._limits = list(zip(model.u_lb.tolist(), model.u_ub.tolist(),
+                                model.rate_lb.tolist(), model.rate_ub.tolist()))
+        self._buf_dx = np.empty((1, model.nx))     # (8)'s operands, reused
+        self._buf_K = np.empty((model.nu, model.nx))
+        self._buf_K2 = np.empty((model.nu, model.nx))
+        self._buf_Kdx = np.empty((1, model.nu))
         self.set_mode(mode)
         self.set_timeouts(state_timeout, estimate_timeout)
         self.set_fixed_parameter(p_fixed)
@@ -598,38 +604,45 @@ class TrackingController:
                 # the state's interval: tau <= tr, so k's unless tau is before t_k
                 ks = k if tab.tlist[k] <= tau else self._locate(tab, tau)[0]
                 dx = self._state_dev(tab, ks, tau - tab.tlist[ks], xv[1])
-                K = omw * tab.K[k] + w * tab.K[k + 1]
-                cmd = [c + v for c, v in zip(cmd, (np.array([dx]) @ K.T)[0].tolist())]
+                # (1 - w) K_k + w K_k+1 and (x - x_ref) @ K.T, into reused arrays
+                K, K2, dxa, kdx = self._buf_K, self._buf_K2, self._buf_dx, self._buf_Kdx
+                _mul(tab.K[k], omw, out=K)
+                _mul(tab.K[k + 1], w, out=K2)
+                _add(K, K2, out=K)
+                dxa[0] = dx
+                _matmul(dxa, K.T, out=kdx)
+                cmd = [c + v for c, v in zip(cmd, kdx.tolist()[0])]
             tot = sum(cmd)
             if tot - tot != 0.0:                   # non-finite command: the general path
                 return self._slow(t, state, state_stamp, estimate, estimate_stamp,
                                   estimate_variance)
         # ---- actuator limits: np.clip's semantics (a tie gives the bound)
         u, sat = [], []
-        for v, lo, hi in zip(cmd, self._lb_list, self._ub_list):
-            a = v if v > lo else lo
-            a = a if a < hi else hi
-            u.append(a)
-            sat.append(a != v)
         prev = self._prev_ul
-        if prev is None:
+        if prev is None:                           # the first output: only saturated
+            for v, (lo, hi, _, _) in zip(cmd, self._limits):
+                a = v if v > lo else lo
+                a = a if a < hi else hi
+                u.append(a)
+                sat.append(a != v)
             rl = [False] * len(u)
         else:
             dt = t - self._prev_t
             if not dt > 0:                         # clock held or jumped back
                 return self._slow(t, state, state_stamp, estimate, estimate_stamp,
                                   estimate_variance)
-            rl, ul = [], []
-            for v, pv_, rlo, rhi, lo, hi in zip(u, prev, self._rlb_list, self._rub_list,
-                                                self._lb_list, self._ub_list):
-                a = pv_ + rlo * dt
-                b = pv_ + rhi * dt
-                r = v if v > a else a
-                r = r if r < b else b
-                rl.append(r != v)
-                r = r if r > lo else lo
-                ul.append(r if r < hi else hi)
-            u = ul
+            rl = []
+            for v, q, (lo, hi, rlo, rhi) in zip(cmd, prev, self._limits):
+                a = v if v > lo else lo            # saturation
+                a = a if a < hi else hi
+                sat.append(a != v)
+                r_lo = q + rlo * dt                # rate limits times the actual period
+                r_hi = q + rhi * dt
+                r = a if a > r_lo else r_lo
+                r = r if r < r_hi else r_hi
+                rl.append(r != a)
+                r = r if r > lo else lo            # and the bounds again
+                u.append(r if r < hi else hi)
         # ---- every check passed: commit
         if accept is not None:
             self._est, self._est_stamp, self._est_var = accept
