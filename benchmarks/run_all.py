@@ -2,7 +2,8 @@
 """The performance benchmark suite (issue 5): one command, a table of medians, JSON.
 
     OPENBLAS_NUM_THREADS=1 /work/venv/bin/python benchmarks/run_all.py [--repeats 3]
-        [--nodes 50 100 200 400] [--sections solves np weights levers replan control rockit]
+        [--nodes 50 100 200 400]
+        [--sections solves np weights levers gain_hold replan control rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -15,7 +16,11 @@ Sections:
   an empty cache ("from nothing" in a fresh process);
 * ``np``: np = 1, 2, 3 uncertain parameters (CD0; + m; + Tmax: config/uav_climb_np3.yaml);
 * ``weights``: the number of penalized sensitivities (x; x, h; x, h, V);
-* ``levers``: IPOPT / formulation variants at N = 100 against the reference;
+* ``levers``: IPOPT / formulation variants at N = 100 against the reference (the
+  shipped config), including the shipped speed options switched off;
+* ``gain_hold``: coarser gains, K(t) held over blocks of M intervals (``ocp.gain_hold``),
+  cases 2 and 3 at N = 100: solve time and the robustness it costs (worst-case
+  deviations of the validation simulations, ``core.validation``);
 * ``replan``: case 3 re-solved after the CD0 estimate or the initial state changed,
   warm (primal-dual, :meth:`RobustOCP.resolve`) and cold, and core.replan.replan_remaining;
 * ``control``: control_update vs fast_control_update vs TrackingController.step per call;
@@ -158,10 +163,20 @@ def section_weights(problem, repeats, out, N=100):
     out["weights"] = rows
 
 
+#: the speed options of config/uav_climb.yaml (docs/performance.md, "Levers")
+SPEED_KEYS = ("mumps_mem_percent", "case0.mu_init", "case1.mu_init", "case2.mumps_pivtol")
+
+
+def untuned(problem):
+    """The problem with the shipped speed options removed from its solver section."""
+    return problem.with_ocp(solver={k: v for k, v in problem.ocp.solver.items()
+                                    if k not in SPEED_KEYS})
+
+
+# on top of the config's options (per-case ones, e.g. case0.mu_init, still win)
 LEVERS = {
     "reference (config)": {},
     "mu_init 0.1": {"mu_init": 0.1},
-    "mu_init 1e-2": {"mu_init": 1e-2},
     "mu_strategy adaptive": {"mu_strategy": "adaptive"},
     "MUMPS AMD ordering": {"mumps_pivot_order": 0},
     "MUMPS PORD ordering": {"mumps_pivot_order": 4},
@@ -186,6 +201,21 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
                 if label.startswith("reference"):
                     ref[int(case)] = r
                 elif "tf" in r and int(case) in ref:
+                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
+                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
+                                          / ref[int(case)]["cost"])
+                rows.append(r)
+                print(cfg, fmt_solve(r), flush=True)
+        # the shipped speed options off (mumps_mem_percent, per-case mu_init, pivtol)
+        if any(k in pb.ocp.solver for k in SPEED_KEYS):
+            pu = untuned(pb)
+            stu = pu.ocp.with_(nodes=N)
+            base_u = RobustOCP(pu.model, stu, 0).solve()
+            for case in Case:
+                r, _ = solve_row(pu, stu, case, base_u, repeats, label="speed options off",
+                                 total=False)
+                r["config"] = cfg
+                if "tf" in r and int(case) in ref:
                     r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
                     r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
                                           / ref[int(case)]["cost"])
@@ -218,6 +248,31 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
         rows.append(r)
         print(fmt_solve(r), flush=True)
     out["levers"] = rows
+
+
+def section_gain_hold(problem, repeats, out, N=100, holds=(1, 2, 5, 10)):
+    """K(t) piecewise constant over blocks of M intervals: time and robustness."""
+    from robust_traj_ros.core.validation import validate_plan  # noqa: PLC0415
+    rows = []
+    st0 = problem.ocp.with_(nodes=N)
+    base = RobustOCP(problem.model, st0, 0).solve()
+    for case in (2, 3):
+        for M in holds:
+            st = st0.with_(gain_hold=M)
+            r, plan = solve_row(problem, st, case, base, repeats, label=f"gain_hold {M}",
+                                total=False)
+            r["gain_hold"] = M
+            if "tf" in r:
+                v = validate_plan(plan, problem.model, problem.validation)
+                r.update(n_gain_vars=RobustOCP(problem.model, st, case).gain_blocks()
+                         * problem.model.nu * problem.model.nx,
+                         worst_dev_x=v.worst("x"), worst_dev_h=v.worst("h"),
+                         worst_dev_V=v.worst("V"), worst_final_x=v.worst("x", final=True),
+                         mc_dev_x=v.worst("x", prefix="mc"))
+                print(fmt_solve(r) + f" | worst dev x {r['worst_dev_x']:.3f} h "
+                      f"{r['worst_dev_h']:.3f} V {r['worst_dev_V']:.3f} m, m/s", flush=True)
+            rows.append(r)
+    out["gain_hold"] = rows
 
 
 def section_replan(problem, repeats, out, N=100):
@@ -337,14 +392,11 @@ def section_control(problem, out, n=20000):
     out["control"] = rows
 
 
-TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # recommended for uav_climb.yaml
-
-
 def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
-    """Ours vs rockit with the config's IPOPT options, and with the tuned ones (both)."""
+    """Ours vs rockit with the config's IPOPT options, and without the speed options
+    (both get the same options each time)."""
     rows = []
-    for label, pb in (("config", problem),
-                      ("tuned", problem.with_ocp(solver={**problem.ocp.solver, **TUNED}))):
+    for label, pb in (("config", problem), ("speed options off", untuned(problem))):
         rows += _rockit_rows(pb, repeats, nodes, expand, label)
     out["rockit"] = rows
 
@@ -402,8 +454,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--sections", nargs="+",
-                    default=["solves", "np", "weights", "levers", "replan", "control",
-                             "rockit"])
+                    default=["solves", "np", "weights", "levers", "gain_hold", "replan",
+                             "control", "rockit"])
     ap.add_argument("--rockit-expanded-only", action="store_true",
                     help="skip rockit's default MX variant (its build takes minutes)")
     ap.add_argument("--lever-repeats", type=int, default=1,
@@ -425,6 +477,8 @@ def main(argv=None) -> int:
             section_weights(problem, args.repeats, out)
         elif sec == "levers":
             section_levers(problem, args.lever_repeats, out)
+        elif sec == "gain_hold":
+            section_gain_hold(problem, args.repeats, out)
         elif sec == "replan":
             section_replan(problem, args.repeats, out)
         elif sec == "control":

@@ -40,6 +40,7 @@ ocp:
     x: {CD0: 2.0e-6}
   gain_bounds: {lower: -0.5, upper: 0.5}   # (30), element-wise on K(t)
   worst_case: bounds             # (14),(15) at p_lb and p_ub | vertices (all box corners)
+  gain_hold: 1                   # one gain K per node (M > 1: K held over M intervals)
 
 solver:
   max_iter: 3000

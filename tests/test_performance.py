@@ -7,8 +7,8 @@ import pytest
 
 from robust_traj_ros.core import ocp as ocp_mod
 from robust_traj_ros.core.fast_control import PlanTables, fast_control_update
-from robust_traj_ros.core.ocp import RobustOCP, clear_build_cache
-from robust_traj_ros.core.replan import shrunk_parameters
+from robust_traj_ros.core.ocp import RobustOCP, clear_build_cache, discrete_sensitivity
+from robust_traj_ros.core.replan import replan_remaining, shrunk_parameters
 from robust_traj_ros.core.simulate import control_update
 
 N = 30
@@ -124,6 +124,20 @@ def test_resolve_without_a_previous_solve_is_solve(problem, small):
     same(a, plans[0])
 
 
+def test_replan_remaining_reuses_the_built_solver(problem, small):
+    """A re-plan of the remaining flight keeps N, so it has the original's structure and
+    hits the build cache (no new NLP), on a finer grid of the remaining time."""
+    st, plans = small
+    RobustOCP(problem.model, st, 3)                        # the original, built
+    keys = set(ocp_mod._SHARED_CACHE)
+    t_now = 3.0
+    new = replan_remaining(problem.model, st, 3, plans[3], t_now, plans[3].state(t_now),
+                           [0.0165], [0.0005], u_now=plans[3].control(t_now))
+    assert set(ocp_mod._SHARED_CACHE) == keys
+    assert len(new.t) == N + 1
+    assert new.tf == pytest.approx(plans[3].tf - t_now, rel=0.05)
+
+
 # ----------------------------------------------------------- solver options
 TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # docs/performance.md
 # the speed options of config/uav_climb.yaml (issue 5): without them IPOPT must find the
@@ -168,6 +182,40 @@ def test_rate_form_switch_is_the_same_feasible_set(problem, small):
     finally:
         ocp_mod._RATE_FORM = "split"
     same(p, plans[0])
+
+
+# ------------------------------------------------ coarser gains (ocp.gain_hold)
+@pytest.mark.parametrize("case", [2, 3])
+def test_gain_hold_gives_block_constant_gains_and_consistent_sensitivities(problem, small,
+                                                                            case):
+    """K(t) held over blocks of 4 intervals, with the flight's update delay: the gains are
+    constant inside each block, zero until the delay, within (30), and the plan's S is the
+    trapezoidal recursion of (9) along the plan with those gains (an independent check
+    that the NLP used the block gains at every node)."""
+    st, plans = small
+    M = 4
+    fst = problem.flight_ocp.with_(nodes=N, gain_hold=M)
+    ocp = RobustOCP(problem.model, fst, case)
+    assert ocp.gain_blocks() == N // M + 1
+    assert ocp._built.vars.slices["K"][1][0] == N // M + 1
+    plan = ocp.solve(plans[0])
+    K = plan.K
+    assert K.shape == (N + 1, problem.model.nu, problem.model.nx)
+    for k in range(N + 1):
+        np.testing.assert_array_equal(K[k], K[(k // M) * M])
+    d = ocp.delay_nodes()
+    assert np.all(K[:-(-d // M) * M] == 0.0)
+    assert np.all(np.abs(K) <= 0.5 + 1e-9)
+    S = discrete_sensitivity(problem.model, plan.t, plan.x, plan.u, K)
+    np.testing.assert_allclose(plan.S, S, atol=1e-6 * np.abs(S).max())
+
+
+def test_gain_hold_one_is_the_per_node_formulation(problem, small):
+    st, plans = small
+    a = RobustOCP(problem.model, st, 3)
+    b = RobustOCP(problem.model, st.with_(gain_hold=1), 3)
+    assert a._built.shared is b._built.shared           # same structure key, same NLP
+    assert RobustOCP(problem.model, st.with_(gain_hold=2), 3)._built.shared is not a._built.shared
 
 
 # ------------------------------------------------------------ control update

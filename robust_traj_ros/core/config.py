@@ -61,6 +61,9 @@ class OCPSettings:
     update_delay: float = 0.0
     #: Mayer-type sensitivity penalty sum_ij wf_ij S_ij(tf)^2 (robust terminal conditions)
     terminal_weights: Optional[np.ndarray] = None
+    #: coarser gain parameterization: K(t) piecewise constant over blocks of this many
+    #: intervals (1: one gain per node, piecewise linear, the article's)
+    gain_hold: int = 1
 
     def __post_init__(self):
         check_int("ocp.nodes", self.nodes, 2, 100000)
@@ -78,6 +81,7 @@ class OCPSettings:
         if self.gain_rate_limit is not None:
             check_number("ocp.gain_rate_limit", self.gain_rate_limit, 1e-9, 1e9)
         check_number("ocp.update_delay", self.update_delay, 0.0, self.tf_upper)
+        check_int("ocp.gain_hold", self.gain_hold, 1, self.nodes)
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -353,7 +357,7 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
 
     o = _mapping("ocp", raw.get("ocp", {}))
     _unknown_keys(o, {"nodes", "method", "sensitivity_weights", "gain_bounds", "worst_case",
-                      "bounded_updates", "gain_rate_limit", "update_delay"}, "ocp")
+                      "bounded_updates", "gain_rate_limit", "update_delay", "gain_hold"}, "ocp")
     gb = _mapping("ocp.gain_bounds", o.get("gain_bounds", {"lower": -0.5, "upper": 0.5}))
     _unknown_keys(gb, {"lower", "upper"}, "ocp.gain_bounds")
     g_lo = check_number("ocp.gain_bounds.lower", _require(gb, "lower", "ocp.gain_bounds"), -1e6, 0)
@@ -373,6 +377,8 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         tf_lower=tf_lo, tf_upper=tf_hi, tf_guess=tf_guess, solver=solver,
         bounded_updates=o.get("bounded_updates", False),
         update_delay=check_number("ocp.update_delay", o.get("update_delay", 0.0), 0.0, tf_hi),
+        gain_hold=check_int("ocp.gain_hold", o.get("gain_hold", 1), 1,
+                            check_int("ocp.nodes", o.get("nodes", 100), 2, 100000)),
         gain_rate_limit=(None if o.get("gain_rate_limit") is None else check_number(
             "ocp.gain_rate_limit", o["gain_rate_limit"], 1e-9, 1e9)))
 

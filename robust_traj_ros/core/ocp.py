@@ -15,6 +15,10 @@ Hermite-Simpson) on a uniform grid of N intervals with free final time:
   control bounds and the same rate limits;
 * cost (1): Mayer term (tf by default, (27)) plus sum_ij w_ij int S_ij^2 dt (29).
 
+Optionally (``ocp.gain_hold`` = M > 1) the gains are one K per block of M intervals
+(node k uses K[k // M]), a coarser parameterization of K(t) (issue 5's lever; measured
+in benchmarks/run_all.py ``gain_hold``: not faster, and case 2 loses robustness).
+
 Controls and gains are piecewise linear in both transcriptions, so bounds and
 rate limits imposed at the nodes hold at every instant of the interpolated
 *nominal* controls. The updated controls of case 3, u + K S dp, are products of
@@ -231,6 +235,22 @@ class RobustOCP:
         tf_ref = self.settings.tf_guess or self.settings.tf_upper
         return min(self.N + 1, int(np.ceil(self.settings.update_delay / tf_ref * self.N)) + 1)
 
+    def gain_blocks(self) -> int:
+        """Number of gain variables K (nu x nx each): node k uses K[k // gain_hold]."""
+        return self.N // self.settings.gain_hold + 1
+
+    def _expand_gains(self, K: np.ndarray) -> np.ndarray:
+        """Block gains (gain_blocks, nu, nx) -> one per node (N + 1, nu, nx)."""
+        return K[np.arange(self.N + 1) // self.settings.gain_hold]
+
+    def _pack(self, guess: dict) -> np.ndarray:
+        """Scaled NLP vector of a guess whose gains are given per node (or per block)."""
+        b = self._built
+        K = guess.get("K")
+        if K is not None and len(K) == self.N + 1 and self.settings.gain_hold > 1:
+            guess = {**guess, "K": K[::self.settings.gain_hold]}   # first node of each block
+        return b.vars.pack(guess, b.zscale)
+
     # ------------------------------------------------------------------ build
     def _build(self) -> _Built:
         V, lbz, ubz, zscale, sc = self._declare()
@@ -320,6 +340,7 @@ class RobustOCP:
         for part in (m.f.serialize(), mayer.serialize(), ca.__version__,
                      repr((self.N, self.method, int(self.case), st.gain_lower, st.gain_upper,
                            n_deltas, st.bounded_updates, st.gain_rate_limit, _RATE_FORM,
+                           st.gain_hold,
                            self._nominal_rates_implied(),
                            m.nx, m.nu, m.np, sorted(opts.items(), key=str)))):
             hsh.update(str(part).encode())
@@ -367,10 +388,13 @@ class RobustOCP:
             if hs:
                 V.add("S_mid", (N, nx, npar), -np.inf, np.inf, S_scale)
         if case.has_gains:
-            K_lb = np.full((N + 1, nu, nx), self.settings.gain_lower)
-            K_ub = np.full((N + 1, nu, nx), self.settings.gain_upper)
-            K_lb[:self.delay_nodes()] = K_ub[:self.delay_nodes()] = 0.0   # estimator-aware
-            V.add("K", (N + 1, nu, nx), K_lb, K_ub, K_scale)  # gain bounds (11)/(30)
+            # one gain per block of gain_hold nodes (1: per node); K_k = K[k // gain_hold]
+            nb = self.gain_blocks()
+            K_lb = np.full((nb, nu, nx), self.settings.gain_lower)
+            K_ub = np.full((nb, nu, nx), self.settings.gain_upper)
+            d = -(-self.delay_nodes() // self.settings.gain_hold)   # blocks with a node < delay
+            K_lb[:d] = K_ub[:d] = 0.0                                # estimator-aware
+            V.add("K", (nb, nu, nx), K_lb, K_ub, K_scale)  # gain bounds (11)/(30)
         _, lbz, ubz, zscale = V.vector()
         return V, lbz, ubz, zscale, dict(xs=xs, us=us, S_scale=S_scale, K_scale=K_scale)
 
@@ -419,7 +443,7 @@ class RobustOCP:
             return _reshape_rows(row(M, k, nx * npar), nx, npar)
 
         def Kk(k):
-            return _reshape_rows(row(K, k, nu * nx), nu, nx)
+            return _reshape_rows(row(K, k // self.settings.gain_hold, nu * nx), nu, nx)
 
         def rhs(x, u, Smat=None, Kmat=None):
             """(f, Sdot): dynamics (2) and sensitivity ODE (3) or (9)."""
@@ -500,6 +524,8 @@ class RobustOCP:
             # cannot follow gains that switch between their bounds from node to node)
             kr = self.settings.gain_rate_limit
             for k in range(N):
+                if (k + 1) % self.settings.gain_hold:   # same block: dK = 0
+                    continue
                 dK = node[k + 1][3] - node[k][3]
                 constrain(dK - h * kr, -np.inf, 0, K_scale)
                 constrain(dK + h * kr, 0, np.inf, K_scale)
@@ -630,7 +656,7 @@ class RobustOCP:
         if isinstance(guess, Plan):
             guess = self.guess_from_plan(guess)
         guess = self._complete_guess(guess)
-        z0 = np.clip(b.vars.pack(guess, b.zscale), b.lbz, b.ubz)
+        z0 = np.clip(self._pack(guess), b.lbz, b.ubz)
         return self._run(b.solver, z0)
 
     def _run(self, solver: ca.Function, z0: np.ndarray, lam_x0=None, lam_g0=None) -> Plan:
@@ -712,7 +738,7 @@ class RobustOCP:
         else:
             if isinstance(guess, Plan):
                 guess = self.guess_from_plan(guess)
-            z0 = b.vars.pack(self._complete_guess(guess), b.zscale)
+            z0 = self._pack(self._complete_guess(guess))
         z0 = np.clip(z0, b.lbz, b.ubz)
         return self._run(self.warm_solver(), z0, last["lam_x"], last["lam_g"])
 
@@ -723,6 +749,8 @@ class RobustOCP:
         X, U = vals["x"], vals["u"]
         S = vals.get("S")
         K = vals.get("K")
+        if K is not None:
+            K = self._expand_gains(K)
         derivs = m.derivatives()
         xdot = np.zeros_like(X)
         Sdot = None if S is None else np.zeros_like(S)

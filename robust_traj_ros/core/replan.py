@@ -10,6 +10,7 @@ estimate is there). The result is a plan whose t = 0 is "now"."""
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Optional
 
 import numpy as np
 
@@ -44,9 +45,14 @@ def shifted_guess(plan: Plan, t_now: float, nodes: int) -> dict:
 
 def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan: Plan,
                      t_now: float, x_now, p_hat, sigma, n_sigma: float = 3.0,
-                     min_nodes: int = 20, u_now=None) -> Plan:
+                     nodes: Optional[int] = None, u_now=None) -> Plan:
     """Re-solve the rest of the flight of ``plan`` from (t_now, x_now) with p_hat,
     continuing from the applied control ``u_now`` if given.
+
+    ``nodes``: intervals of the re-plan; by default the settings' N, so that every
+    re-plan has the structure of the original OCP and reuses its built solver (the
+    in-process cache of :mod:`.ocp`: ~0.3 s instead of ~1 s with a rebuild), on a grid
+    that is finer than the original's by plan.tf / (plan.tf - t_now).
 
     Raises :class:`~.ocp.SolveError` if the re-plan fails (the caller keeps ``plan``).
     """
@@ -55,7 +61,7 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     m2 = model.with_initial_state(x_now).with_parameters(
         shrunk_parameters(model, p_hat, sigma, n_sigma))
     t_rem = plan.tf - t_now
-    nodes = max(min_nodes, int(round(settings.nodes * t_rem / plan.tf)))
+    nodes = settings.nodes if nodes is None else nodes
     st = replace(settings, nodes=nodes, update_delay=0.0,
                  tf_lower=min(settings.tf_lower, 0.5 * t_rem),
                  tf_upper=max(settings.tf_upper - t_now, 1.1 * t_rem),
