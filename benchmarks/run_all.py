@@ -3,7 +3,7 @@
 
     OPENBLAS_NUM_THREADS=1 /work/venv/bin/python benchmarks/run_all.py [--repeats 3]
         [--nodes 50 100 200 400]
-        [--sections solves np weights levers gain_hold replan control rockit]
+        [--sections solves np weights levers gain_hold replan control e2e rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -23,7 +23,10 @@ Sections:
   deviations of the validation simulations, ``core.validation``);
 * ``replan``: case 3 re-solved after the CD0 estimate or the initial state changed,
   warm (primal-dual, :meth:`RobustOCP.resolve`) and cold, and core.replan.replan_remaining;
-* ``control``: control_update vs fast_control_update vs TrackingController.step per call;
+* ``control``: control_update vs fast_control_update vs TrackingController.step per call
+  (median; the step per law with the ideal and the shipped flight settings);
+* ``e2e`` (not in the default list; needs rclpy): state -> command latency through one
+  SingleThreadedExecutor in one process, median / p95 and its parts (bench_control.py);
 * ``rockit``: the same problem in rockit (cases 0, 1; benchmarks/bench_rockit.py),
   our time / rockit's time.
 
@@ -341,10 +344,14 @@ def section_replan(problem, repeats, out, N=100):
     out["replan"] = rows
 
 
-def section_control(problem, out, n=20000):
+def section_control(problem, out, n=20000, repeats=5):
+    """Per call, in-process: control_update, fast_control_update and
+    TrackingController.step per law; step with the ideal and the shipped flight settings
+    (benchmarks/bench_control.py: 50 Hz ticks inside the plan, the reference re-set
+    untimed after each pass, median of repeats)."""
+    import bench_control  # noqa: PLC0415
     from robust_traj_ros.core.fast_control import fast_control_update  # noqa: PLC0415
     from robust_traj_ros.core.simulate import control_update  # noqa: PLC0415
-    from robust_traj_ros.core.tracking import TrackingController  # noqa: PLC0415
 
     m = problem.model
     base = RobustOCP(m, problem.ocp, 0).solve()
@@ -354,42 +361,42 @@ def section_control(problem, out, n=20000):
 
     def per_call(fn):
         reps = []
-        for _ in range(5):
+        for _ in range(repeats):
             t0 = time.perf_counter()
             for i in range(n):
                 fn(i)
             reps.append((time.perf_counter() - t0) / n * 1e6)
         return med(reps)
 
-    def tick(c, i):
-        """50 Hz ticks inside the plan: the reference restarts every 400 ticks (8 s)."""
-        if i % 400 == 0:
-            c.set_reference(plan, 0.02 * i)
-        return c.step(0.02 * i, xs[i % 977], None, [0.016], None)
-
     rows = []
-    for law in ("predicted", "feedback", "open_loop"):
+    for law in bench_control.LAWS:
         a = per_call(lambda i: control_update(plan, law, (0.02 * i) % plan.tf, x=xs[i % 977][None],
                                               p_est=pe, lead=0.01))
         b = per_call(lambda i: fast_control_update(plan, law, (0.02 * i) % plan.tf,
                                                    x=xs[i % 977][None], p_est=pe, lead=0.01))
-        c = TrackingController(m, mode=law, lead=0.01, state_timeout=1e9)
-        s = per_call(lambda i: tick(c, i))
-        r = {"law": law, "control_update_us": a, "fast_control_update_us": b,
-             "step_us": s, "load": load()}
-        # the step with the fast update swapped in (what tracking.py would do)
-        import robust_traj_ros.core.tracking as trk  # noqa: PLC0415
-        orig = trk.control_update
-        trk.control_update = fast_control_update
-        try:
-            c = TrackingController(m, mode=law, lead=0.01, state_timeout=1e9)
-            r["step_with_fast_update_us"] = per_call(lambda i: tick(c, i))
-        finally:
-            trk.control_update = orig
+        r = {"law": law, "control_update_us": a, "fast_control_update_us": b}
+        for name, st in bench_control.settings(problem).items():
+            r[f"step_{name}_us"] = bench_control.step_timing(problem, plan, law, st, n, repeats)
+        r["load"] = load()
         rows.append(r)
-        print(f"control {law:10s} control_update {a:7.1f} us  fast {b:6.1f} us  step {s:7.1f} us"
-              f"  step+fast {r['step_with_fast_update_us']:7.1f} us  load {r['load']}", flush=True)
+        print(f"control {law:10s} control_update {a:7.1f} us  fast {b:6.1f} us  "
+              f"TrackingController.step {r['step_ideal_us']:6.1f} us (ideal) "
+              f"{r['step_flight_us']:6.1f} us (flight settings)  median per call, "
+              f"load {r['load']}", flush=True)
     out["control"] = rows
+
+
+def section_e2e(problem, out, n=2000):
+    """State -> command latency through one SingleThreadedExecutor in one process
+    (benchmarks/bench_control.py: the controller node, median / p95 and where it goes)."""
+    try:
+        import rclpy  # noqa: F401, PLC0415
+    except ImportError:
+        print("e2e: rclpy not importable, skipped", flush=True)
+        return
+    import bench_control  # noqa: PLC0415
+    plan = bench_control.solve_plan(problem, 3)
+    bench_control.section_e2e(problem, plan, n, out)
 
 
 def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
@@ -483,6 +490,8 @@ def main(argv=None) -> int:
             section_replan(problem, args.repeats, out)
         elif sec == "control":
             section_control(problem, out)
+        elif sec == "e2e":
+            section_e2e(problem, out)
         elif sec == "rockit":
             section_rockit(problem, args.repeats, out,
                            expand=(True,) if args.rockit_expanded_only else (True, False))
