@@ -54,7 +54,7 @@ class BringupError(RuntimeError):
     """The flight could not start (no plan in time, a node failed to start)."""
 
 
-def drain(executor, max_callbacks: int = 100000) -> int:
+def drain(executor, max_callbacks: int = 100000, confirm: bool = True) -> int:
     """Execute ready callbacks until a wait (timeout 0) finds none; return how many ran.
 
     rclpy's executor yields the entities of one wait and then, with a zero timeout, raises
@@ -68,7 +68,9 @@ def drain(executor, max_callbacks: int = 100000) -> int:
     QoS event handlers of every publisher and subscription); when such a pass finds
     nothing, a full wait confirms that nothing at all is left, so services and events
     are still served in every drain (in its last pass instead of its first). The
-    callbacks of the lockstep chain run in the same order either way.
+    callbacks of the lockstep chain run in the same order either way. ``confirm=False``
+    leaves that full wait out (the lean passes only: services and events wait for the
+    next drain that confirms).
     """
     lean = getattr(executor, "lean_pass", None)
     n = 0
@@ -89,6 +91,8 @@ def drain(executor, max_callbacks: int = 100000) -> int:
                 except ShutdownException:
                     break
                 if ran == 0:
+                    if not confirm:
+                        break
                     full = True            # confirm with a wait on everything
                 continue
             full = True                    # not applicable now (tasks in progress)
@@ -326,6 +330,7 @@ class Bringup:
         if self.mode not in topics.LAW_MODES:
             raise ValueError(f"mode: {self.mode!r} is not one of {list(topics.LAW_MODES)}")
         self.period = 1.0 / int(control_rate_hz)
+        self._periods = 0
         self.log = FlightLog()
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id)
@@ -390,6 +395,9 @@ class Bringup:
         self.wall_solve_s = None
         self.wall_flight_s = None
 
+    #: a full executor wait (services, QoS events) every this many control periods
+    FULL_WAIT_EVERY = 5
+
     def _add(self, node: Node) -> None:
         self.nodes.append(node)
         self.executor.add_node(node)
@@ -428,9 +436,15 @@ class Bringup:
         self.planner_plan = self.planner.plan
 
     def step(self) -> None:
-        """One control period: advance the simulator, then run every ready callback."""
+        """One control period: advance the simulator, then run every ready callback.
+
+        Every callback of the loop's chain (clock, state, timer, controls, estimate) runs in
+        the period's drain; services (parameters, replan, reset) and QoS events are served
+        by the full wait of every ``FULL_WAIT_EVERY``-th period (0.1 s of simulated time
+        at 50 Hz; a few ms of wall time in lockstep; see :func:`drain`)."""
         self.sim.advance(self.period)
-        drain(self.executor)
+        self._periods += 1
+        drain(self.executor, confirm=self._periods % self.FULL_WAIT_EVERY == 0)
         v = self.sim.vehicle
         self.log.t.append(v.t)
         self.log.x_true.append(v.x.copy())
