@@ -72,12 +72,6 @@ Caveat: drag is a small part of the force balance of this aircraft (with
 the thrust model maps almost directly into ``CD0`` (a 1 % thrust error is
 roughly a 30-50 % ``CD0`` error).  The filter cannot separate the two.
 
-The filter itself is :class:`_ScalarEKF`: filterpy's ``ExtendedKalmanFilter``
-(predict with F = 1, B = 0; update with the Joseph form) for one state and one
-measurement, the same floating-point operations in the same order (checked bit for bit
-against filterpy by ``tests/test_estimator.py``), without the import of filterpy, which
-loads scipy.stats (0.5 s, a tenth of a whole ``robust-traj fly``).
-
 This module imports no ROS code.
 """
 
@@ -89,41 +83,9 @@ from typing import Dict, Optional
 
 import casadi as ca
 import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
 
 __all__ = ["EstimatorConfig", "EstimateResult", "DragEstimator"]
-
-
-class _ScalarEKF:
-    """filterpy's ``ExtendedKalmanFilter(dim_x=1, dim_z=1)`` as used here: ``x``, ``P``,
-    ``Q``, ``F``, ``R`` are 1x1 arrays; :meth:`predict` (``B = 0``) and :meth:`update`
-    compute exactly what filterpy computes (``np.dot`` products, the Joseph-form
-    covariance; the inverse of the 1x1 innovation covariance is ``1 / S``, which is
-    what LAPACK's inversion returns for 1x1)."""
-
-    dim_x = dim_z = 1
-
-    def __init__(self):
-        self.x = np.zeros((1, 1))
-        self.P = np.eye(1)
-        self.F = np.eye(1)
-        self.Q = np.eye(1)
-        self.R = np.eye(1)
-        self._I = np.eye(1)
-
-    def predict(self) -> None:
-        self.x = np.dot(self.F, self.x) + np.dot(0, 0)
-        self.P = np.dot(self.F, self.P).dot(self.F.T) + self.Q
-
-    def update(self, z, HJacobian, Hx, R=None) -> None:
-        R = self.R if R is None else R
-        H = HJacobian(self.x)
-        PHT = np.dot(self.P, H.T)
-        S = np.dot(H, PHT) + R
-        K = PHT.dot(np.array([[1.0 / S[0, 0]]]))
-        y = np.subtract(z, Hx(self.x))
-        self.x = self.x + np.dot(K, y)
-        I_KH = self._I - np.dot(K, H)
-        self.P = np.dot(I_KH, self.P).dot(I_KH.T) + np.dot(K, R).dot(K.T)
 
 
 @dataclass(frozen=True)
@@ -300,7 +262,7 @@ class DragEstimator:
             ["h", "H"],
         )
 
-        self._ekf = _ScalarEKF()
+        self._ekf = ExtendedKalmanFilter(dim_x=1, dim_z=1)
         self._ekf.F = np.eye(1)
         self.stats: Dict[str, int] = {}
         self.reset()
