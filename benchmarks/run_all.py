@@ -167,7 +167,7 @@ def section_weights(problem, repeats, out, N=100):
 
 
 #: the speed options of config/uav_climb.yaml (docs/performance.md, "Levers")
-SPEED_KEYS = ("mumps_mem_percent", "case0.mu_init", "case1.mu_init", "case2.mumps_pivtol")
+SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init")
 
 
 def untuned(problem):
@@ -180,6 +180,8 @@ def untuned(problem):
 LEVERS = {
     "reference (config)": {},
     "mu_init 0.1": {"mu_init": 0.1},
+    "case0.mu_init 1e-2": {"case0.mu_init": 1e-2},
+    "case2.mumps_pivtol 1e-8": {"case2.mumps_pivtol": 1e-8},
     "mu_strategy adaptive": {"mu_strategy": "adaptive"},
     "MUMPS AMD ordering": {"mumps_pivot_order": 0},
     "MUMPS PORD ordering": {"mumps_pivot_order": 4},

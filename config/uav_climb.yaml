@@ -41,6 +41,7 @@ ocp:
   gain_bounds: {lower: -0.5, upper: 0.5}   # (30), element-wise on K(t)
   worst_case: bounds             # (14),(15) at p_lb and p_ub | vertices (all box corners)
   gain_hold: 1                   # one gain K per node (M > 1: K held over M intervals)
+  gain_regularization: 0.0       # rho int |K|^2 dt > 0: the smallest gains giving the optimal K S
 
 solver:
   max_iter: 3000
@@ -48,12 +49,14 @@ solver:
   acceptable_tol: 1.0e-6
   print_level: 0
   mu_init: 1.0e-3       # warm starts (cases 1-3 start from case 0) need a small barrier; also robust cold
-  # Speed (issue 5, docs/performance.md "Levers"); every line keeps the optimum (tf, cost
-  # within 1e-9 relative) at N = 50-400:
+  # Speed (issue 5, docs/performance.md "Levers"). Both keep every plan's optimum and the
+  # flown plans bit for bit (case 1 is nobody's initial guess):
   mumps_mem_percent: 50 # MUMPS workspace 1.5x its estimate, not 11x: no page faults per factorization
-  case0.mu_init: 1.0e-2 # per-case barrier start: case 0 87 -> 35 iterations from the default guess
-  case1.mu_init: 1.0e-2 # case 1 111 -> 51 iterations from case 0's plan
-  case2.mumps_pivtol: 1.0e-8   # case 2: fewer delayed pivots, 17 -> 9 ms per iteration
+  case1.mu_init: 1.0e-2 # per-case barrier start: case 1 111 -> 51 iterations from case 0's plan
+  # Not shipped: case0.mu_init 1e-2 (87 -> 35 it) and case2.mumps_pivtol 1e-8 (17 -> 9
+  # ms/it) reach the same tf and cost, but case 2's gains are not unique (only K S is
+  # determined, see ocp.gain_regularization) and IPOPT then lands on other gains, which
+  # fly case 2 with rate-limited actuators worse (x deviation 0.13 -> 0.33 m).
 
 validation:                      # spec section 6
   sim_dt: 0.001                  # s, fixed-step RK4 of the independent simulation

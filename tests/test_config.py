@@ -90,6 +90,8 @@ BAD = [
     (('ocp', 'gain_hold'), 0, r'ocp\.gain_hold: 0 is outside the allowed range \[1, 100\]'),
     (('ocp', 'gain_hold'), 101, r'ocp\.gain_hold: 101 is outside the allowed range \[1, 100\]'),
     (('ocp', 'gain_hold'), 2.5, r'ocp\.gain_hold: expected an integer'),
+    (('ocp', 'gain_regularization'), -1.0, r'ocp\.gain_regularization: -1\.0 is outside the allowed range \[0\.0, 1000\.0\]'),
+    (('ocp', 'gain_regularization'), float('nan'), r'ocp\.gain_regularization: NaN'),
     (('ocp', 'method'), 'euler', r"ocp\.method: 'euler' is not one of \['trapezoidal', 'hermite-simpson'\]"),
     (('ocp', 'gain_bounds', 'lower'), 0.5, r'ocp\.gain_bounds\.lower: 0\.5 is outside the allowed range \[-1000000\.0, 0'),
     (('ocp', 'sensitivity_weights', 'x', 'CD0'), -1.0, r'ocp\.sensitivity_weights\.x\.CD0: -1\.0 is outside'),

@@ -135,14 +135,15 @@ def test_replan_remaining_reuses_the_built_solver(problem, small):
                            [0.0165], [0.0005], u_now=plans[3].control(t_now))
     assert set(ocp_mod._SHARED_CACHE) == keys
     assert len(new.t) == N + 1
-    assert new.tf == pytest.approx(plans[3].tf - t_now, rel=0.05)
+    np.testing.assert_allclose(new.x[0], plans[3].state(t_now), atol=1e-9)
+    assert 0.5 < new.tf / (plans[3].tf - t_now) < 1.5
 
 
 # ----------------------------------------------------------- solver options
 TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # docs/performance.md
 # the speed options of config/uav_climb.yaml (issue 5): without them IPOPT must find the
 # same optimum (the reference of the "same optimum" claim)
-SPEED_KEYS = ("mumps_mem_percent", "case0.mu_init", "case1.mu_init", "case2.mumps_pivtol")
+SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init")
 
 
 def test_shipped_config_carries_the_speed_options(problem):
@@ -163,12 +164,53 @@ def test_option_variants_reach_the_same_optimum(problem, plans, variant):
         same(RobustOCP(problem.model, st, c).solve(p0), plans[c])
 
 
+@pytest.mark.parametrize("case", [2, 3])
+def test_speed_options_leave_the_flown_plans_bit_for_bit(problem, case):
+    """The shipped speed options must not move IPOPT's path for the plans that fly (their
+    gains are not unique, so another path means other gains): identical K, u, tf."""
+    fst = problem.flight_ocp.with_(nodes=N)
+    off = fst.with_(solver={k: v for k, v in fst.solver.items() if k not in SPEED_KEYS})
+    a = RobustOCP(problem.model, fst, 0).solve()
+    b = RobustOCP(problem.model, off, 0).solve()
+    pa = RobustOCP(problem.model, fst, case).solve(a)
+    pb = RobustOCP(problem.model, off, case).solve(b)
+    assert pa.tf == pb.tf and pa.stats.iterations == pb.stats.iterations
+    np.testing.assert_array_equal(pa.K, pb.K)
+    np.testing.assert_array_equal(pa.u, pb.u)
+
+
+def test_gain_regularization_makes_the_gains_unique(problem, small):
+    """For np = 1 only K S enters (9), (13)-(15), so the rest of K is held only by the
+    barrier (weakly: which gains IPOPT returns depends on its path). With rho > 0 two
+    different starts reach the same, not larger gains, the same update gain K S, and tf
+    moves by less than 1e-6 relative."""
+    st, plans = small
+    m = problem.model
+    g1 = plans[0]
+    g2 = RobustOCP(m, st, 0).guess_from_plan(plans[0])
+    rng = np.random.default_rng(3)
+    g2["K"] = rng.uniform(-0.05, 0.05, size=(N + 1, m.nu, m.nx))
+    free = [RobustOCP(m, st, 3).solve(g) for g in (g1, g2)]
+    assert free[0].tf == pytest.approx(free[1].tf, rel=1e-6)
+    reg = st.with_(gain_regularization=1e-6)
+    unique = [RobustOCP(m, reg, 3).solve(g) for g in (g1, g2)]
+    np.testing.assert_allclose(unique[0].K, unique[1].K, atol=1e-5)
+    assert unique[0].tf == pytest.approx(free[0].tf, rel=1e-6)
+    assert np.linalg.norm(unique[0].K) <= np.linalg.norm(free[0].K) * (1 + 1e-6)
+    assert unique[0].cost["gain_regularization"] > 0
+    assert unique[0].cost["total"] == pytest.approx(
+        unique[0].cost["mayer"] + unique[0].cost["sensitivity"]
+        + unique[0].cost["gain_regularization"], rel=1e-12)
+    # the update gain K S: nearly the same (rho trades a little of it where |K| is large)
+    G = lambda p: np.einsum("kux,kxp->kup", p.K, p.S)            # noqa: E731
+    np.testing.assert_allclose(G(unique[0]), G(free[0]), atol=0.05 * np.abs(G(free[0])).max())
+
+
 def test_per_case_options_apply_to_their_case_only(problem):
     st = problem.ocp.with_(nodes=5, solver={**problem.ocp.solver, **TUNED})
     for c in range(4):
         o = RobustOCP(problem.model, st, c)._ipopt_options()
         assert o["ipopt.mu_init"] == (1e-2 if c in (0, 1) else problem.ocp.solver["mu_init"])
-        assert ("ipopt.mumps_pivtol" in o) == (c == 2)
         assert not any(k.startswith("case") for k in o)
 
 

@@ -64,6 +64,12 @@ class OCPSettings:
     #: coarser gain parameterization: K(t) piecewise constant over blocks of this many
     #: intervals (1: one gain per node, piecewise linear, the article's)
     gain_hold: int = 1
+    #: rho of the gain regularization rho int ||K(t)||_F^2 dt added to cost (29). For one
+    #: uncertain parameter only K S enters (9), (13)-(15), so the rest of K is not
+    #: determined by the article's cost: rho > 0 picks the smallest gains that give the
+    #: optimal K S (unique, reproducible), i.e. no feedback on deviations the sensitivities
+    #: do not predict. 0: the article's cost.
+    gain_regularization: float = 0.0
 
     def __post_init__(self):
         check_int("ocp.nodes", self.nodes, 2, 100000)
@@ -82,6 +88,7 @@ class OCPSettings:
             check_number("ocp.gain_rate_limit", self.gain_rate_limit, 1e-9, 1e9)
         check_number("ocp.update_delay", self.update_delay, 0.0, self.tf_upper)
         check_int("ocp.gain_hold", self.gain_hold, 1, self.nodes)
+        check_number("ocp.gain_regularization", self.gain_regularization, 0.0, 1e3)
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=float)
             if not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -357,7 +364,8 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
 
     o = _mapping("ocp", raw.get("ocp", {}))
     _unknown_keys(o, {"nodes", "method", "sensitivity_weights", "gain_bounds", "worst_case",
-                      "bounded_updates", "gain_rate_limit", "update_delay", "gain_hold"}, "ocp")
+                      "bounded_updates", "gain_rate_limit", "update_delay", "gain_hold",
+                      "gain_regularization"}, "ocp")
     gb = _mapping("ocp.gain_bounds", o.get("gain_bounds", {"lower": -0.5, "upper": 0.5}))
     _unknown_keys(gb, {"lower", "upper"}, "ocp.gain_bounds")
     g_lo = check_number("ocp.gain_bounds.lower", _require(gb, "lower", "ocp.gain_bounds"), -1e6, 0)
@@ -379,6 +387,8 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         update_delay=check_number("ocp.update_delay", o.get("update_delay", 0.0), 0.0, tf_hi),
         gain_hold=check_int("ocp.gain_hold", o.get("gain_hold", 1), 1,
                             check_int("ocp.nodes", o.get("nodes", 100), 2, 100000)),
+        gain_regularization=check_number("ocp.gain_regularization",
+                                         o.get("gain_regularization", 0.0), 0.0, 1e3),
         gain_rate_limit=(None if o.get("gain_rate_limit") is None else check_number(
             "ocp.gain_rate_limit", o["gain_rate_limit"], 1e-9, 1e9)))
 

@@ -13,7 +13,9 @@ Hermite-Simpson) on a uniform grid of N intervals with free final time:
 * case 3 adds the worst-case update constraints (14),(15): the predicted
   controls u_p = u + K S (p - p0) (13) at the parameter bounds satisfy the
   control bounds and the same rate limits;
-* cost (1): Mayer term (tf by default, (27)) plus sum_ij w_ij int S_ij^2 dt (29).
+* cost (1): Mayer term (tf by default, (27)) plus sum_ij w_ij int S_ij^2 dt (29), plus,
+  if ``ocp.gain_regularization`` rho > 0, rho int ||K||^2 dt (not in the article: it
+  makes the gains unique, see OCPSettings.gain_regularization).
 
 Optionally (``ocp.gain_hold`` = M > 1) the gains are one K per block of M intervals
 (node k uses K[k // M]), a coarser parameterization of K(t) (issue 5's lever; measured
@@ -340,7 +342,7 @@ class RobustOCP:
         for part in (m.f.serialize(), mayer.serialize(), ca.__version__,
                      repr((self.N, self.method, int(self.case), st.gain_lower, st.gain_upper,
                            n_deltas, st.bounded_updates, st.gain_rate_limit, _RATE_FORM,
-                           st.gain_hold,
+                           st.gain_hold, st.gain_regularization,
                            self._nominal_rates_implied(),
                            m.nx, m.nu, m.np, sorted(opts.items(), key=str)))):
             hsh.update(str(part).encode())
@@ -551,11 +553,20 @@ class RobustOCP:
             Wf = ca.DM(np.asarray(self.settings.terminal_weights, float).reshape(nx, npar))
             sens_cost = sens_cost + ca.sum1(ca.sum2(Wf * Sk(N) ** 2))
         J = mayer + (sens_cost if case.has_sensitivity else 0)
+        reg = 0
+        if case.has_gains and self.settings.gain_regularization > 0:
+            # rho int ||K||_F^2 dt (trapezoidal over the per-node gains): makes the part of
+            # K that (9), (13)-(15) do not see zero (see OCPSettings.gain_regularization)
+            rho = self.settings.gain_regularization
+            kn = [ca.sumsqr(node[k][3]) for k in range(N + 1)]
+            reg = rho * h * (sum(kn) - 0.5 * (kn[0] + kn[N]))
+            J = J + reg
         gidx = np.concatenate(gidx)
         Pg = ca.SX.sym("gscale", len(gidx))
         P = ca.vertcat(Pp, Pz, Pg)
         nlp = {"x": z, "p": P, "f": J, "g": ca.vertcat(*g) / Pg}
-        terms = ca.Function("terms", [z, P], [mayer, sens_cost if case.has_sensitivity else 0])
+        terms = ca.Function("terms", [z, P], [mayer, sens_cost if case.has_sensitivity else 0,
+                                              reg])
         return nlp, np.concatenate(lbg), np.concatenate(ubg), gidx, terms
 
     def fix_initial_control(self, u0) -> None:
@@ -678,10 +689,10 @@ class RobustOCP:
         self._last = {"z": zopt, "lam_x": np.array(sol["lam_x"]).ravel(),
                       "lam_g": np.array(sol["lam_g"]).ravel()}
         vals = b.vars.unpack(zopt, b.zscale)
-        mayer, sens = (float(v) for v in b.terms(zopt, b.params))
+        mayer, sens, reg = (float(v) for v in b.terms(zopt, b.params))
         stats = SolverStats(status=status, iterations=iters, solve_time_s=wall,
                             success=True)
-        return self._make_plan(vals, mayer, sens, stats)
+        return self._make_plan(vals, mayer, sens, stats, reg)
 
     # ------------------------------------------------------------- re-solve
     def warm_solver(self) -> ca.Function:
@@ -742,7 +753,7 @@ class RobustOCP:
         z0 = np.clip(z0, b.lbz, b.ubz)
         return self._run(self.warm_solver(), z0, last["lam_x"], last["lam_g"])
 
-    def _make_plan(self, vals, mayer, sens, stats) -> Plan:
+    def _make_plan(self, vals, mayer, sens, stats, reg=0.0) -> Plan:
         m, N = self.model, self.N
         tf = float(vals["tf"][0])
         t = np.linspace(0.0, tf, N + 1)
@@ -781,7 +792,8 @@ class RobustOCP:
             case=int(self.case), method=self.method, t=t, x=X, u=U, xdot=xdot,
             S=S, Sdot=Sdot, K=K, state_names=m.state_names, control_names=m.control_names,
             parameter_names=m.parameter_names, p0=m.p0, p_lb=m.p_lb, p_ub=m.p_ub,
-            cost={"total": mayer + sens, "mayer": mayer, "sensitivity": sens},
+            cost={"total": mayer + sens + reg, "mayer": mayer, "sensitivity": sens,
+                  **({"gain_regularization": reg} if reg else {})},
             stats=stats, **mid)
 
 
