@@ -3,7 +3,7 @@
 
     OPENBLAS_NUM_THREADS=1 /work/venv/bin/python benchmarks/run_all.py [--repeats 3]
         [--nodes 50 100 200 400]
-        [--sections solves np weights levers gain_hold replan control e2e rockit]
+        [--sections solves flight np weights levers gain_hold replan control e2e rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -14,6 +14,7 @@ Sections:
   ``build`` the NLP construction (first in the process, then from the in-process
   structure cache), ``total`` = build + solve of case 0 + build + solve of case k with
   an empty cache ("from nothing" in a fresh process);
+* ``flight``: cases 2 and 3 in the flight formulation (what the planner node flies);
 * ``np``: np = 1, 2, 3 uncertain parameters (CD0; + m; + Tmax: config/uav_climb_np3.yaml);
 * ``weights``: the number of penalized sensitivities (x; x, h; x, h, V);
 * ``levers``: IPOPT / formulation variants at N = 100 against the reference (the
@@ -118,6 +119,19 @@ def section_solves(problem, nodes, repeats, out):
             rows.append(r)
             print(fmt_solve(r), flush=True)
     out["solves"] = rows
+
+
+def section_flight(problem, repeats, out, N=100):
+    """The plans that fly (config ``flight`` section: bounded updates, gain-rate limit,
+    update delay, terminal weights), cases 2 and 3, as the planner node solves them."""
+    rows = []
+    st = problem.flight_ocp.with_(nodes=N)
+    base = RobustOCP(problem.model, st, 0).solve()
+    for case in (2, 3):
+        r, _ = solve_row(problem, st, case, base, repeats, label="flight formulation")
+        rows.append(r)
+        print(fmt_solve(r), flush=True)
+    out["flight"] = rows
 
 
 def np_problems():
@@ -463,8 +477,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--sections", nargs="+",
-                    default=["solves", "np", "weights", "levers", "gain_hold", "replan",
-                             "control", "rockit"])
+                    default=["solves", "flight", "np", "weights", "levers", "gain_hold",
+                             "replan", "control", "rockit"])
     ap.add_argument("--rockit-expanded-only", action="store_true",
                     help="skip rockit's default MX variant (its build takes minutes)")
     ap.add_argument("--lever-repeats", type=int, default=1,
@@ -480,6 +494,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         if sec == "solves":
             section_solves(problem, args.nodes, args.repeats, out)
+        elif sec == "flight":
+            section_flight(problem, args.repeats, out)
         elif sec == "np":
             section_np(args.repeats, out)
         elif sec == "weights":
