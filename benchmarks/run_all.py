@@ -416,10 +416,13 @@ def section_e2e(problem, out, n=2000):
 
 
 def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
-    """Ours vs rockit with the config's IPOPT options, and without the speed options
-    (both get the same options each time)."""
+    """Ours vs rockit with the config's IPOPT options, without the speed options, and with
+    case0.mu_init 1e-2 (where both transcriptions reach the same case-0 optimum); both
+    get the same options each time."""
     rows = []
-    for label, pb in (("config", problem), ("speed options off", untuned(problem))):
+    tuned0 = problem.with_ocp(solver={**problem.ocp.solver, "case0.mu_init": 1e-2})
+    for label, pb in (("config", problem), ("speed options off", untuned(problem)),
+                      ("config + case0.mu_init 1e-2", tuned0)):
         rows += _rockit_rows(pb, repeats, nodes, expand, label)
     out["rockit"] = rows
 
