@@ -393,6 +393,9 @@ def body_multiprocess(duration=4.0, speed=2.0):
                                 for t, x in flown[::20]]
             ct = np.array([t for t, _ in controls])
             out['max_control_gap'] = float(np.diff(ct).max()) if len(ct) > 1 else None
+            gaps = np.diff(ct)
+            out['control_gaps_over_0.1'] = [(round(float(a - t0), 3), round(float(g), 3))
+                                            for a, g in zip(ct[:-1], gaps) if g > 0.1]
             out['estimates_sampled'] = [[round(t - t0, 2), float(p[0])]
                                         for t, p, _ in estimates[::25]]
     finally:

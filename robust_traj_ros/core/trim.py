@@ -6,6 +6,10 @@ from typing import Sequence
 
 import casadi as ca
 import numpy as np
+# at import, not in the call: a controller computes the trim when a reference arrives,
+# and a first-call import of scipy.optimize (0.3-0.6 s on a loaded 2-core machine) there
+# stalled its control timer (seen as a 0.54-0.66 s gap in the multi-process test)
+from scipy.optimize import least_squares
 
 from .model import Model
 
@@ -19,8 +23,6 @@ def trim_control(model: Model, x: Sequence[float], p: Sequence[float]) -> np.nda
     (C_L = m g / (q S), mu = 0, delta_T = D / Tmax). Generic (no UAV knowledge): a bounded
     Gauss-Newton least-squares fit with CasADi Jacobians.
     """
-    from scipy.optimize import least_squares  # noqa: PLC0415
-
     x = np.asarray(x, float)
     p = np.asarray(p, float)
     xs = ca.SX.sym("x", model.nx)
