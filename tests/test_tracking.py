@@ -495,13 +495,13 @@ def _random_ticks(model, plan, seed, n):
               state_timeout=0.25, estimate_timeout=float(rng.choice([0.5, 2.0])))
     fast, ref = TrackingController(model, **kw), TrackingController(model, **kw)
     slow_calls = []
-    general = fast._slow
+    general = fast._step_reference      # step's general path (its fallback)
 
-    def counted(*a):
+    def counted(*a, **kw):
         slow_calls.append(1)
-        return general(*a)
+        return general(*a, **kw)
 
-    fast._slow = counted
+    fast._step_reference = counted
     both = (fast, ref)
     lo, hi = plan.p_lb, plan.p_ub
     t0 = 50.0

@@ -476,14 +476,21 @@ class TrackingController:
         for bit (tests/test_tracking.py).
         """
         tab = self._tab
-        plan = self._plan
-        if tab is None or not isinstance(t, float) or not tab.current(plan):
-            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                              estimate_variance)
-        t = float(t)
+        if tab is not None and isinstance(t, float) and tab.current(self._plan):
+            t = float(t)
+            out = self._step_fast(tab, t, state, state_stamp, estimate, estimate_stamp,
+                                  estimate_variance)
+            if out is not None:
+                return out
+        return self._step_reference(t, state, state_stamp, estimate, estimate_stamp,
+                                    estimate_variance, update=fast_control_update)
+
+    def _step_fast(self, tab: '_Tables', t: float, state, state_stamp, estimate,
+                   estimate_stamp, estimate_variance) -> Optional[ControlOutput]:
+        """:meth:`step`'s fast path; None: a check failed, take the general path (nothing
+        has been changed then)."""
         if t - t != 0.0:                       # non-finite: the general path raises
-            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                              estimate_variance)
+            return None
         tau = t - self._t0
         p_used = None
         accept = None                          # (p, stamp, var) to store, once all passed
@@ -500,12 +507,10 @@ class TrackingController:
                 law, reasons = MODE_OPEN_LOOP, tab.no_gains
             if law == MODE_FEEDBACK:
                 if state is None:
-                    return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                      estimate_variance)
+                    return None
                 xv = _vec(state, tab.nx)
                 if not xv:
-                    return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                      estimate_variance)
+                    return None
                 if state_stamp is not None:
                     try:
                         age = t - float(state_stamp)
@@ -513,8 +518,7 @@ class TrackingController:
                         age = math.nan
                     to = self._state_timeout
                     if not -to <= age <= to:       # stale, future or invalid (nan)
-                        return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                          estimate_variance)
+                        return None
             if law == MODE_PREDICTED or estimate is not None:
                 # the newest valid estimate is tracked in every mode (for the fallback)
                 est, est_stamp, est_var = self._est, self._est_stamp, self._est_var
@@ -525,14 +529,12 @@ class TrackingController:
                     except Exception:  # noqa: BLE001
                         stamp = math.nan
                     if not pv or stamp - stamp != 0.0:
-                        return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                          estimate_variance)
+                        return None
                     var = None
                     if estimate_variance is not None:
                         vv = _vec(estimate_variance, tab.np)
                         if vv is False:
-                            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                              estimate_variance)
+                            return None
                         if vv is not None:
                             var = vv[0]
                             for v in vv[1]:
@@ -548,8 +550,7 @@ class TrackingController:
                         p, reasons = fixed[0], fixed[1]
                     else:
                         if est is None:
-                            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                              estimate_variance)
+                            return None
                         p = pv[1] if accept is not None else est.tolist()
                         if self._weighting == 'shrink' and est_var is not None:
                             # p0 + lambda (p - p0), lambda = s_P^2 / (s_P^2 + var)
@@ -558,21 +559,18 @@ class TrackingController:
                             for j, (pr, vj) in enumerate(zip(tab.prior, est_var.tolist())):
                                 lam = pr / (pr + vj)
                                 if not lam >= 0.99:     # reason with lambda: general path
-                                    return self._slow(t, state, state_stamp, estimate,
-                                                      estimate_stamp, estimate_variance)
+                                    return None
                                 q.append(p0[j] + lam * (p[j] - p0[j]))
                             p = q
                         age = t - est_stamp
                         to = self._estimate_timeout
                         if not -to <= age <= to:
-                            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                              estimate_variance)
+                            return None
                     # within P (else the clamp has a reason): np.clip's value, bit for bit
                     pc = []
                     for v, lo, hi in zip(p, tab.p_lb, tab.p_ub):
                         if not lo <= v <= hi:
-                            return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                              estimate_variance)
+                            return None
                         v = v if v > lo else lo
                         pc.append(v if v < hi else hi)
                     p_used = pc
@@ -597,8 +595,7 @@ class TrackingController:
                     G = omw * tab.G[k] + w * tab.G[k + 1]
                     cmd = [c + v for c, v in zip(cmd, (np.array([dp]) @ G.T)[0].tolist())]
                 else:
-                    return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                      estimate_variance)
+                    return None
             elif law == MODE_FEEDBACK:
                 # update (8): u = u(t; p0) + K(t) (x - x(t; p0)), the state at tau itself
                 # the state's interval: tau <= tr, so k's unless tau is before t_k
@@ -614,8 +611,7 @@ class TrackingController:
                 cmd = [c + v for c, v in zip(cmd, kdx.tolist()[0])]
             tot = sum(cmd)
             if tot - tot != 0.0:                   # non-finite command: the general path
-                return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                  estimate_variance)
+                return None
         # ---- actuator limits: np.clip's semantics (a tie gives the bound)
         u, sat = [], []
         prev = self._prev_ul
@@ -629,8 +625,7 @@ class TrackingController:
         else:
             dt = t - self._prev_t
             if not dt > 0:                         # clock held or jumped back
-                return self._slow(t, state, state_stamp, estimate, estimate_stamp,
-                                  estimate_variance)
+                return None
             rl = []
             for v, q, (lo, hi, rlo, rhi) in zip(cmd, prev, self._limits):
                 a = v if v > lo else lo            # saturation
@@ -677,10 +672,6 @@ class TrackingController:
         h2 = tab.h2[k]
         return [xi - (y + f * s + (d * s2) / h2)
                 for xi, y, f, d in zip(x, tab.x[k], tab.xd[k], tab.c2[k])]
-
-    def _slow(self, t, state, state_stamp, estimate, estimate_stamp, estimate_variance):
-        return self._step_reference(t, state, state_stamp, estimate, estimate_stamp,
-                                    estimate_variance, update=fast_control_update)
 
     def _step_reference(self, t: float, state=None, state_stamp: Optional[float] = None,
                         estimate=None, estimate_stamp: Optional[float] = None,
