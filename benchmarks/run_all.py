@@ -212,47 +212,38 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
         st = pb.ocp.with_(nodes=N)
         base = RobustOCP(pb.model, st, 0).solve()
         ref = {}
+
+        def record(r, case):
+            """Row of this config, with tf and cost relative to the reference's."""
+            r["config"] = cfg
+            if "tf" in r and int(case) in ref:
+                rc = ref[int(case)]
+                r["tf_rel_diff"] = abs(r["tf"] - rc["tf"]) / rc["tf"]
+                r["cost_rel_diff"] = abs(r["cost"] - rc["cost"]) / rc["cost"]
+            rows.append(r)
+            print(cfg, fmt_solve(r), flush=True)
+
         for label, opts in LEVERS.items():
             for case in Case:
-                r, plan = solve_row(pb, st, case, base, repeats, label=label,
-                                    solver_options=opts, total=False)
-                r["config"] = cfg
+                r, _ = solve_row(pb, st, case, base, repeats, label=label,
+                                 solver_options=opts, total=False)
+                record(r, case)                  # (the reference row: no difference)
                 if label.startswith("reference"):
                     ref[int(case)] = r
-                elif "tf" in r and int(case) in ref:
-                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
-                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
-                                          / ref[int(case)]["cost"])
-                rows.append(r)
-                print(cfg, fmt_solve(r), flush=True)
-        # the shipped speed options off (mumps_mem_percent, per-case mu_init, pivtol)
+        # the shipped speed options off (mumps_mem_percent, per-case mu_init)
         if any(k in pb.ocp.solver for k in SPEED_KEYS):
             pu = untuned(pb)
             stu = pu.ocp.with_(nodes=N)
             base_u = RobustOCP(pu.model, stu, 0).solve()
             for case in Case:
-                r, _ = solve_row(pu, stu, case, base_u, repeats, label="speed options off",
-                                 total=False)
-                r["config"] = cfg
-                if "tf" in r and int(case) in ref:
-                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
-                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
-                                          / ref[int(case)]["cost"])
-                rows.append(r)
-                print(cfg, fmt_solve(r), flush=True)
+                record(solve_row(pu, stu, case, base_u, repeats, label="speed options off",
+                                 total=False)[0], case)
         # formulation lever: rate limits as one ranged row N du / tf (private switch)
         ocp_mod._RATE_FORM = "ratio"
         try:
             for case in Case:
-                r, _ = solve_row(pb, st, case, base, repeats, label="rate rows N du/tf",
-                                 total=False)
-                r["config"] = cfg
-                if "tf" in r:
-                    r["tf_rel_diff"] = abs(r["tf"] - ref[int(case)]["tf"]) / ref[int(case)]["tf"]
-                    r["cost_rel_diff"] = (abs(r["cost"] - ref[int(case)]["cost"])
-                                          / ref[int(case)]["cost"])
-                rows.append(r)
-                print(cfg, fmt_solve(r), flush=True)
+                record(solve_row(pb, st, case, base, repeats, label="rate rows N du/tf",
+                                 total=False)[0], case)
         finally:
             ocp_mod._RATE_FORM = "split"
     # exact vs limited-memory Hessian (case 0, 1 only: case 3 takes ~2850 iterations)
