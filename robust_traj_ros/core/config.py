@@ -376,8 +376,9 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
                 isinstance(val, float) and math.isnan(val)):
             raise ConfigError(f"solver.{key}: expected an IPOPT option value (number or string), "
                               f"got {val!r}")
+    nodes = check_int("ocp.nodes", o.get("nodes", 100), 2, 100000)
     ocp = OCPSettings(
-        nodes=check_int("ocp.nodes", o.get("nodes", 100), 2, 100000),
+        nodes=nodes,
         method=check_choice("ocp.method", o.get("method", "trapezoidal"), METHODS),
         weights=_parse_weights(o.get("sensitivity_weights"), states, params),
         gain_lower=g_lo, gain_upper=g_hi,
@@ -385,8 +386,7 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         tf_lower=tf_lo, tf_upper=tf_hi, tf_guess=tf_guess, solver=solver,
         bounded_updates=o.get("bounded_updates", False),
         update_delay=check_number("ocp.update_delay", o.get("update_delay", 0.0), 0.0, tf_hi),
-        gain_hold=check_int("ocp.gain_hold", o.get("gain_hold", 1), 1,
-                            check_int("ocp.nodes", o.get("nodes", 100), 2, 100000)),
+        gain_hold=check_int("ocp.gain_hold", o.get("gain_hold", 1), 1, nodes),
         gain_regularization=check_number("ocp.gain_regularization",
                                          o.get("gain_regularization", 0.0), 0.0, 1e3),
         gain_rate_limit=(None if o.get("gain_rate_limit") is None else check_number(
