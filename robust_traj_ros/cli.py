@@ -7,28 +7,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from .core.config import ConfigError, METHODS, load_problem
 from .core.ocp import RobustOCP, SolveError
-
-
-def json_safe(o):
-    """Plain JSON values: NaN/inf -> null, numpy scalars -> Python numbers, keys -> str."""
-    if isinstance(o, (np.floating, np.integer)):
-        o = o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {str(k): json_safe(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [json_safe(v) for v in o]
-    return o
+from .jsonio import json_safe
 
 
 def print_json(obj) -> None:

@@ -17,7 +17,6 @@ and spec hash match, and re-runs every other batch (pending, failed or interrupt
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import pyarrow.parquet as pq
 
 from ..core.config import ConfigError
 from ..core.plan import Plan, PlanFileError
+from ..jsonio import json_safe  # noqa: F401 (campaign.cli and runner use it from here)
 from .spec import VOLATILE_COLUMNS, Batch, CampaignSpec, _json_default  # noqa: F401
 
 MANIFEST_FORMAT = "robust_traj_ros/campaign-manifest/1"
@@ -84,16 +84,6 @@ def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
-
-
-def json_safe(o):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {str(k): json_safe(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [json_safe(v) for v in o]
-    return o
 
 
 class Store:
