@@ -34,6 +34,7 @@ from robust_traj_ros.core.config import ConfigError, load_problem, problem_from_
 from robust_traj_ros.core.estimator import DragEstimator
 from robust_traj_ros.core.flight import estimator_config
 from robust_traj_ros.core.tracking import TrackingController
+from ros_harness import free_port
 
 conv = pytest.importorskip('robust_traj_ros.ros.conversions')
 MessageError = conv.MessageError
@@ -453,10 +454,7 @@ def test_controller_node_bad_config_file_fails_cleanly(tmp_path):
 def mav_pair():
     pytest.importorskip('pymavlink')
     link = pytest.importorskip('robust_traj_ros.mavlink.link')
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(('127.0.0.1', 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port()
     rx = link.MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)])
     tx = link.MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1)
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -515,10 +513,7 @@ def test_fuzz_mavlink_receive(mav_pair, datagrams):
 def mav_signed():
     pytest.importorskip('pymavlink')
     link = pytest.importorskip('robust_traj_ros.mavlink.link')
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(('127.0.0.1', 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port()
     key = bytes(range(32))
     rx = link.MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)],
                           signing_key=key)
