@@ -55,11 +55,9 @@ from robust_traj_ros.core import ocp as ocp_mod  # noqa: E402
 from robust_traj_ros.core.config import load_problem, problem_from_dict  # noqa: E402
 from robust_traj_ros.core.ocp import Case, RobustOCP, SolveError, clear_build_cache  # noqa: E402
 
+from bench_control import load  # noqa: E402  (the 1-minute load average, one definition)
+
 CONFIG = HERE.parent / "config"
-
-
-def load() -> float:
-    return round(os.getloadavg()[0], 2)
 
 
 def med(v):
