@@ -140,3 +140,25 @@ def test_without_the_terminal_trim_no_hold_can_save_the_push_over(problem, fligh
     settings = LoopSettings.from_flight(problem.flight, extra_time=HOLD_S + 0.5)
     dh, gamma, _, _ = _hold_numbers(plan, fly_loop(plan, m, m.p0, settings, seed=0))
     assert dh > 3.0 and gamma > 10.0, (dh, gamma)
+
+
+def test_default_starts_follow_the_trim_end(problem):
+    """Without a guess, a trim-ending robust case (3) starts from the trim-ending case-0
+    plan, which starts from the case-0 plan without the trim end; case 2 (never
+    trim-ending) from the latter. Each default solve is the solve from that plan, the same
+    iterations and the same plan to the last bit; and the trim-ending case 0 is itself a
+    trim (its final rates of the acted-on states are zero)."""
+    m = problem.model
+    fl = problem.flight_ocp.with_(nodes=30)
+    free = RobustOCP(m, fl.with_(terminal_trim=False), Case.NOMINAL).solve()
+    trim0 = RobustOCP(m, fl, Case.NOMINAL).solve(free)
+    acted = trim_states(m)
+    rates = np.array(m.f(trim0.x[-1], trim0.u[-1], m.p0)).ravel()[acted]
+    assert np.abs(rates).max() < 1e-6
+    for case, start in ((Case.PREDICTED, trim0), (Case.CLOSED_LOOP, free)):
+        default = RobustOCP(m, fl, case).solve()
+        given = RobustOCP(m, fl, case).solve(start)
+        assert default.stats.iterations == given.stats.iterations
+        assert default.tf == given.tf
+        np.testing.assert_array_equal(default.K, given.K)
+        np.testing.assert_array_equal(default.u, given.u)

@@ -239,11 +239,10 @@ class RobustOCP:
         """Solve the NLP; raise :class:`SolveError` with IPOPT's status on failure.
 
         Without a guess, the robust cases are warm-started from a case-0 solve of the
-        same settings and transcription (the default initial-guess strategy); case 0
-        starts from :meth:`default_guess`. With ``terminal_trim`` that case-0 solve is the
-        one without the trim end (a continuation: from the default guess the trim end
-        alone lands in another local optimum, 0.09 s slower for the shipped problem), and
-        a trim-ending case 0 starts from it too. With several starts for this case
+        same settings and transcription (the default initial-guess strategy, ending on a
+        trim when the case does, :meth:`_default_start`); case 0 starts from
+        :meth:`default_guess`, or with ``terminal_trim`` from the case-0 plan without the
+        trim end. With several starts for this case
         (``settings.starts``, :data:`~.settings.STARTS`) each is solved and the plan of
         the lowest total cost is kept (:meth:`solve_from_starts`).
         """
@@ -253,18 +252,26 @@ class RobustOCP:
         return self._solve_guess(guess)
 
     def _default_start(self) -> Plan | dict:
-        """The robust cases' default start: a case-0 solve of the same settings and
-        transcription (without the trim end); case 0's: :meth:`default_guess`, or with
-        ``terminal_trim`` the case-0 plan without it."""
-        trim = self.problem.has_terminal_trim
-        if self.case != Case.NOMINAL or trim:
-            # the case-0 plan without the trim end, for case 2 (which has none) as well
-            st = self.settings
-            first = st.with_(terminal_trim=False) if st.terminal_trim else st
-            return RobustOCP(self.model, first, Case.NOMINAL,
-                             transcription=self.transcription,
-                             **self.problem.terms()).solve()
-        return self.default_guess()
+        """The default start: for a robust case, a case-0 solve of the same settings and
+        transcription that ends on a trim when this case's plan does (``terminal_trim``)
+        and does not otherwise; for case 0, :meth:`default_guess`, or with
+        ``terminal_trim`` the case-0 plan without the trim end (a continuation: from the
+        default guess the trim end alone lands in another local optimum).
+
+        From the trim-ending case 0 a trim-ending robust case starts feasible at its end:
+        the flown case 3 takes 40 instead of 50 iterations to the same plan at N = 100
+        (the update gain K S within 5e-7), its solve 16 % less time (docs/performance.md,
+        Round 2). Case 2 (never trim-ending) starts from the case-0 plan
+        without the trim end."""
+        st, trim = self.settings, self.problem.has_terminal_trim
+        if self.case == Case.NOMINAL:
+            if not trim:
+                return self.default_guess()
+            first = st.with_(terminal_trim=False)
+        else:
+            first = st if trim or not st.terminal_trim else st.with_(terminal_trim=False)
+        return RobustOCP(self.model, first, Case.NOMINAL, transcription=self.transcription,
+                         **self.problem.terms()).solve()
 
     def _solve_guess(self, guess: Optional[Plan | dict]) -> Plan:
         b = self._built
