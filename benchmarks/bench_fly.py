@@ -14,7 +14,7 @@
   machine is shared: compare CPU times, not only wall times).
 
     .venv/bin/python benchmarks/bench_fly.py [--repeats 2] [--true-cd0 V] \
-        [--out-dir DIR|''] [--no-executor] [--json FILE]
+        [--out-dir DIR|''] [--plan FILE] [--no-executor] [--json FILE]
 """
 
 from __future__ import annotations
@@ -56,9 +56,11 @@ def _time_v(stderr: str, label: str) -> Optional[float]:
 
 
 def fly_subprocess(case: int = 3, true_cd0: Optional[float] = None,
-                   out_dir: Optional[str] = None) -> dict:
+                   out_dir: Optional[str] = None, plan: Optional[str] = None) -> dict:
     cmd = ["/usr/bin/time", "-v", sys.executable, "-m", "robust_traj_ros.apps.cli", "fly",
            "--case", str(case), "--json"]
+    if plan is not None:
+        cmd += ["--plan", plan]
     if true_cd0 is not None:
         cmd += ["--true-cd0", repr(float(true_cd0))]
     if out_dir is not None:
@@ -70,7 +72,8 @@ def fly_subprocess(case: int = 3, true_cd0: Optional[float] = None,
     rss = _time_v(r.stderr, "Maximum resident set size (kbytes)")
     user = _time_v(r.stderr, "User time (seconds)")
     sys_ = _time_v(r.stderr, "System time (seconds)")
-    out = {"case": case, "true_cd0": true_cd0, "returncode": r.returncode, "wall_s": wall,
+    out = {"case": case, "true_cd0": true_cd0, "plan": plan, "returncode": r.returncode,
+           "wall_s": wall,
            "cpu_s": None if user is None or sys_ is None else user + sys_,
            "user_s": user, "sys_s": sys_,
            "max_rss_mb": rss / 1024 if rss is not None else None,
@@ -106,6 +109,9 @@ def main(argv=None) -> int:
                     help="passed to robust-traj fly (default: its own, the nominal CD0)")
     ap.add_argument("--out-dir", default=None,
                     help="passed to robust-traj fly (default: its own, out/fly; '' = no plots)")
+    ap.add_argument("--plan", default=None,
+                    help="passed to robust-traj fly: fly this saved plan (robust-traj solve "
+                         "--case 3 --flight --out FILE) without solving")
     ap.add_argument("--no-executor", action="store_true",
                     help="skip the in-process executor-latency measurement")
     ap.add_argument("--json", default=None)
@@ -116,7 +122,8 @@ def main(argv=None) -> int:
         print("rclpy not importable: skipped", file=sys.stderr)
         return 0
     res = {"executor": None if args.no_executor else executor_latency(),
-           "fly": [fly_subprocess(true_cd0=args.true_cd0, out_dir=args.out_dir)
+           "fly": [fly_subprocess(true_cd0=args.true_cd0, out_dir=args.out_dir,
+                                  plan=args.plan)
                    for _ in range(args.repeats)]}
     e = res["executor"]
     if e is not None:
@@ -132,6 +139,11 @@ def main(argv=None) -> int:
               f"{f['load']:.2f})")
         if f["phases"]:
             print("  phases wall/CPU [s]: " + format_phases(f["phases"]))
+    runs = [f for f in res["fly"] if f["returncode"] == 0]
+    if runs:
+        walls = [f["wall_s"] for f in runs]
+        print(f"median over {len(runs)} runs: wall {statistics.median(walls):.2f} s"
+              + ("" if args.plan is None else f" (plan {args.plan} reused)"))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(res, fh, indent=2)

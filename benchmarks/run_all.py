@@ -126,12 +126,18 @@ def section_solves(problem, nodes, repeats, out):
 
 def section_flight(problem, repeats, out, N=100):
     """The plans that fly (config ``flight`` section: bounded updates, gain-rate limit,
-    update delay, terminal weights), cases 2 and 3, as the planner node solves them."""
+    update delay, terminal weights), cases 2 and 3 from the starts the planner node's
+    solve takes (RobustOCP's default: case 2 from the free-end case-0 plan, case 3 from
+    the trim-ending one), and case 3 also from the free-end plan (its start before)."""
     rows = []
+    m = problem.model
     st = problem.flight_ocp.with_(nodes=N)
-    base = RobustOCP(problem.model, st, 0).solve()
-    for case in (2, 3):
-        r, _ = solve_row(problem, st, case, base, repeats, label="flight formulation")
+    free = RobustOCP(m, st.with_(terminal_trim=False), 0).solve()
+    trim = RobustOCP(m, st, 0).solve(free)
+    for case, base, label in ((2, free, "flight formulation"),
+                              (3, trim, "flight formulation"),
+                              (3, free, "flight formulation, free-end case-0 start")):
+        r, _ = solve_row(problem, st, case, base, repeats, label=label)
         rows.append(r)
         print(fmt_solve(r), flush=True)
     out["flight"] = rows

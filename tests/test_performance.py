@@ -249,3 +249,37 @@ def test_gain_hold_one_is_the_per_node_formulation(problem, small):
     b = RobustOCP(problem.model, st.with_(gain_hold=1), 3)
     assert a._built.shared is b._built.shared           # same structure key, same NLP
     assert RobustOCP(problem.model, st.with_(gain_hold=2), 3)._built.shared is not a._built.shared
+
+
+# ------------------------------------------------------------- the benchmark script
+def test_bench_vs_rockit_measures_what_its_table_says(tmp_path, capsys):
+    """benchmarks/bench_vs_rockit.py (ours only here; rockit is a bench extra): each row is
+    the plan of that case, transcription and N (the re-solve reaches the first solve's
+    plan), the table has a first-solve and a re-solve line per case and N, and the growth
+    line spans the grids. No time is asserted."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import bench_vs_rockit
+    out = tmp_path / "vs.json"
+    assert bench_vs_rockit.main(["--nodes", "12", "16", "--repeats", "1", "--no-rockit",
+                                 "--json", str(out)]) == 0
+    import json
+    data = json.loads(out.read_text())
+    rows = data["rows"]
+    assert {(r["who"], r["N"], r["case"]) for r in rows} == {
+        (w, n, c) for w in ("ours trapezoidal", "ours hermite-simpson") for n in (12, 16)
+        for c in (0, 1)}
+    for r in rows:
+        assert r["tf"] == pytest.approx(r["first_tf"], rel=1e-6)
+        assert r["iterations"] > 0 and r["resolve_s"] > 0 and r["first_s"] >= r["resolve_s"]
+    # case 1's first solve counts case 0's construction and solve
+    for w in ("ours trapezoidal", "ours hermite-simpson"):
+        for n in (12, 16):
+            r0, r1 = (next(r for r in rows if (r["who"], r["N"], r["case"]) == (w, n, c))
+                      for c in (0, 1))
+            assert r1["first_s"] > r0["first_s"]
+    text = capsys.readouterr().out
+    assert text.count("construction + first solve") == 4 and text.count("re-solve") == 4
+    assert "ours trapezoidal, case 1: time per iteration ~ N^" in text
+    assert data["machine"]["nproc"] and data["started"]
