@@ -261,7 +261,7 @@ class RobustOCP:
         From the trim-ending case 0 a trim-ending robust case starts feasible at its end:
         the flown case 3 takes 40 instead of 50 iterations to the same plan at N = 100
         (the update gain K S within 5e-7), its solve 16 % less time (docs/performance.md,
-        Round 2). Case 2 (never trim-ending) starts from the case-0 plan
+        "The flown plans"). Case 2 (never trim-ending) starts from the case-0 plan
         without the trim end."""
         st, trim = self.settings, self.problem.has_terminal_trim
         if self.case == Case.NOMINAL:
