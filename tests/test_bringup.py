@@ -159,6 +159,40 @@ def test_a_bad_estimate_message_does_not_end_the_flight():
     assert r['x_dev'] < 1.0
 
 
+def body_prestart_tick():
+    """The same flight twice: as it comes, and with one extra controller tick once the
+    plan is there but before the plan's start (the controller then sends its pre-start
+    hold u(0), which happens by itself when the plan arrives before the first timer tick
+    at one period before the start)."""
+    from robust_traj_ros.apps.bringup import Bringup
+    out = {}
+    for extra in (False, True):
+        with Bringup(case=3, true_parameters={'CD0': 0.0195}, planner_params={'nodes': 20}) as b:
+            b.wait_for_plan()
+            if extra:
+                b.controller._tick()            # at t0 - one period: the pre-start hold
+                b.executor.drain()
+            released = not b.sim.held()
+            b.fly()
+            s = b.summary()
+            out[str(extra)] = {'x_dev': s['x_dev_max_m'], 'final': s['final_error'],
+                               'released_before_start': released,
+                               'modes': [e['mode'] for e in s['watchdog_events']],
+                               'x': [list(map(float, x)) for x in b.log.x_true[::25]]}
+    return out
+
+
+def test_a_prestart_command_does_not_start_the_flight_early():
+    """The vehicle leaves the rail at the plan's start, not on the first command: a
+    pre-start hold command (the controller's tick one period before the start, when the
+    plan was already there) leaves the flight bit for bit as it is without it."""
+    r = run_ros('test_bringup:body_prestart_tick', timeout=180)
+    a, b = r['False'], r['True']
+    assert any(m.startswith('hold: before the plan start') for m in b['modes']), b['modes']
+    assert not a['released_before_start'] and not b['released_before_start']
+    assert b['x'] == a['x'] and b['x_dev'] == a['x_dev'] and b['final'] == a['final']
+
+
 def body_two_namespaced_loops():
     """Two loops (CD0 at both ends of P) in /uav1 and /uav2 of one context and one executor,
     stepped alternately, against each flown alone."""

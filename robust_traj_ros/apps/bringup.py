@@ -18,10 +18,14 @@ estimator processes the state; the simulator receives the control and holds it o
 and is deterministic (except the planner's wall-clock solve time, which is not part of the
 loop: the planner's first solve completes before the flight starts).
 
-Start. The simulator is held at the problem's initial state (``hold_until: control``) and
-the planner's ``start_time`` is the first control instant after the clock's start, so
-the first control is the plan's u(0), computed from x(0), and applied from the moment
-the plan's t = 0 occurs: plan and flight start together, exactly. The managed controller
+Start. The simulator is held at the problem's initial state until the reference's start
+(``hold_until: reference_start``), and the planner's ``start_time`` is the first control
+instant after the clock's start, so the flight starts from x(0) at the plan's t = 0 with
+the plan's u(0): plan and flight start together, exactly. (Released by the first control
+instead, ``hold_until: control``, the vehicle left the rail one period early whenever
+the controller's first tick, one period before the start, already had the reference and
+sent its pre-start hold u(0): that depended on how fast the plan arrived, and the flight
+then ran 20 ms ahead of its plan, 0.78 m instead of 0.11 m of x deviation.) The managed controller
 is configured and activated as soon as it is created (the bringup drives its lifecycle),
 and deactivated at :meth:`Bringup.close`.
 
@@ -175,7 +179,8 @@ class Bringup:
                 LockstepExecutor(context=self.context)
             sim_over = dict(rate_hz=float(physics_rate_hz),
                             publish_rate_hz=float(control_rate_hz),
-                            initial_time=initial_time, hold_until="control", seed=int(seed))
+                            initial_time=initial_time, hold_until="reference_start",
+                            seed=int(seed))
             sim_over.update({true_parameter_name(n): float(v)
                              for n, v in (true_parameters or {}).items()})
             if noise_std is not None:

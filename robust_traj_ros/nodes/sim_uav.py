@@ -25,15 +25,15 @@ is in a sensible steady state whenever the controller takes over (``hold_until: 
 the default). A launch-rail start holds the vehicle at its initial state (time runs, the
 state does not change) so that the flight begins exactly at the plan's initial state:
 
-* ``hold_until: control``: until the first control arrives (the lockstep bringup, where
-  the first control is the plan's u(0) at the plan's t = 0);
+* ``hold_until: control``: until the first control arrives;
 * ``hold_until: reference_start``: until the time ``header.stamp`` of the reference (the
   plan's t = 0; the sim subscribes ``robust_traj/reference`` for it), then it flies with
   the latest control (the controller holds u(0) before the plan starts; the planner's
   ``start_delay`` gives it the time to receive the plan). For separate processes, where
-  the latencies are not known. No state is published while held in this mode: the
-  controller already sends u(0), and an estimator fed a motionless vehicle together with
-  flight controls would learn nonsense from the energy balance.
+  the latencies are not known, and for the lockstep bringup, where the controller's
+  first tick may come one period before the plan's start. No state is published while
+  held in this mode: the controller already sends u(0), and an estimator fed a motionless
+  vehicle together with flight controls would learn nonsense from the energy balance.
 
 Two drive modes:
 
