@@ -21,6 +21,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -97,6 +98,11 @@ BAD = [
      "--scheduler: unknown scheme 'nosuch'"),
     (['campaign', '{spec}', '--out', '{tmp}/c', '--workers', '0'],
      '--workers: 0 is outside the allowed range'),
+    (['campaign', '{spec}', '--out', '{tmp}/c', '--scheduler', 'tcp://127.0.0.1:1',
+      '--connect-timeout', '0'],
+     '--connect-timeout: 0.0 is outside the allowed range [0.1, 3600.0]'),
+    (['campaign', '{spec}', '--out', '{tmp}/c', '--connect-timeout', '5'],
+     '--connect-timeout: only with --scheduler'),
 ]
 
 
@@ -222,17 +228,22 @@ def test_campaign_with_failed_batches_exits_4(tmp_path):
 
 
 def test_campaign_with_an_unreachable_scheduler_exits_5(tmp_path):
+    """Given up after ``--connect-timeout`` (2 s here, not the default 20 s)."""
     pytest.importorskip('distributed')
     spec = tmp_path / 'spec.yaml'
     spec.write_text(SPEC.format(config=CONFIG))
     with socket.socket() as s:                          # a port nobody listens on
         s.bind(('127.0.0.1', 0))
         port = s.getsockname()[1]
-    r = run('campaign', spec, '--scheduler', f'tcp://127.0.0.1:{port}', '--out',
-            tmp_path / 'out', timeout=300)
+    t0 = time.monotonic()
+    r = run('campaign', spec, '--scheduler', f'tcp://127.0.0.1:{port}', '--connect-timeout',
+            '2', '--out', tmp_path / 'out', timeout=300)
+    elapsed = time.monotonic() - t0
     assert r.returncode == 5, r.stderr[-2000:]
-    assert 'cannot connect' in r.stderr
+    assert 'cannot connect' in r.stderr, r.stderr[-2000:]
+    assert 'within 2 s (--connect-timeout)' in r.stderr, r.stderr[-2000:]
     assert not (tmp_path / 'out').exists()              # nothing written
+    assert elapsed < 20, elapsed                        # the default's 20 s were not waited
 
 
 @pytest.mark.ros

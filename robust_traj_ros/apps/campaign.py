@@ -38,6 +38,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                             "instead of starting a local cluster")
     where.add_argument("--workers", type=int, default=None, metavar="N",
                        help="local worker processes (default: os.cpu_count())")
+    p.add_argument("--connect-timeout", type=float, default=None, metavar="S",
+                   help="with --scheduler: seconds to wait for the scheduler to answer "
+                        "(default 20, allowed 0.1 to 3600)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output directory (default: out/campaign/<spec name>)")
     p.add_argument("--resume", action="store_true",
@@ -68,7 +71,8 @@ def run(args) -> int:
 
     try:
         summary = run_campaign(args.spec, args.out, scheduler=args.scheduler,
-                               workers=args.workers, resume=args.resume, progress=True)
+                               workers=args.workers, resume=args.resume, progress=True,
+                               connect_timeout=args.connect_timeout)
     except ConfigError as e:
         print(f"robust-traj campaign: configuration error: {e}", file=sys.stderr)
         return EXIT_CONFIG

@@ -42,7 +42,7 @@ from robust_traj_ros.campaign.worker import (
     solve_plan,
 )
 from robust_traj_ros.core import atomic
-from robust_traj_ros.core.checks import ConfigError, check_int
+from robust_traj_ros.core.checks import ConfigError, check_int, check_number
 from robust_traj_ros.version import __version__
 
 #: test hook (like fault_injection): raise KeyboardInterrupt after this many batches
@@ -118,19 +118,26 @@ def local_cluster_options(n_workers: int) -> dict:
                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
 
 
+#: seconds to wait for a ``--scheduler`` to answer (``--connect-timeout``), and its range
+CONNECT_TIMEOUT_S = 20.0
+CONNECT_TIMEOUT_RANGE = (0.1, 3600.0)
+
+
 @contextlib.contextmanager
 def connect(scheduler: Optional[str] = None, workers: Optional[int] = None,
-            log: Callable = _stderr):
-    """A Dask client: to ``scheduler`` if given, else to a new LocalCluster on 127.0.0.1
-    (``workers`` processes, default ``os.cpu_count()``, one thread each, no dashboard)."""
+            log: Callable = _stderr, connect_timeout: float = CONNECT_TIMEOUT_S):
+    """A Dask client: to ``scheduler`` if given (waiting up to ``connect_timeout`` s for
+    it to answer), else to a new LocalCluster on 127.0.0.1 (``workers`` processes,
+    default ``os.cpu_count()``, one thread each, no dashboard)."""
     import dask  # noqa: PLC0415
     from distributed import Client, LocalCluster  # noqa: PLC0415
 
     if scheduler:
         try:
-            client = Client(scheduler, timeout="20s")
+            client = Client(scheduler, timeout=f"{connect_timeout}s")
         except (OSError, TimeoutError) as e:
-            raise ConnectionError(f"--scheduler: cannot connect to {scheduler}: {e}") from e
+            raise ConnectionError(f"--scheduler: cannot connect to {scheduler} within "
+                                  f"{connect_timeout:g} s (--connect-timeout): {e}") from e
         log(f"connected to {scheduler}: {len(client.nthreads())} worker(s)")
         try:
             yield client
@@ -169,10 +176,13 @@ def _stop_worker_processes(wait_s: float = 0.3) -> None:
 # ------------------------------------------------------------------- run
 def run_campaign(spec, out_dir=None, *, scheduler: Optional[str] = None,
                  workers: Optional[int] = None, resume: bool = False, progress: bool = True,
-                 log: Callable = _stderr, abort_after_batches: Optional[int] = None) -> dict:
+                 log: Callable = _stderr, abort_after_batches: Optional[int] = None,
+                 connect_timeout: Optional[float] = None) -> dict:
     """Run (or resume) a campaign; return its summary (also written to OUT/summary.json).
 
-    ``spec``: a :class:`CampaignSpec` or a spec file. Raises ``ConfigError`` for an invalid
+    ``spec``: a :class:`CampaignSpec` or a spec file. ``connect_timeout``: seconds to wait
+    for ``scheduler`` to answer (default :data:`CONNECT_TIMEOUT_S`, range
+    :data:`CONNECT_TIMEOUT_RANGE`; only with ``scheduler``). Raises ``ConfigError`` for an invalid
     spec or output directory, ``ConnectionError`` when the scheduler is unreachable and
     :class:`CampaignInterrupted` on Ctrl-C (finished batches stay on disk for ``resume``).
     """
@@ -183,6 +193,14 @@ def run_campaign(spec, out_dir=None, *, scheduler: Optional[str] = None,
         raise ConfigError("--workers: not with --scheduler (the cluster has its workers)")
     if scheduler is not None:
         check_scheduler_address(scheduler)
+    if connect_timeout is None:
+        connect_timeout = CONNECT_TIMEOUT_S
+    else:
+        connect_timeout = check_number("--connect-timeout", connect_timeout,
+                                       *CONNECT_TIMEOUT_RANGE)
+        if not scheduler:
+            raise ConfigError("--connect-timeout: only with --scheduler (a local cluster "
+                              "is started, not connected to)")
     if abort_after_batches is None and os.environ.get(ABORT_ENV):
         abort_after_batches = check_int(ABORT_ENV, int(os.environ[ABORT_ENV]), 0, 10**9)
     out = Path(out_dir) if out_dir else default_out_dir(spec)
@@ -191,7 +209,7 @@ def run_campaign(spec, out_dir=None, *, scheduler: Optional[str] = None,
     try:
         store.check(resume)
         return _run_locked(spec, store, out, scheduler, workers, resume, progress, log,
-                           abort_after_batches)
+                           abort_after_batches, connect_timeout)
     finally:
         store.unlock()
 
@@ -218,7 +236,7 @@ def check_scheduler_address(address: str) -> None:
 
 
 def _run_locked(spec, store: Store, out: Path, scheduler, workers, resume, progress, log,
-                abort_after_batches) -> dict:
+                abort_after_batches, connect_timeout=CONNECT_TIMEOUT_S) -> dict:
     todo = []
     for b in store.batches:
         why = store.part_problem(b)
@@ -239,7 +257,7 @@ def _run_locked(spec, store: Store, out: Path, scheduler, workers, resume, progr
     try:
         if todo:
             t0 = time.perf_counter()
-            with connect(scheduler, workers, log) as client:
+            with connect(scheduler, workers, log, connect_timeout) as client:
                 stats["setup_s"] = time.perf_counter() - t0
                 stats["n_workers"] = len(client.nthreads())
                 store.open()
