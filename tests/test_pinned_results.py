@@ -16,11 +16,13 @@ at all (:data:`UNSETTLED`; its config says why).
 """
 
 import functools
+import json
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+from background import Commands, selected
 
 from robust_traj_ros.apps.compare import run_compare
 from robust_traj_ros.core.checks import ConfigError
@@ -75,19 +77,41 @@ def test_every_shipped_config_is_pinned():
     assert sorted(PINS) == CONFIGS
 
 
-@functools.lru_cache(maxsize=None)
-def _compare(name: str) -> dict:
-    return run_compare(load_problem(REPO / 'config' / name), None, progress=lambda m: None)
+#: the tests that read a compare of a config other than the shipped problem's, by config
+USES = {'test_wings_level_case1_reaches_its_tf_limit': ['uav_climb_wings_level.yaml'],
+        'test_article_table_is_reproduced': ['article.yaml']}
 
 
 @pytest.fixture(scope='module')
-def compare_of(problem, plans):
-    """config name -> compare summary (the shipped problem from the session's plans)."""
-    def get(name):
-        if name == 'uav_climb.yaml':
-            return run_compare(problem, None, progress=lambda m: None, plans=plans)
-        return _compare(name)
-    return functools.lru_cache(maxsize=None)(get)
+def compare_of(request):
+    """config name -> compare summary: the shipped problem's from the session's plans, every
+    other config's by ``robust-traj compare --config C --json`` (the command the pins come
+    from), the selected tests' configs started at once in the background (tests/background.py),
+    the longest first."""
+    wanted = {item.callspec.params['name'] for item in request.session.items
+              if getattr(item, 'originalname', '') == 'test_compare_is_pinned'
+              and item.module.__name__ == __name__}
+    wanted |= {n for test, names in USES.items() if selected(request, test) for n in names}
+    longest_first = ['uav_climb_np3.yaml', 'article.yaml', 'uav_climb_wings_level.yaml']
+    with Commands() as bg:
+        def start(name):
+            bg.start(name, ['compare', '--config', REPO / 'config' / name, '--json',
+                            '--out-dir', ''], timeout=900)
+        for name in [n for n in longest_first if n in wanted] + sorted(
+                wanted - set(longest_first) - {'uav_climb.yaml'}):
+            start(name)
+        problem, plans = request.getfixturevalue('problem'), request.getfixturevalue('plans')
+
+        @functools.lru_cache(maxsize=None)
+        def get(name):
+            if name == 'uav_climb.yaml':
+                return run_compare(problem, None, progress=lambda m: None, plans=plans)
+            if name not in wanted:
+                start(name)
+            r = bg.result(name)
+            assert r.returncode == 0, r.stderr[-3000:]
+            return json.loads(r.stdout)
+        yield get
 
 
 @pytest.mark.parametrize('name', CONFIGS)
