@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from background import Commands, selected
 
 from robust_traj_ros import apps
 from robust_traj_ros.apps import cli, common, compare, stress
@@ -26,8 +27,29 @@ def run(*args, timeout=300):
                           capture_output=True, text=True, timeout=timeout, env=ENV)
 
 
-def test_compare_json_contract(tmp_path):
-    r = run('compare', '--nodes', '40', '--json', '--out-dir', str(tmp_path))
+@pytest.fixture(scope='module')
+def background(request, tmp_path_factory):
+    """The long commands of the selected tests below, started at once (tests/background.py);
+    ``background.dirs[name]`` is the output directory of each."""
+    commands = {
+        'test_compare_json_contract': ['compare', '--nodes', '40', '--json', '--out-dir', '{d}'],
+        # (the figures are test_compare_json_contract's)
+        'test_compare_table_is_readable': ['compare', '--nodes', '30', '--out-dir', ''],
+        'test_solve_writes_a_plan': ['solve', '--case', '3', '--nodes', '40', '--method',
+                                     'hermite-simpson', '--out', '{d}/plan.npz', '--json'],
+    }
+    with Commands() as bg:
+        bg.dirs = {}
+        for name, args in commands.items():
+            if selected(request, name):
+                d = bg.dirs[name] = tmp_path_factory.mktemp(name)
+                bg.start(name, [a.replace('{d}', str(d)) for a in args], timeout=300)
+        yield bg
+
+
+def test_compare_json_contract(background):
+    r = background.result('test_compare_json_contract')
+    tmp_path = background.dirs['test_compare_json_contract']
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)            # stdout holds exactly one JSON object
     assert set(out['cases']) == {'0', '1', '2', '3'}
@@ -47,16 +69,15 @@ def test_compare_json_contract(tmp_path):
     assert all((tmp_path / p).stat().st_size > 10_000 for p in pngs)
 
 
-def test_compare_table_is_readable(tmp_path):
-    r = run('compare', '--nodes', '30', '--out-dir', str(tmp_path))
+def test_compare_table_is_readable(background):
+    r = background.result('test_compare_table_is_readable')
     assert r.returncode == 0, r.stderr
     assert 'case' in r.stdout and 'predicted' in r.stdout and 'feedback' in r.stdout
 
 
-def test_solve_writes_a_plan(tmp_path):
-    out = tmp_path / 'plan.npz'
-    r = run('solve', '--case', '3', '--nodes', '40', '--method', 'hermite-simpson',
-            '--out', str(out), '--json')
+def test_solve_writes_a_plan(background):
+    out = background.dirs['test_solve_writes_a_plan'] / 'plan.npz'
+    r = background.result('test_solve_writes_a_plan')
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     plan = Plan.load(out)
