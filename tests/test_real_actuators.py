@@ -5,9 +5,6 @@ simulation and the ROS-free flown loop (VehicleSim + EKF + TrackingController)."
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -136,12 +133,14 @@ def test_flown_loop_targets(problem, plans, flown):
     assert worst['2-article'][0] > 5.0, worst
 
 
-def test_stress_command_json():
-    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'stress',
-                        '--seeds', '0', '1', '--json'], capture_output=True, text=True,
-                       timeout=600, env=dict(os.environ, MPLBACKEND='Agg'))
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
+def test_stress_command_json(capfd):
+    """The command in this process (its solves reuse the session's built NLPs); stdout holds
+    exactly the JSON object."""
+    from robust_traj_ros.apps import cli
+    rc = cli.main(['stress', '--seeds', '0', '1', '--json'])
+    r = capfd.readouterr()
+    assert rc == 0, r.err
+    out = json.loads(r.out)
     for key in ('0', '1', '2', '3'):
         c = out['cases'][key]
         for field in ('x_dev_max_m', 'x_dev_final_m', 'h_dev_max_m', 'diverged',
