@@ -199,8 +199,8 @@ def run_campaign(spec, out_dir=None, *, scheduler: Optional[str] = None,
         connect_timeout = check_number("--connect-timeout", connect_timeout,
                                        *CONNECT_TIMEOUT_RANGE)
         if not scheduler:
-            raise ConfigError("--connect-timeout: only with --scheduler (a local cluster "
-                              "is started, not connected to)")
+            raise ConfigError("--connect-timeout: only with --scheduler (the wait for the "
+                              "scheduler to answer)")
     if abort_after_batches is None and os.environ.get(ABORT_ENV):
         abort_after_batches = check_int(ABORT_ENV, int(os.environ[ABORT_ENV]), 0, 10**9)
     out = Path(out_dir) if out_dir else default_out_dir(spec)
