@@ -367,6 +367,32 @@ def body_env():
             'range': os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}
 
 
+def body_process():
+    import os
+
+    import rclpy
+    rclpy.init()
+    try:
+        rcl_domain = rclpy.get_default_context().get_domain_id()
+    finally:
+        rclpy.try_shutdown()
+    return {'env': int(os.environ['ROS_DOMAIN_ID']), 'rcl': rcl_domain, 'pid': os.getpid(),
+            'sid': os.getsid(0), 'pgid': os.getpgid(0)}
+
+
+def test_harness_children_are_processes_of_their_own_on_their_own_domain():
+    """Forked from the zygote or a new interpreter (a child with an env of its own): each
+    child has its own pid, session and process group, and rclpy, initialized in the child,
+    runs on the ROS_DOMAIN_ID the harness gave the child."""
+    runs = [run_ros('test_controller_node:body_process', timeout=20.0) for _ in range(2)]
+    runs.append(run_ros('test_controller_node:body_process', timeout=20.0,
+                        env={'ROBUST_TRAJ_TEST_MARK': '1'}))
+    for r in runs:
+        assert r['rcl'] == r['env'], r
+        assert r['sid'] == r['pid'] == r['pgid'], r
+    assert len({r['pid'] for r in runs}) == 3, runs
+
+
 def test_harness_reports_child_failures_and_kills_hangs():
     start = time.monotonic()
     with pytest.raises(pytest.fail.Exception, match='timed out after 2 s'):
