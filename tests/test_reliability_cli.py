@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from background import Commands
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / 'config' / 'uav_climb.yaml'
@@ -105,31 +106,67 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize('args, message', BAD, ids=[' '.join(a[:3]) for a, _ in BAD])
-def test_bad_options_are_refused_before_any_work(tmp_path, args, message):
-    f = tmp_path / 'notes.txt'
+def _bad_setup(tmp):
+    """A file, a directory that holds a file and a valid campaign spec in ``tmp``: the
+    substitutions of :data:`BAD`."""
+    f = tmp / 'notes.txt'
     f.write_text('a file')
-    d = tmp_path / 'rec'
+    d = tmp / 'rec'
     d.mkdir()
     (d / 'keep.txt').write_text('the user\'s file')
-    spec = tmp_path / 'spec.yaml'
+    spec = tmp / 'spec.yaml'
     spec.write_text(SPEC.format(config=CONFIG))
-    subs = {'{tmp}': str(tmp_path), '{file}': str(f), '{dir}': str(d), '{spec}': str(spec)}
+    return {'{tmp}': str(tmp), '{file}': str(f), '{dir}': str(d), '{spec}': str(spec)}
 
-    def sub(a):
-        for k, v in subs.items():
-            a = a.replace(k, v)
-        return a
-    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob('*'))
-    r = run(*[sub(a) for a in args], timeout=120)
+
+def _sub(a, subs):
+    for k, v in subs.items():
+        a = a.replace(k, v)
+    return a
+
+
+def _listing(tmp):
+    return sorted(p.relative_to(tmp) for p in tmp.rglob('*'))
+
+
+@pytest.fixture(scope='module')
+def refused(request, tmp_path_factory):
+    """The commands of the selected cases of the two tests below, started at once in the
+    background (tests/background.py), each in a directory of its own set up before it
+    starts: ``refused.cases[nodeid]`` = (directory, substitutions, its files before)."""
+    with Commands(env={'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}) as bg:
+        bg.cases = {}
+        for item in request.session.items:
+            if getattr(item, 'module', None) is None or item.module.__name__ != __name__:
+                continue
+            if item.originalname == 'test_bad_options_are_refused_before_any_work':
+                tmp = tmp_path_factory.mktemp('refused')
+                subs = _bad_setup(tmp)
+                args = [_sub(a, subs) for a in item.callspec.params['args']]
+            elif item.originalname == 'test_ipopt_options_are_checked_at_load_time':
+                tmp = tmp_path_factory.mktemp('ipopt')
+                subs = {}
+                args = ['solve', '--case', '0', '--config',
+                        config_with(tmp, item.callspec.params['old'], item.callspec.params['new'])]
+            else:
+                continue
+            bg.cases[item.nodeid] = (tmp, subs, _listing(tmp))
+            bg.start(item.nodeid, args, timeout=120)
+        yield bg
+
+
+@pytest.mark.parametrize('args, message', BAD, ids=[' '.join(a[:3]) for a, _ in BAD])
+def test_bad_options_are_refused_before_any_work(refused, request, args, message):
+    tmp_path, subs, before = refused.cases[request.node.nodeid]
+    r = refused.result(request.node.nodeid)
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert sub(message) in r.stderr, r.stderr[-2000:]
+    assert _sub(message, subs) in r.stderr, r.stderr[-2000:]
     assert 'Traceback' not in r.stderr
     assert r.stdout == ''
     for progress in ('case 0:', 'fly: case', 'plans solved', 'local cluster', 'sitl: t ='):
         assert progress not in r.stderr          # no solve, flight, cluster or vehicle ran
-    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob('*')) == before
-    assert (d / 'keep.txt').read_text() == 'the user\'s file'
+    assert _listing(tmp_path) == before
+    assert (tmp_path / 'rec' / 'keep.txt').read_text() == 'the user\'s file'
 
 
 SOLVER_BAD = [
@@ -150,9 +187,8 @@ SOLVER_BAD = [
 
 @pytest.mark.parametrize('old, new, message', SOLVER_BAD, ids=[m.split(':')[0] + m.split(':')[1]
                                                                for _, _, m in SOLVER_BAD])
-def test_ipopt_options_are_checked_at_load_time(tmp_path, old, new, message):
-    cfg = config_with(tmp_path, old, new)
-    r = run('solve', '--case', '0', '--config', cfg, timeout=120)
+def test_ipopt_options_are_checked_at_load_time(refused, request, old, new, message):
+    r = refused.result(request.node.nodeid)
     assert r.returncode == 2, r.stderr[-2000:]
     assert message in r.stderr, r.stderr[-2000:]
     assert 'Traceback' not in r.stderr and 'case 0:' not in r.stderr
