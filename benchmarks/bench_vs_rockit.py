@@ -39,7 +39,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 from bench_control import load  # noqa: E402
-from run_all import machine  # noqa: E402
+from run_all import machine, timed  # noqa: E402
 
 from robust_traj_ros.core.ocp.robust_ocp import (  # noqa: E402
     Case,
@@ -51,14 +51,9 @@ from robust_traj_ros.core.ocp.robust_ocp import (  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
 
 
-def _timed(fn):
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = fn()
-    return out, time.perf_counter() - t0, time.process_time() - c0
-
-
-def ours(problem, N: int, transcription, repeats: int) -> list[dict]:
-    """Cases 0 and 1 of ours: construction + first solve from an empty cache, re-solves."""
+def ours(problem, N: int, transcription, repeats: int) -> tuple[list[dict], object, object]:
+    """Cases 0 and 1 of ours: construction + first solve from an empty cache, re-solves.
+    Returns the rows, case 0's plan and the case-1 OCP (rockit's case-1 guess)."""
     m = problem.model
     st = problem.ocp.with_(nodes=N, starts={})
     rows = []
@@ -67,15 +62,15 @@ def ours(problem, N: int, transcription, repeats: int) -> list[dict]:
     def first0():
         o = RobustOCP(m, st, Case.NOMINAL, transcription=transcription)
         return o, o.solve()
-    (o0, p0), w0, c0 = _timed(first0)
+    (o0, p0), w0, c0 = timed(first0)
 
     def first1():
         o = RobustOCP(m, st, Case.OPEN_LOOP, transcription=transcription)
         return o, o.solve(p0)
-    (o1, p1), w1, c1 = _timed(first1)
+    (o1, p1), w1, c1 = timed(first1)
     for case, ocp, plan, w, c, guess in ((0, o0, p0, w0, c0, None),
                                          (1, o1, p1, w0 + w1, c0 + c1, p0)):
-        again = [_timed(lambda: ocp.solve(guess)) for _ in range(repeats)]
+        again = [timed(lambda: ocp.solve(guess)) for _ in range(repeats)]
         last = again[-1][0]
         solve = statistics.median(a[0].stats.solve_time_s for a in again)
         rows.append({"who": f"ours {transcription.name}", "N": N, "case": case,
@@ -93,8 +88,8 @@ def rockit_rows(problem, N: int, plan0, o1, repeats: int) -> list[dict]:
     g1 = o1.complete_guess(o1.guess_from_plan(plan0))
     for case, g in ((0, g0), (1, g1)):
         ocp = bench_rockit.build_rockit(problem, N, case, g, "heun", expand=True)
-        sol, w, c = _timed(ocp.solve)
-        again = [_timed(ocp.solve) for _ in range(repeats)]
+        sol, w, c = timed(ocp.solve)
+        again = [timed(ocp.solve) for _ in range(repeats)]
         sol = again[-1][0]
         rows.append({"who": "rockit", "N": N, "case": case, "first_s": w, "first_cpu_s": c,
                      "resolve_s": statistics.median(a[1] for a in again),
@@ -115,9 +110,7 @@ def table(rows: list[dict]) -> str:
             tr = key.get(("ours trapezoidal", N, case))
             hs = key.get(("ours hermite-simpson", N, case))
             rk = key.get(("rockit", N, case))
-            cells = []
-            for r in (tr, hs, rk):
-                cells.append(None if r is None else r)
+            cells = (tr, hs, rk)
             for what, field in (("construction + first solve", "first_s"),
                                 ("re-solve", "resolve_s")):
                 vals = []
