@@ -2,10 +2,10 @@
 
 A test that only reads the output of a long, CPU-bound command (a compare, a stress run)
 does not need to start it itself: the module's fixture starts the commands of its selected
-tests at once, at most two at a time (the machine has two cores), and each test waits for
-its own. The commands then run on the other core while this process solves or waits for
-another. Only commands that start no ROS node and that no wall-time check depends on belong
-here.
+tests at once, at most two at a time in all (the machine has two cores: one at a time in
+each of ``./run-tests``' two pytest-xdist workers), and each test waits for its own. The
+commands then run on the other core while this process solves or waits for another. Only
+commands that start no ROS node and that no wall-time check depends on belong here.
 
 Output goes to files (a pipe that nobody reads could fill and stall the command). A command
 still running when the module ends is killed; one past its ``timeout`` is killed and its
@@ -38,7 +38,9 @@ class Commands:
     """``start(key, args, timeout)`` a ``robust-traj`` command; ``result(key)`` waits for it
     and gives its :class:`subprocess.CompletedProcess` (text stdout and stderr)."""
 
-    def __init__(self, max_running: int = 2, env: dict | None = None):
+    def __init__(self, max_running: int | None = None, env: dict | None = None):
+        if max_running is None:    # two in all: one per worker of ./run-tests' two
+            max_running = max(1, 2 // int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
         self._pool = ThreadPoolExecutor(max_running, thread_name_prefix='background')
         self._env = dict(os.environ, MPLBACKEND='Agg', **(env or {}))
         self._futures: dict[str, Future] = {}
