@@ -26,12 +26,13 @@ from typing import Optional, Sequence
 
 import matplotlib
 import numpy as np
+import PIL.Image
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from robust_traj_ros.core.atomic import save_figure
+from robust_traj_ros.core.atomic import atomic_open
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
@@ -54,6 +55,8 @@ TF_LINE = dict(color="0.45", lw=0.9, ls="--")
 HOLD_BAND = dict(color="0.92", lw=0)
 SATURATED = dict(color="C3", alpha=0.18, lw=0)
 RATE_LIMITED = dict(color="C4", alpha=0.18, lw=0)
+#: dots per inch of the PNG files
+DPI = STYLE["savefig.dpi"]
 #: zlib level 1: a third of the encoding time of the default 6, files ~10 % larger
 _PNG = {"compress_level": 1}
 
@@ -67,18 +70,26 @@ def style():
 
 
 def figure(figsize: tuple[float, float]) -> Figure:
-    """A bare figure with its own Agg canvas (the backend stays the user's) and
-    constrained layout (legends outside the panels get their room)."""
-    fig = Figure(figsize=figsize, layout="constrained")
+    """A bare figure at the files' resolution with its own Agg canvas (the backend stays
+    the user's) and constrained layout (legends outside the panels get their room)."""
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
 
 def save(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` as PNG, atomically (complete or absent, :func:`~.atomic.save_figure`)."""
+    """Write ``fig`` as PNG, atomically (complete or absent, :func:`~.atomic.atomic_open`).
+
+    One draw lays the figure out and renders it, and PIL encodes the canvas: ``savefig``
+    would draw twice (a draw to run the layout, then the rendering one, which runs the
+    constrained layout again), twice the time of the fly figures."""
     with style():
-        save_figure(fig, path, pil_kwargs=_PNG)
-    return path
+        fig.canvas.draw()
+    w, h = fig.canvas.get_width_height()
+    img = PIL.Image.frombuffer("RGBA", (w, h), fig.canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    with atomic_open(path, "wb") as fh:
+        img.save(fh, format="png", dpi=(DPI, DPI), **_PNG)
+    return Path(path)
 
 
 def display(unit: str) -> tuple[float, str]:
