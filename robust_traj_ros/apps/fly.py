@@ -117,25 +117,26 @@ class _Phases:
 
 def fly(case: Optional[int] = None, mode: Optional[str] = None,
         true_cd0: Optional[float] = None, config: Optional[str] = None,
-        record_dir: Optional[str] = None, json: bool = False, out_dir: Optional[str] = None,
+        record_dir: Optional[str] = None, out_dir: Optional[str] = None,
         noise_std: Optional[Sequence[float]] = None, seed: int = 0,
         hold_time: float = HOLD_TIME_S, plan_file: Optional[str] = None,
         vehicle: str = "point_mass", aircraft: Optional[str] = None,
         overwrite: bool = False, discovery: str = "off", **bringup_kw) -> dict:
     """Fly one case and return the summary dict (see the module docstring).
 
-    ``case``: default 3, or the case of ``plan_file``. Progress lines go to stderr (with
-    ``json`` too: stdout carries the JSON only). ``noise_std``: measurement noise std per
-    state (SI units), default noise-free. ``hold_time``: how long to fly after tf (the
-    terminal hold). ``plan_file``: a plan of ``robust-traj solve --out`` flown without
-    solving (the planner's ``plan_file``). ``vehicle``/``aircraft``: the simulator node's
-    parameters of the same names (``aircraft`` only with ``vehicle="jsbsim"``; default the
-    package's own aircraft). ``out_dir`` is locked for the run
-    (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`: another run writing there is
-    refused before any work); ``overwrite``: replace the bag of an earlier recording in
-    ``record_dir`` (else an existing ``record_dir`` is refused); ``discovery``: ``off`` (the
-    flight's own ROS domain, invisible) or ``localhost``. Extra keyword arguments go to
-    :class:`~robust_traj_ros.apps.bringup.Bringup` (e.g. ``estimator_params``).
+    ``case``: default 3, or the case of ``plan_file``. Progress lines go to stderr (the
+    command line's ``--json`` prints the returned dict on stdout). ``noise_std``:
+    measurement noise std per state (SI units), default noise-free. ``hold_time``: how long
+    to fly after tf (the terminal hold). ``plan_file``: a plan of ``robust-traj solve
+    --out`` flown without solving (the planner's ``plan_file``). ``vehicle``/``aircraft``:
+    the simulator node's parameters of the same names (``aircraft`` only with
+    ``vehicle="jsbsim"``; default the package's own aircraft). ``out_dir`` is locked for
+    the run (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`: another run writing
+    there is refused before any work); ``overwrite``: replace the bag of an earlier
+    recording in ``record_dir`` (else an existing ``record_dir`` is refused);
+    ``discovery``: ``off`` (the flight's own ROS domain, invisible) or ``localhost``. Extra
+    keyword arguments go to :class:`~robust_traj_ros.apps.bringup.Bringup` (e.g.
+    ``estimator_params``).
     """
     ph = _Phases()
     check_number("hold_time", hold_time, 0.0, 3600.0)
@@ -474,8 +475,8 @@ def run(args) -> int:
     try:
         with _recording_removed_on_interrupt(args.record):
             summary = fly(case=args.case, mode=args.mode, true_cd0=args.true_cd0,
-                          config=args.config, record_dir=args.record, json=args.json,
-                          out_dir=out_dir, noise_std=args.noise_std, seed=args.seed,
+                          config=args.config, record_dir=args.record, out_dir=out_dir,
+                          noise_std=args.noise_std, seed=args.seed,
                           hold_time=args.hold_time, plan_file=args.plan,
                           vehicle=args.vehicle, aircraft=args.aircraft,
                           overwrite=args.overwrite,
