@@ -169,15 +169,47 @@ def test_estimate_driven_replan_of_the_remaining_flight(problem, flown):
         assert abs(new.p0[0] - p[0]) < 0.05 * p[0]                        # p0 := the estimate
         k = int(round(t_go / r.hold_period))
         assert np.abs(new.x[0] - r.x[k])[[0, 1, 2]].max() < 0.3           # starts where it is
-        if r.replan_events[0]['initial_control_fixed']:                   # no control jump
-            assert np.allclose(new.u[0], r.u[k], atol=0.02)
+        assert r.replan_events[0]['initial_control_fixed']                # no control jump
+        assert np.allclose(new.u[0], r.u[k], atol=0.02)
         rate = np.diff(r.u, axis=0) / r.hold_period
         assert np.all(rate <= m.rate_ub + 1e-9) and np.all(rate >= m.rate_lb - 1e-9)
         sel = r.t <= r.t_end + 1e-9
-        # tracks the active plan (0.8 m when the applied control could not be continued and
-        # the rate limiter absorbs the jump; the re-plan is optional for that reason)
+        # tracks the active plan (observed 0.45 and 0.34 m; 0.88 m at p_ub when the applied
+        # control could not be continued and the rate limiter absorbed the jump)
         assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 1.0
         kf = int(np.argmin(np.abs(r.t - r.t_end)))
         assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5
         # the re-plan is the minimum-time climb for the estimated drag: lower drag, sooner
         assert (r.t_end < plan.tf) == (p[0] < m.p0[0])
+
+
+def test_replan_continues_from_the_applied_control_next_to_a_state_bound(problem, flown):
+    """0.1 s after the estimate converges the re-plan starts at t = 4.1 s, where the flown
+    climb rides V = 20 m/s and gamma = 30 deg and the aircraft is just inside both. Held at
+    the applied control, the rate-limited controls cannot keep the next nodes inside, so
+    the re-plan widens the bounds of its first second (replan_remaining): it continues
+    without a control jump, keeps Table 2's bounds after that second, and is tracked.
+    Without the widening the continuation is infeasible, and the free-control fallback
+    flies 5.5 m off its plan."""
+    m, plan = problem.model, flown[3]
+    settings = LoopSettings.from_flight(problem.flight, replan=True, replan_latency=0.1)
+    r = fly_loop(plan, m, m.p_ub, settings, seed=0, ocp_settings=problem.flight_ocp)
+    (ev,) = r.replan_events
+    assert ev['status'] == 'Solve_Succeeded' and ev['initial_control_fixed']
+    widened = ev['state_bounds_widened']
+    assert widened['until_s'] == 1.0
+    margin = np.array(widened['margin'])
+    assert margin[m.state_names.index('V')] == pytest.approx(1.0)       # 5 % of 20 m/s
+    t_go, new = r.segments[1]
+    assert t_go == pytest.approx(4.1, abs=1e-9)
+    k = int(round(t_go / r.hold_period))
+    assert np.allclose(new.u[0], r.u[k], atol=0.02)                    # no control jump
+    late = np.arange(new.N + 1) > widened['nodes']
+    assert np.all(new.x[late] <= m.x_ub + 1e-6) and np.all(new.x[late] >= m.x_lb - 1e-6)
+    assert np.all(new.x[~late] <= m.x_ub + margin + 1e-6)
+    rate = np.diff(r.u, axis=0) / r.hold_period
+    assert np.all(rate <= m.rate_ub + 1e-9) and np.all(rate >= m.rate_lb - 1e-9)
+    sel = r.t <= r.t_end + 1e-9
+    assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 1.0   # observed 0.39 m
+    kf = int(np.argmin(np.abs(r.t - r.t_end)))
+    assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5

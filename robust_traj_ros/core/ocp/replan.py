@@ -45,11 +45,27 @@ def shifted_guess(plan: Plan, t_now: float, nodes: int) -> dict:
     return g
 
 
+#: a re-plan that continues from the applied control widens the state bounds of its first
+#: :data:`WIDEN_TIME` seconds by :data:`WIDEN_FRACTION` of each state's scale
+#: (:meth:`RobustOCP.widen_state_bounds`; V 1 m/s, chi and gamma 1.5 deg for the UAV)
+WIDEN_TIME = 1.0
+WIDEN_FRACTION = 0.05
+
+
 def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan: Plan,
                      t_now: float, x_now, p_hat, sigma, n_sigma: float = 3.0,
-                     nodes: Optional[int] = None, u_now=None) -> Plan:
+                     nodes: Optional[int] = None, u_now=None,
+                     widen_time: float = WIDEN_TIME,
+                     widen_fraction: float = WIDEN_FRACTION) -> Plan:
     """Re-solve the rest of the flight of ``plan`` from (t_now, x_now) with p_hat,
     continuing from the applied control ``u_now`` if given.
+
+    Continuing from ``u_now``, the state bounds of the nodes in the first ``widen_time``
+    seconds are widened by ``widen_fraction`` of each state's scale: the flown state can
+    sit just inside a bound the plan rides, and the held, rate-limited controls cannot keep
+    the next nodes inside it (without the widening the continuation of the flown case 3 at
+    CD0 = 0.0195 is infeasible from t = 4.1 s, and the free-control fallback then jumps
+    the control: 5.5 m of x deviation instead of 0.4 m). ``widen_time`` 0 widens nothing.
 
     ``nodes``: intervals of the re-plan; by default the settings' N, so that every
     re-plan has the structure of the original OCP and reuses its built solver (the
@@ -60,6 +76,10 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     """
     if not 0.0 <= t_now < plan.tf:
         raise ValueError(f"t_now: {t_now} is outside the plan's flight [0, {plan.tf})")
+    if not 0.0 <= widen_time <= 1e3:
+        raise ValueError(f"widen_time: {widen_time} s is outside [0, 1000]")
+    if not 0.0 <= widen_fraction <= 1.0:
+        raise ValueError(f"widen_fraction: {widen_fraction} is outside [0, 1]")
     m2 = model.with_initial_state(x_now).with_parameters(
         shrunk_parameters(model, p_hat, sigma, n_sigma))
     t_rem = plan.tf - t_now
@@ -73,6 +93,12 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     note = {"t_now": t_now, "initial_control_fixed": u_now is not None}
     if u_now is not None:
         ocp.fix_initial_control(u_now)
+        widened = int(np.ceil(widen_time * nodes / t_rem - 1e-9))
+        if widened > 0 and widen_fraction > 0:
+            margin = widen_fraction * np.array([s.scale for s in model.states])
+            ocp.widen_state_bounds(widened, margin)
+            note["state_bounds_widened"] = {"until_s": widen_time, "nodes": widened,
+                                            "margin": margin.tolist()}
         try:
             new = ocp.solve(ocp.complete_guess(guess))
             new.config = {**new.config, "replan": note}
@@ -81,6 +107,7 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
             # continuing from the applied control can be infeasible with the worst-case
             # update constraints; a free initial control is then left to the rate limiter
             note.update(initial_control_fixed=False, fixed_control_status=e.status)
+            note.pop("state_bounds_widened", None)
             ocp = RobustOCP(m2, st, case)
     new = ocp.solve(ocp.complete_guess(guess))
     new.config = {**new.config, "replan": note}

@@ -197,6 +197,31 @@ class RobustOCP:
         return _Built(shared, V, lbz, ubz, zscale, shared.lo / gscale, shared.hi / gscale,
                       gscale, params, key)
 
+    def widen_state_bounds(self, nodes: int, margin) -> None:
+        """Widen the finite state bounds (5) of nodes 1 to ``nodes`` by ``margin`` (nx,
+        in the states' units, >= 0); fixed states (initial, final) and the other nodes keep
+        theirs.
+
+        For a re-plan that continues from the applied control (:meth:`fix_initial_control`):
+        it starts at the flown state, which can sit just inside a bound that the plan rides
+        (the flown climb is at V = 20 m/s and gamma = 30 deg around t = 4 s). The controls,
+        held at the applied values and rate-limited, cannot keep the next nodes inside that
+        bound, and the NLP is infeasible (:func:`.replan.replan_remaining`)."""
+        margin = np.asarray(margin, float).reshape(self.model.nx)
+        if not np.all(np.isfinite(margin) & (margin >= 0)):
+            raise ValueError(f"widen_state_bounds: margin must be finite and >= 0 per "
+                             f"state, got {margin.tolist()}")
+        b = self._built
+        sl, _ = b.vars.slices["x"]
+        nx = self.model.nx
+        for k in range(1, min(int(nodes), self.N - 1) + 1):
+            idx = sl.start + k * nx + np.arange(nx)
+            lo, hi = b.lbz[idx] * b.zscale[idx], b.ubz[idx] * b.zscale[idx]
+            free = lo < hi
+            lo = np.where(free & np.isfinite(lo), lo - margin, lo)
+            hi = np.where(free & np.isfinite(hi), hi + margin, hi)
+            b.lbz[idx], b.ubz[idx] = lo / b.zscale[idx], hi / b.zscale[idx]
+
     def fix_initial_control(self, u0) -> None:
         """Fix U_0 (normally free) to ``u0``: a re-plan continues from the applied control,
         so the rate limits see no jump."""
