@@ -113,7 +113,7 @@ def main(argv=None) -> int:
                 for kind in ("jsbsim", "pm"):
                     r = fly_loop(p3, m, _p(m, s), ls, seed=seed,
                                  vehicle=jsb if kind == "jsbsim" else None)
-                    kf = int(np.argmin(np.abs(r.t - p3.tf)))
+                    kf = r.final_index
                     dev = r.x[:kf + 1] - p3.state(r.t[:kf + 1])
                     pe = r.p_est[np.isfinite(r.p_est[:, 0]), 0]
                     out[kind] = {"x_dev_plan_m": float(np.max(np.abs(dev[:, 0]))),

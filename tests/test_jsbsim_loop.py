@@ -171,6 +171,9 @@ def test_stress_on_jsbsim_against_the_nominal_flight_and_the_prediction(capsys):
     for (k, sc), w in rows.items():
         assert w['runs'] == 1 and not w['failures']
         assert w['p_true'] == pytest.approx(0.015 * sc)
+        # the final sample lies in [0, tf] (FlightResult.final_index), so x(tf) is one of
+        # the deviations whose largest is x dev
+        assert abs(w['x_tf_plan_m']) <= w['x_dev_plan_m'] + 1e-12
         if sc == 1.0:
             assert w['x_dev_nominal_m'] == 0.0 and w['x_pred_m'] == 0.0
     for sc in (0.7, 1.3):
@@ -240,6 +243,7 @@ def test_campaign_flies_jsbsim_and_its_workers_get_the_vehicle():
     for r in rows:
         assert r['ok'], r['error']
         assert r['x_dev_max_m'] < 0.5 and abs(r['final_dev_h']) < 1.0, r
+        assert abs(r['final_dev_x']) <= r['x_dev_max_m'] + 1e-12, r     # final_index
     code = ('import pickle, sys; ctx = pickle.loads(sys.stdin.buffer.read()); '
             'print(ctx.vehicle.func.__module__, "robust_traj_ros.jsbsim" in sys.modules)')
     out = subprocess.run([sys.executable, '-c', code], input=pickle.dumps(ctx),

@@ -11,6 +11,7 @@ import pytest
 
 from robust_traj_ros.core.control.tracking import TrackingController
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
+from robust_traj_ros.core.evaluation.metrics import run_metrics
 from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP
 from robust_traj_ros.core.sim.simulate import Actuators, deviation_from_plan, simulate
 
@@ -213,3 +214,19 @@ def test_replan_continues_from_the_applied_control_next_to_a_state_bound(problem
     assert np.max(np.abs(r.x - r.reference_state())[sel, 0]) < 1.0   # observed 0.39 m
     kf = int(np.argmin(np.abs(r.t - r.t_end)))
     assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5
+
+
+def test_the_final_state_is_the_last_sample_of_the_plan(problem, flown):
+    """The final state of a flight that goes on past tf (FlightResult.final_index, used by
+    run_metrics, the campaign rows and the JSBSim table) is the last sample at or before
+    tf, not the nearest one: that can lie after tf, where the aircraft has moved on by one
+    hold period while the plan stays at x(tf)."""
+    m, plan = problem.model, flown[3]
+    r = fly_loop(plan, m, m.p_ub, LoopSettings.from_flight(problem.flight, extra_time=1.0),
+                 seed=0)
+    kf = r.final_index
+    assert r.t[kf] <= plan.tf < r.t[kf + 1]
+    dev = r.x[:, 0] - r.reference_state()[:, 0]
+    met = run_metrics(plan, problem, r)
+    assert met['x_dev_final_m'] == pytest.approx(abs(dev[kf]))
+    assert met['x_dev_max_m'] >= met['x_dev_final_m']

@@ -245,7 +245,7 @@ def fly_one(plan: Plan, problem: Problem, loop: LoopSpec, p_true, constants: dic
 def _outcome(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     mt = run_metrics(plan, problem, r)
     m = problem.model
-    kf = int(np.argmin(np.abs(r.t - r.t_end)))          # as run_metrics
+    kf = r.final_index                                   # as run_metrics
     ref = r.reference_state()
     row = {k: mt[k] for k in ("x_dev_max_m", "x_dev_final_m", "h_dev_max_m",
                               "x_dev_vs_original_m", "estimate_error_pct",

@@ -107,7 +107,7 @@ def deviation_table(plan: Plan, problem, flights: dict, nominal: FlightResult) -
     rows = []
     for label, r in flights.items():
         met = run_metrics(plan, problem, r)
-        kf = int(np.argmin(np.abs(r.t - plan.tf)))
+        kf = r.final_index                   # as run_metrics: the last sample of the plan
         nk = min(kf, len(nominal.t) - 1)
         d = r.x[:nk + 1] - nominal.x[:nk + 1]
         pred = predicted_deviation(plan, m, r.t[:kf + 1], r.p_true)

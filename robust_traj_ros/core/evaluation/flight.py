@@ -90,6 +90,13 @@ class FlightResult:
         t0, plan = self.segments[-1]
         return t0 + plan.tf
 
+    @property
+    def final_index(self) -> int:
+        """Index of the last sample at or before :attr:`t_end`: the flight's final state
+        (the nearest sample may lie after t_end, where the flown state has moved on by
+        one hold period while the plan stays at x(tf))."""
+        return int(np.searchsorted(self.t, self.t_end + 1e-9, side="right")) - 1
+
     def reference_state(self) -> np.ndarray:
         """The nominal state of the plan active at each sample (T, nx)."""
         ref = np.zeros_like(self.x)

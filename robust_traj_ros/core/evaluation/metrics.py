@@ -15,9 +15,7 @@ def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     ref = r.reference_state()          # the active plan (the original one unless re-planned)
     dev = r.x - ref
     ix, ih = m.state_names.index("x"), m.state_names.index("h")
-    # the last sample of the plan (the nearest one may lie after t_end, where the flown x
-    # has moved on by V T and the plan's is frozen at x(tf))
-    kf = int(np.searchsorted(r.t, r.t_end + 1e-9, side="right")) - 1
+    kf = r.final_index                 # the last sample of the plan
     terminal = {s.name: float(r.x[kf, i] - s.final) for i, s in enumerate(m.states)
                 if s.final is not None}
     # commanded (applied) controls: bounds and rate limits, per sample
