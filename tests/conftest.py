@@ -24,6 +24,8 @@ os.environ['ROS_DOMAIN_ID'] = str(_DOMAIN.domain)
 def pytest_configure(config):
     config.addinivalue_line('markers', 'slow: long-running test (colcon build, full benchmarks)')
     config.addinivalue_line('markers', 'ros: test that starts rclpy / ROS 2 nodes')
+    config.addinivalue_line('markers', 'realtime: test whose loop runs on the wall clock; '
+                            './run-tests runs these after the others, one at a time')
 
 
 # ---------------------------------------------------------------- core fixtures

@@ -388,6 +388,7 @@ def body_large_reference(plan_file, n):
     return out
 
 
+@pytest.mark.realtime
 def test_the_control_tick_keeps_its_period_while_a_large_plan_arrives(plan_file):
     """A 20 000-point reference (13 MB) used to stop the ticks for the time of its
     conversion (deserialization, plan, tables: 1.0-1.4 s measured on the loaded 2-core

@@ -634,6 +634,7 @@ def test_planner_rejects_invalid_parameters():
     assert r['live_valid'][0]
 
 
+@pytest.mark.realtime
 def test_nodes_as_separate_processes():
     r = run_ros('test_nodes_loop:body_multiprocess', {'duration': 4.0}, timeout=TIMEOUT)
     if not (r['got_reference'] and r['max_control_gap'] < 0.25
