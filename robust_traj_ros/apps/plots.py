@@ -26,13 +26,12 @@ from typing import Optional, Sequence
 
 import matplotlib
 import numpy as np
-import PIL.Image
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from robust_traj_ros.core.atomic import atomic_open
+from robust_traj_ros.core.atomic import save_figure
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
@@ -78,18 +77,10 @@ def figure(figsize: tuple[float, float]) -> Figure:
 
 
 def save(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` as PNG, atomically (complete or absent, :func:`~.atomic.atomic_open`).
-
-    One draw lays the figure out and renders it, and PIL encodes the canvas: ``savefig``
-    would draw twice (a draw to run the layout, then the rendering one, which runs the
-    constrained layout again), twice the time of the fly figures."""
+    """Write ``fig`` as PNG, atomically (complete or absent, drawn once:
+    :func:`~.atomic.save_figure`)."""
     with style():
-        fig.canvas.draw()
-    w, h = fig.canvas.get_width_height()
-    img = PIL.Image.frombuffer("RGBA", (w, h), fig.canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
-    with atomic_open(path, "wb") as fh:
-        img.save(fh, format="png", dpi=(DPI, DPI), **_PNG)
-    return Path(path)
+        return save_figure(fig, path, **_PNG)
 
 
 def display(unit: str) -> tuple[float, str]:

@@ -85,12 +85,27 @@ def write_bytes(path, data: bytes) -> Path:
     return Path(path)
 
 
-def save_figure(fig, path, **savefig_kw) -> Path:
-    """``fig.savefig`` (a matplotlib figure) to ``path`` atomically, in the format of its
-    suffix (``.png``)."""
+def save_figure(fig, path, dpi=None, **png_kw) -> Path:
+    """A matplotlib figure to ``path`` as PNG, atomically, at ``dpi`` (default: the
+    figure's); ``png_kw`` are PIL's PNG options (``compress_level``).
+
+    One draw on an Agg canvas lays the figure out and renders it, and PIL encodes the
+    canvas. ``savefig`` would draw a figure with a layout engine twice (a draw to run the
+    layout, then the rendering one, which runs the constrained layout again): the same
+    pixels in about twice the time."""
+    import PIL.Image  # noqa: PLC0415 (figures only)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 (as above)
     path = Path(path)
-    with atomic_open(path) as fh:
-        fig.savefig(fh, format=path.suffix.lstrip(".") or "png", **savefig_kw)
+    if path.suffix.lower() not in ("", ".png"):
+        raise ValueError(f"save_figure: {path.name}: only PNG files are written")
+    if dpi is not None:
+        fig.set_dpi(dpi)
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    w, h = canvas.get_width_height()
+    img = PIL.Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    with atomic_open(path, "wb") as fh:
+        img.save(fh, format="png", dpi=(fig.dpi, fig.dpi), **png_kw)
     return path
 
 

@@ -104,8 +104,9 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
             new.config = {**new.config, "replan": note}
             return new
         except SolveError as e:
-            # continuing from the applied control can be infeasible with the worst-case
-            # update constraints; a free initial control is then left to the rate limiter
+            # continuing from the applied control can still be infeasible (a bound the
+            # widening does not cover); a free initial control is then left to the rate
+            # limiter
             note.update(initial_control_fixed=False, fixed_control_status=e.status)
             note.pop("state_bounds_widened", None)
             ocp = RobustOCP(m2, st, case)
