@@ -9,7 +9,7 @@
 * ``robust-traj fly --case 3 --json`` as a subprocess: wall time, CPU time (user + sys)
   and peak RSS of the child (``/usr/bin/time -v``, ru_maxrss), with the per-phase breakdown
   the command reports (``wall_time_phases``: startup = interpreter + imports, bringup,
-  plan, flight, summary, plots, close; ``exit`` = the rest: JSON output and interpreter
+  plan, flight, summary, close, plots; ``exit`` = the rest: JSON output and interpreter
   teardown), repeated. The 1-minute load average is printed with every measurement (the
   machine is shared: compare CPU times, not only wall times).
 

@@ -138,6 +138,9 @@ CASES = [   # (id, arguments, the stderr line to wait for, delay after it [s], s
      'waiting_for_reference', 1.5, 'TERM'),
     ('fly-flight', ['fly', '--out-dir', '{o}/fly', '--record', '{o}/rec'], 'flying ...', 0.3,
      'INT'),
+    # the figures are drawn by worker processes: they are stopped and leave no file behind
+    ('fly-figures', ['fly', '--case', '0', '--hold-time', '0', '--out-dir', '{o}/fly'],
+     'figures to', 0.3, 'TERM'),
 ]
 
 
@@ -156,6 +159,10 @@ def test_a_signal_ends_the_command_at_once(tmp_path, name, args, marker, delay, 
     finally:
         run.kill()
     _check_ended(run, sig, dt)
+    if name.endswith('figures'):        # no figure worker outlives the command
+        files = sorted(out.rglob('*'))
+        time.sleep(2.0)
+        assert sorted(out.rglob('*')) == files
     _check_outputs(out)
     if 'fly' in name:
         assert not (out / 'rec').exists()           # the recording it had started is gone

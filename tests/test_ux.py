@@ -7,6 +7,7 @@ import ast
 import copy
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -17,6 +18,7 @@ import pytest
 from plan_cache import get_plan
 
 from robust_traj_ros.apps import cli, common, compare, plots
+from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
 from robust_traj_ros.core.ocp.plan_file import check_plan_for, load_plan_for
@@ -158,7 +160,7 @@ def test_fly_figures_have_units_and_legends_outside(problem, flown_data, tmp_pat
     real_save = plots.save
     monkeypatch.setattr(plots, 'save', lambda fig, path: figs.setdefault(path.name, fig)
                         and real_save(fig, path))
-    paths = plots.flight_figures(problem.model, plan, d, tmp_path)
+    paths = plots.flight_figures(problem.model, plan, d, tmp_path, workers=1)  # saved here
     assert [p.name for p in paths] == ['deviation.png', 'states.png', 'controls.png',
                                        'track.png', 'estimate.png']
     assert all(p.stat().st_size > 10_000 for p in paths)
@@ -173,12 +175,70 @@ def test_fly_figures_have_units_and_legends_outside(problem, flown_data, tmp_pat
     assert all(len(a.lines) == 3 for a in dev.axes)          # zero, flown, prediction
 
 
+def test_fly_figures_drawn_in_parallel_are_the_serial_ones(problem, flown_data, tmp_path):
+    plan, d = flown_data
+    serial = plots.flight_figures(problem.model, plan, d, tmp_path / 'serial', workers=1)
+    parallel = plots.flight_figures(problem.model, plan, d, tmp_path / 'parallel', workers=3)
+    assert [p.name for p in parallel] == [p.name for p in serial]
+    for a, b in zip(serial, parallel):
+        assert a.read_bytes() == b.read_bytes(), a.name
+    assert sorted(f.name for f in (tmp_path / 'parallel').iterdir()) == sorted(
+        p.name for p in serial)                                  # no temporary file left
+
+
+def _jobs(tmp_path, behaviour):
+    """Four figure jobs writing '<name> by <pid>'; ``behaviour(name)`` runs first in the
+    drawing process (raise, die, hang)."""
+    def draw(path):
+        behaviour(path.name)
+        atomic.write_text(path, f'{path.name} by {os.getpid()}')
+        return path
+    return [plots.FigureJob(tmp_path / f'f{i}.png', (lambda p=tmp_path / f'f{i}.png': draw(p)))
+            for i in range(4)]
+
+
+def test_figure_workers_draw_in_other_processes(tmp_path):
+    paths = plots.render(_jobs(tmp_path, lambda name: None), workers=2)
+    writers = {p.read_text().split(' by ')[1] for p in paths}
+    assert len(writers) == 2 and str(os.getpid()) in writers
+
+
+@pytest.mark.parametrize('failure', ['raises', 'dies', 'hangs'])
+def test_a_failed_figure_worker_is_redrawn_here(tmp_path, monkeypatch, capfd, failure):
+    me = os.getpid()
+    monkeypatch.setattr(plots, 'WORKER_TIMEOUT_S', 2.0)
+
+    def behaviour(name):
+        if os.getpid() == me:
+            return
+        if failure == 'raises':
+            raise RuntimeError('no ink')
+        if failure == 'dies':
+            os.kill(os.getpid(), signal.SIGKILL)
+        with atomic.atomic_open(tmp_path / name, 'w') as fh:      # a temporary file, then
+            fh.write('half')
+            time.sleep(60)                                       # a hang: killed at 2 s
+    paths = plots.render(_jobs(tmp_path, behaviour), workers=2)
+    assert all(p.read_text().endswith(f' by {me}') for p in paths)   # all drawn here
+    assert sorted(f.name for f in tmp_path.iterdir()) == [p.name for p in paths]
+    if failure == 'raises':
+        assert 'no ink' in capfd.readouterr().err
+
+
+def test_a_figure_that_cannot_be_drawn_raises_here(tmp_path):
+    def behaviour(name):
+        if name == 'f3.png':
+            raise RuntimeError('f3 is broken')
+    with pytest.raises(RuntimeError, match='f3 is broken'):
+        plots.render(_jobs(tmp_path, behaviour), workers=2)
+
+
 def test_compare_figures_have_units(problem, plans, tmp_path, monkeypatch):
     figs = {}
     real_save = plots.save
     monkeypatch.setattr(plots, 'save', lambda fig, path: figs.setdefault(path.name, fig)
                         and real_save(fig, path))
-    compare.write_figures(problem, plans, tmp_path)
+    compare.write_figures(problem, plans, tmp_path, workers=1)        # saved here
     assert {'deviation.png', 'sensitivities.png', 'case2_gains.png',
             'case0_states_controls.png'} <= set(figs)
     for name, fig in figs.items():

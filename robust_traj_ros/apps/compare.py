@@ -201,32 +201,41 @@ def deviations(plans: dict[int, Plan], runs: dict[int, dict[str, SimResult]]
                 for lab, sim in runs[c].items()} for c in runs}
 
 
-def write_figures(problem: Problem, plans: dict[int, Plan], out_dir: Path) -> list[Path]:
-    """The PNG figures of the module docstring, in ``out_dir``; returns their paths."""
+def write_figures(problem: Problem, plans: dict[int, Plan], out_dir: Path,
+                  workers: Optional[int] = None) -> list[Path]:
+    """The PNG figures of the module docstring, in ``out_dir``; returns their paths.
+    ``workers``: processes drawing at once (:func:`robust_traj_ros.apps.plots.render`)."""
     from robust_traj_ros.apps import plots  # noqa: PLC0415 (matplotlib, only for figures)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     m = problem.model
     runs = worst_case_runs(problem, plans)
     bounds = {"p_lb": m.p_lb, "p_ub": m.p_ub}
-    paths = [plots.plot_deviation(deviations(plans, runs), m, bounds,
-                                  {c: f"case {c}: {CASE_NAMES[c]}" for c in plans},
-                                  out_dir / "deviation.png")]
+    devs = deviations(plans, runs)
+    labels = {c: f"case {c}: {CASE_NAMES[c]}" for c in plans}
+    path = out_dir / "deviation.png"
+    jobs = [plots.FigureJob(path, lambda p=path: plots.plot_deviation(devs, m, bounds, labels,
+                                                                      p), 4)]
     sens = {}
     for c, plan in plans.items():
         sims = {f"{m.parameter_names[0]} = {bounds[lab][0]:g} ({lab})": sim
                 for lab, sim in runs[c].items()}
-        paths.append(plots.plot_case(plan, m, sims, out_dir / f"case{c}_states_controls.png",
-                                     f"Case {c}: {CASE_NAMES[c]} (tf = {plan.tf:.3f} s)"))
+        path = out_dir / f"case{c}_states_controls.png"
+        title = f"Case {c}: {CASE_NAMES[c]} (tf = {plan.tf:.3f} s)"
+        jobs.append(plots.FigureJob(path, lambda p=path, plan=plan, sims=sims, title=title:
+                                    plots.plot_case(plan, m, sims, p, title), m.nx + m.nu))
         if plan.K is not None:
-            paths.append(plots.plot_gains(plan, m, out_dir / f"case{c}_gains.png",
-                                          f"Case {c}: optimized gains K(t)",
-                                          (problem.ocp.gain_lower, problem.ocp.gain_upper)))
+            path = out_dir / f"case{c}_gains.png"
+            jobs.append(plots.FigureJob(path, lambda p=path, plan=plan, c=c: plots.plot_gains(
+                plan, m, p, f"Case {c}: optimized gains K(t)",
+                (problem.ocp.gain_lower, problem.ocp.gain_upper)), m.nu * 2))
         S = plan.S if plan.S is not None else discrete_sensitivity(m, plan.t, plan.x, plan.u)
         label = f"case {c}" + (" (open loop, not optimized)" if plan.S is None else "")
         sens[label] = (plan.t, S)
-    paths.append(plots.plot_sensitivities(sens, m, out_dir / "sensitivities.png"))
-    return paths
+    path = out_dir / "sensitivities.png"
+    jobs.append(plots.FigureJob(path, lambda p=path: plots.plot_sensitivities(sens, m, p),
+                                m.nx))
+    return plots.render(jobs, workers)
 
 
 def format_table(summary: dict, parameter_names: Sequence[str]) -> str:

@@ -27,7 +27,9 @@ controller and simulated UAV in one process, on simulated time) and returns a su
 * ``wall_time_phases``: wall and CPU seconds (``{"wall_s", "cpu_s"}``) of ``startup``
   (process start to :func:`fly`: interpreter, imports; Linux only), ``bringup`` (node
   modules and nodes), ``plan`` (until the controller holds the first plan), ``flight``,
-  ``summary``, ``plots`` and ``close``; CPU time counts every thread of the process.
+  ``summary``, ``close`` (the nodes) and ``plots`` (the figures: drawn after the nodes are
+  closed, in parallel processes, :func:`robust_traj_ros.apps.plots.render`); CPU time
+  counts every thread of this process, not the figure workers.
 
 ``register(subparsers)`` and ``run(args)`` plug it into the ``robust-traj`` command line
 (also ``python -m robust_traj_ros.apps.fly``): ``robust-traj fly [--case N] [--mode
@@ -188,16 +190,16 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, out_dir, noise_std, seed,
         summary["plan_source"] = str(plan_file) if plan_file else "solved"
         summary["hold"] = hold_summary(b)
         ph.mark("summary")
-        figures = []
-        if out_dir is not None:
-            say(f"fly: figures to {out_dir} ...")
-            with Ticker(say, "fly: drawing the figures"):
-                figures = plot_flight(b, Path(out_dir))
-        summary["figures"] = [str(p) for p in figures]
-        ph.mark("plots")
     finally:
         b.close()
     ph.mark("close")
+    figures = []
+    if out_dir is not None:               # after the nodes are gone (figure workers fork)
+        say(f"fly: figures to {out_dir} ...")
+        with Ticker(say, "fly: drawing the figures"):
+            figures = plot_flight(b.model, b.plan, flight_data(b), Path(out_dir))
+    summary["figures"] = [str(p) for p in figures]
+    ph.mark("plots")
     summary["wall_time_phases"] = ph.phases
     if record_dir is not None and b.recorder is not None:
         rec = b.recorder
@@ -281,7 +283,9 @@ def hold_summary(b) -> Optional[dict]:
 
 # ------------------------------------------------------------------- plots
 def flight_data(b):
-    """The :class:`~robust_traj_ros.apps.plots.FlightData` of a finished flight."""
+    """The :class:`~robust_traj_ros.apps.plots.FlightData` of a finished flight (also
+    after :meth:`Bringup.close <robust_traj_ros.apps.bringup.Bringup.close>`: the logs
+    stay)."""
     from robust_traj_ros.apps.plots import FlightData  # noqa: PLC0415 (matplotlib)
 
     m = b.model
@@ -308,12 +312,13 @@ def flight_data(b):
         title=f"case {b.case}, {b.mode}, true {_truth(b)}", period=b.period)
 
 
-def plot_flight(b, out_dir: Path) -> list[Path]:
+def plot_flight(model, plan, data, out_dir: Path) -> list[Path]:
     """The PNG figures of a finished flight (:func:`robust_traj_ros.apps.plots.
-    flight_figures`): deviation, states, controls, track, estimate."""
+    flight_figures`, drawn in parallel): deviation, states, controls, track, estimate.
+    ``data``: the flight's :func:`flight_data`."""
     from robust_traj_ros.apps.plots import flight_figures  # noqa: PLC0415 (matplotlib)
 
-    return flight_figures(b.model, b.plan, flight_data(b), out_dir)
+    return flight_figures(model, plan, data, out_dir)
 
 
 # --------------------------------------------------------------------- CLI

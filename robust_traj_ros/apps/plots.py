@@ -20,9 +20,15 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import signal
+import sys
+import time
+import traceback
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import matplotlib
 import numpy as np
@@ -31,7 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from robust_traj_ros.core.atomic import save_figure
+from robust_traj_ros.core.atomic import on_discard, save_figure, temp_files_of
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
@@ -81,6 +87,138 @@ def save(fig: Figure, path: Path) -> Path:
     :func:`~.atomic.save_figure`)."""
     with style():
         return save_figure(fig, path, **_PNG)
+
+
+# ------------------------------------------------------- figures in parallel
+#: how long a figure worker may take before its figures are drawn here instead
+WORKER_TIMEOUT_S = 120.0
+
+
+@dataclass
+class FigureJob:
+    """One figure to draw: ``draw()`` builds it and writes ``path`` (:func:`save`);
+    ``cost``: its relative drawing time (panels), to balance the workers."""
+
+    path: Path
+    draw: Callable[[], Path]
+    cost: float = 1.0
+
+
+def figure_workers() -> int:
+    """Processes that may draw figures at once: the CPUs this process may run on, 1
+    where ``os.fork`` is missing."""
+    if not hasattr(os, "fork"):
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:                      # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _balance(jobs: Sequence[FigureJob], n: int) -> list[list[int]]:
+    """The jobs in ``n`` groups of about equal cost (longest first to the lightest)."""
+    groups: list[list[int]] = [[] for _ in range(n)]
+    load = [0.0] * n
+    for i in sorted(range(len(jobs)), key=lambda i: -jobs[i].cost):
+        g = load.index(min(load))
+        groups[g].append(i)
+        load[g] += jobs[i].cost
+    return [sorted(g) for g in groups if g]
+
+
+def _fork_worker(jobs: Sequence[FigureJob], group: list[int]) -> int:
+    """Fork a process that draws the jobs of ``group`` and exits (status 0: all
+    written). The child only draws and writes its PNG files: it touches no lock of the
+    parent's other threads (ROS, DDS; the ones of :mod:`~robust_traj_ros.core.atomic`
+    are renewed at the fork) and leaves with ``os._exit``, past every handler of the
+    parent."""
+    sys.stderr.flush()
+    with warnings.catch_warnings():           # Python >= 3.12 warns of fork with threads
+        warnings.simplefilter("ignore", DeprecationWarning)
+        pid = os.fork()
+    if pid:
+        return pid
+    status = 1
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_DFL)   # the parent cleans up after it
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for i in group:
+            jobs[i].draw()
+        status = 0
+    except BaseException:                       # noqa: BLE001 (reported, drawn again)
+        print(f"figure worker {os.getpid()}: drawing "
+              f"{', '.join(jobs[i].path.name for i in group)} failed (drawn again in the "
+              f"main process):\n{traceback.format_exc()}", file=sys.stderr, flush=True)
+    finally:
+        os._exit(status)
+
+
+def _reap(pid: int, deadline: float) -> bool:
+    """Wait for worker ``pid`` until ``deadline`` (perf_counter); kill it then. True if it
+    exited with status 0."""
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status) == 0
+        if time.perf_counter() > deadline:
+            _kill(pid)
+            return False
+        time.sleep(0.005)
+
+
+def _kill(pid: int) -> None:
+    with contextlib.suppress(ProcessLookupError, ChildProcessError):
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+
+
+def _remove_temps(jobs: Sequence[FigureJob], group: list[int], pid: int) -> None:
+    for i in group:
+        for tmp in temp_files_of(jobs[i].path, pid):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+def render(jobs: Sequence[FigureJob], workers: Optional[int] = None) -> list[Path]:
+    """Draw the figures of ``jobs`` and return their paths in order, in up to ``workers``
+    processes at once (default :func:`figure_workers`; 1: one after another here).
+
+    Agg draws with the GIL held, so threads would not help; each extra group of figures
+    is drawn by a forked copy of this process (the figures' data, the style and the
+    imports come with it) while this one draws the first group. A worker that fails,
+    dies or is still drawing after :data:`WORKER_TIMEOUT_S` is killed and its figures
+    are drawn here: no figure is lost, and an error is this process's. On an interrupt
+    (:func:`~robust_traj_ros.core.atomic.discard`) the workers are killed and their
+    temporary files removed."""
+    n = min(figure_workers() if workers is None else max(1, int(workers)), len(jobs))
+    if n <= 1:
+        return [job.draw() for job in jobs]
+    first, *rest = _balance(jobs, n)
+    children: dict[int, list[int]] = {}
+
+    def stop_workers():
+        for pid, group in list(children.items()):
+            _kill(pid)
+            _remove_temps(jobs, group, pid)
+
+    with on_discard(stop_workers):
+        try:
+            for group in rest:
+                children[_fork_worker(jobs, group)] = group
+            for i in first:
+                jobs[i].draw()
+            deadline = time.perf_counter() + WORKER_TIMEOUT_S
+            for pid in list(children):
+                group = children[pid]
+                ok = _reap(pid, deadline)
+                del children[pid]
+                if not ok:
+                    _remove_temps(jobs, group, pid)
+                    for i in group:
+                        jobs[i].draw()
+        finally:
+            stop_workers()
+    return [job.path for job in jobs]
 
 
 def display(unit: str) -> tuple[float, str]:
@@ -362,17 +500,23 @@ def plan_sensitivity(plan: Plan, model: Model) -> np.ndarray:
     return discrete_sensitivity(model, plan.t, plan.x, plan.u)
 
 
-def flight_figures(model: Model, plan: Plan, d: FlightData, out_dir: Path) -> list[Path]:
-    """The fly figures of the module docstring, in ``out_dir``; returns their paths."""
+def flight_figures(model: Model, plan: Plan, d: FlightData, out_dir: Path,
+                   workers: Optional[int] = None) -> list[Path]:
+    """The fly figures of the module docstring, in ``out_dir``; returns their paths.
+    ``workers``: processes drawing at once (:func:`render`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
+
+    def job(draw, name: str, panels: float) -> FigureJob:
+        path = out_dir / name
+        return FigureJob(path, lambda: draw(model, plan, d, path), panels)
+
+    jobs = [job(_fly_deviation, "deviation.png", 4), job(_fly_states, "states.png", 6),
+            job(_fly_controls, "controls.png", 3)]
+    if {"x", "y", "h"} <= set(model.state_names):
+        jobs.append(job(_fly_track, "track.png", 2))
+    jobs.append(job(_fly_estimate, "estimate.png", model.np))
     with style():
-        paths = [_fly_deviation(model, plan, d, out_dir / "deviation.png"),
-                 _fly_states(model, plan, d, out_dir / "states.png"),
-                 _fly_controls(model, plan, d, out_dir / "controls.png")]
-        if {"x", "y", "h"} <= set(model.state_names):
-            paths.append(_fly_track(model, plan, d, out_dir / "track.png"))
-        paths.append(_fly_estimate(model, plan, d, out_dir / "estimate.png"))
-    return paths
+        return render(jobs, workers)
 
 
 def _fly_deviation(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:

@@ -25,13 +25,35 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
-           "on_discard", "discarded"]
+           "on_discard", "discarded", "temp_files_of"]
 
 _lock = threading.Lock()
 _discarded = False
 _temps: set[Path] = set()
 _hooks: dict[int, Callable[[], None]] = {}
 _counter = itertools.count()
+
+
+def _after_fork_in_child() -> None:
+    """A forked child (e.g. a figure worker of ``apps.plots.render``) starts with a lock of
+    its own and none of the parent's temporary files or discard hooks: the lock may have
+    been held by another thread at the fork, and the parent's files and hooks are the
+    parent's to clean up."""
+    global _lock
+    _lock = threading.Lock()
+    _temps.clear()
+    _hooks.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def temp_files_of(path, pid: int) -> list[Path]:
+    """The temporary files that process ``pid`` left beside ``path`` (see
+    :func:`atomic_open`): what to remove after killing a worker that was writing it."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.name}.tmp-{pid}-*"))
 
 
 def discarded() -> bool:
