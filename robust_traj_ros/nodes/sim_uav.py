@@ -326,9 +326,11 @@ class SimUavNode(Node):
     # ---------------------------------------------------------------- drive
     def advance(self, duration: float) -> float:
         """Advance simulated time by ``duration`` (whole physics steps); publish the state at
-        every publication instant passed and the clock at the end. Returns the new time."""
+        every publication instant passed and the clock at the end (once: not again when the
+        end is a publication instant). Returns the new time."""
         v = self.vehicle
         n = v.steps_for(duration)
+        clock_at = None
         while n > 0:
             to_pub = self.publish_every - (v.steps % self.publish_every)
             k = min(n, to_pub)
@@ -343,7 +345,9 @@ class SimUavNode(Node):
             if v.steps % self.publish_every == 0:
                 self._publish_clock()
                 self._publish_state()
-        self._publish_clock()
+                clock_at = v.t
+        if clock_at != v.t:
+            self._publish_clock()
         return v.t
 
     def _anchor(self) -> None:
