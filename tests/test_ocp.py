@@ -329,3 +329,84 @@ def test_plans_on_the_test_grids_are_pinned(key):
     got = (p.tf, p.cost['total'], p.cost['sensitivity'], np.abs(p.x).sum(), np.abs(p.u).sum(),
            0.0 if p.S is None else np.abs(p.S).sum())
     np.testing.assert_allclose(got, (tf, total, sens, sx, su, sS), rtol=1e-9, atol=1e-15)
+
+
+# --------------------------------------------------------------- the build thread
+def test_the_nlp_builds_in_its_own_thread_and_its_error_surfaces_at_first_use(
+        problem, monkeypatch):
+    import threading
+
+    from robust_traj_ros.core.ocp import robust_ocp
+    from robust_traj_ros.core.ocp.cache import clear_build_cache
+
+    builder_threads = []
+
+    class Broken(robust_ocp.NLPBuilder):
+        def build(self):
+            builder_threads.append(threading.current_thread().name)
+            raise RuntimeError('no NLP today')
+
+    monkeypatch.setattr(robust_ocp, 'NLPBuilder', Broken)
+    clear_build_cache()
+    try:
+        ocp = RobustOCP(problem.model, problem.ocp.with_(nodes=7), 0)   # returns at once
+        with pytest.raises(RuntimeError, match='no NLP today'):
+            ocp.solve()
+        with pytest.raises(RuntimeError, match='no NLP today'):            # every use
+            ocp.build_time_s
+    finally:
+        clear_build_cache()
+    assert builder_threads == ['ocp-build-case0']
+
+
+def test_a_robust_case_builds_while_its_case0_start_solves(problem, monkeypatch):
+    """The default start (a case-0 solve) runs before the robust case's NLP is waited for:
+    its IPOPT call happens while the robust build is still under way."""
+    import threading
+
+    from robust_traj_ros.core.ocp import robust_ocp
+    from robust_traj_ros.core.ocp.cache import clear_build_cache
+
+    release, seen = threading.Event(), []
+    real_build = robust_ocp.NLPBuilder.build
+
+    def build(self):
+        if self.problem.case != Case.NOMINAL:
+            assert release.wait(60), 'the case-0 start did not solve during the build'
+        return real_build(self)
+
+    real_run = robust_ocp.run_ipopt
+
+    def run_ipopt(solver, args, lock, case):
+        seen.append(int(case))
+        if int(case) == 0:
+            release.set()                  # a case-0 solve while case 3 still builds
+        return real_run(solver, args, lock, case)
+
+    monkeypatch.setattr(robust_ocp.NLPBuilder, 'build', build)
+    monkeypatch.setattr(robust_ocp, 'run_ipopt', run_ipopt)
+    clear_build_cache()
+    try:
+        ocp = RobustOCP(problem.model, problem.ocp.with_(nodes=12), 3)
+        plan = ocp.solve()
+    finally:
+        clear_build_cache()
+    assert seen[0] == 0 and seen[-1] == 3 and plan.stats.success
+    assert ocp.build_time_s > 0
+
+
+def test_pipelined_starts_the_next_build_before_handing_out_the_current():
+    from robust_traj_ros.core.ocp.robust_ocp import pipelined
+
+    events = []
+
+    def maker(i):
+        def make():
+            events.append(f'make {i}')
+            return i
+        return make
+
+    for i in pipelined([maker(i) for i in range(3)]):
+        events.append(f'solve {i}')
+    assert events == ['make 0', 'make 1', 'solve 0', 'make 2', 'solve 1', 'solve 2']
+    assert list(pipelined([])) == []

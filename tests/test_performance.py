@@ -57,7 +57,7 @@ def test_cache_is_bounded_lru_and_can_be_turned_off(problem, small, monkeypatch)
     a = RobustOCP(m, st, 0)._built.shared
     b = RobustOCP(m, st, 1)._built.shared
     assert RobustOCP(m, st, 0)._built.shared is a          # hit: 0 becomes most recent
-    RobustOCP(m, st, 2)                                    # evicts 1, the least recent
+    RobustOCP(m, st, 2)._built                             # built: evicts 1, the least recent
     assert RobustOCP(m, st, 0)._built.shared is a
     assert RobustOCP(m, st, 1)._built.shared is not b
     monkeypatch.setattr(CACHE, "max_entries", 0)

@@ -43,7 +43,7 @@ from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined
 from robust_traj_ros.core.problem import Problem
 from robust_traj_ros.core.sim.simulate import SimResult, simulate
 
@@ -92,17 +92,17 @@ def run(args) -> int:
 def solve_all(problem: Problem, progress: Callable[[str], None] = stderr,
               build_times: Optional[dict] = None) -> dict[int, Plan]:
     """Case 0 first; it warm-starts cases 1-3 (the initial-guess strategy).
-    ``build_times``: filled with each case's wall time to build its NLP [s]."""
+    ``build_times``: filled with each case's wall time to build its NLP [s] (each builds
+    in a thread of its own while the case before it solves)."""
     plans = {}
-    for case in Case:
-        c = int(case)
-        with Ticker(progress, f"case {c}: building the NLP") as tick:
-            ocp = RobustOCP(problem.model, problem.ocp, case)
-        build = tick.elapsed
-        if build_times is not None:
-            build_times[c] = build
+    # the next case's NLP builds (in its own thread) while this one solves
+    makers = [lambda case=case: RobustOCP(problem.model, problem.ocp, case) for case in Case]
+    for c, ocp in zip((int(case) for case in Case), pipelined(makers)):
         with Ticker(progress, f"case {c}: IPOPT"):
             plan = plans[c] = ocp.solve(plans.get(0))
+        build = ocp.build_time_s
+        if build_times is not None:
+            build_times[c] = build
         start = f", start {plan.stats.start}" if plan.stats.start else ""
         progress(f"case {c}: tf = {plan.tf:.4f} s, {plan.stats.iterations} iterations"
                  f"{start}, certificate {certificate.summary(plan.certificate)}; build "

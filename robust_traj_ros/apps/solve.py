@@ -2,8 +2,9 @@
 
 Prints one line (or, with ``--json``, one JSON object: ``case``, ``formulation``, ``tf``,
 ``cost``, ``status``, ``iterations``, ``build_time_s`` (building the NLP and its IPOPT
-instance), ``solve_time_s`` (IPOPT), ``nodes``, ``method``, ``start``, ``starts``,
-``certificate``, ``out``); progress on stderr. ``--out`` writes the plan (``.npz``,
+instance, in a thread of its own while the case-0 start solves), ``solve_time_s``
+(IPOPT), ``nodes``, ``method``, ``start``, ``starts``, ``certificate``, ``out``); progress
+on stderr. ``--out`` writes the plan (``.npz``,
 :meth:`~robust_traj_ros.core.ocp.plan.Plan.save`, atomically: complete or absent) with the
 problem file it was solved from; ``robust-traj fly --plan`` and the planner node's
 ``plan_file`` fly it without solving. ``--flight`` solves the flight formulation (the
@@ -62,13 +63,13 @@ def run(args) -> int:
     say = stderr
     say(f"solve: case {args.case}, {formulation} formulation, N = {settings.nodes}, "
         f"{settings.method_of(args.case)}")
-    with Ticker(say, f"case {args.case}: building the NLP") as tick:
-        ocp = RobustOCP(problem.model, settings, args.case)
-    build = tick.elapsed
-    # cases 1-3 start from a case-0 solve (RobustOCP.solve's initial-guess strategy)
+    # the NLP is built in its own thread; cases 1-3 start from a case-0 solve
+    # (RobustOCP.solve's initial-guess strategy), which runs meanwhile
+    ocp = RobustOCP(problem.model, settings, args.case)
     start = "" if args.case == 0 else " (after the case-0 solve it starts from)"
     with Ticker(say, f"case {args.case}: IPOPT{start}"):
         plan = ocp.solve()
+    build = ocp.build_time_s
     plan.config = problem.raw
     if args.out:
         plan.save(args.out)

@@ -42,7 +42,7 @@ from robust_traj_ros.core.evaluation.metrics import run_metrics
 from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined
 from robust_traj_ros.core.problem import Problem
 
 #: the controller rates --rate accepts: from one command per second to the 1 kHz of the
@@ -131,18 +131,17 @@ def solve_flown_plans(problem: Problem, progress: Callable = stderr) -> dict[str
     m = problem.model
     flight = problem.flight_ocp
     plans: dict[str, Plan] = {}
-    for key, settings, case in (("0", problem.ocp, Case.NOMINAL),
-                                ("1", problem.ocp, Case.OPEN_LOOP),
-                                ("2", flight, Case.CLOSED_LOOP),
-                                ("3", flight, Case.PREDICTED),
-                                ("2-article", problem.ocp, Case.CLOSED_LOOP)):
-        with Ticker(progress, f"plan {key}: building the NLP") as tick:
-            ocp = RobustOCP(m, settings, case)
-        build = tick.elapsed
+    specs = (("0", problem.ocp, Case.NOMINAL), ("1", problem.ocp, Case.OPEN_LOOP),
+             ("2", flight, Case.CLOSED_LOOP), ("3", flight, Case.PREDICTED),
+             ("2-article", problem.ocp, Case.CLOSED_LOOP))
+    # the next plan's NLP builds (in its own thread) while this one solves
+    makers = [lambda st=st, case=case: RobustOCP(m, st, case) for _, st, case in specs]
+    for key, ocp in zip((key for key, _, _ in specs), pipelined(makers)):
         with Ticker(progress, f"plan {key}: IPOPT"):
             plans[key] = ocp.solve(plans.get("0"))
         progress(f"plan {key}: tf = {plans[key].tf:.4f} s, {plans[key].stats.iterations} "
-                 f"iterations; build {build:.2f} s, IPOPT {plans[key].stats.solve_time_s:.2f} s")
+                 f"iterations; build {ocp.build_time_s:.2f} s, IPOPT "
+                 f"{plans[key].stats.solve_time_s:.2f} s")
     return plans
 
 

@@ -20,8 +20,10 @@ and acados (the problem apart from its transcription and its solver):
 
 from __future__ import annotations
 
+import threading
+import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Callable, Iterable, Iterator, Optional
 
 import casadi as ca
 import numpy as np
@@ -67,7 +69,7 @@ TIE = 1e-6
 
 __all__ = ["Case", "HermiteSimpson", "PathConstraints", "RobustOCP", "SolveError",
            "Transcription", "Trapezoidal", "WARM_START_OPTIONS", "clear_build_cache",
-           "discrete_sensitivity", "solve_case"]
+           "discrete_sensitivity", "pipelined", "solve_case"]
 
 
 @dataclass
@@ -94,6 +96,32 @@ class _Built:
         return self.shared.terms
 
 
+class _Background:
+    """``fn()`` run in a thread of its own; :meth:`result` waits for it and returns its value
+    or raises its error."""
+
+    def __init__(self, fn: Callable[[], Any], name: str):
+        self._value: Any = None
+        self._error: Optional[BaseException] = None
+        self.elapsed = 0.0                          #: wall seconds fn() took
+        self._thread = threading.Thread(target=self._run, args=(fn,), name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Callable[[], Any]) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._value = fn()
+        except BaseException as e:                 # noqa: BLE001 (re-raised by result)
+            self._error = e
+        self.elapsed = time.perf_counter() - t0
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 class RobustOCP:
     """The sensitivity-augmented OCP of one case for a model and settings.
 
@@ -117,7 +145,11 @@ class RobustOCP:
     a :class:`Transcription` object (default: the one named by
     ``settings.method_of(case)``: ``method_by_case``, else ``method``).
     Every misuse (shape, type, symbols that are not the arguments) raises
-    :class:`~robust_traj_ros.core.checks.ConfigError` naming what was expected.
+    :class:`~robust_traj_ros.core.checks.ConfigError` naming what was expected, at
+    construction. The NLP and its IPOPT instance are then built in a thread of their own
+    (or taken from the structure cache); the first use waits for them and raises an error
+    of the build. :meth:`solve` without a guess solves its case-0 start meanwhile, and
+    :func:`pipelined` builds the next OCP while the caller solves the current one.
     """
 
     def __init__(self, model: Model, settings: OCPSettings, case: Case | int,
@@ -132,7 +164,22 @@ class RobustOCP:
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
-        self._built = self._build()
+        # the NLP and its IPOPT instance are built in a thread of their own (CasADi's
+        # wheels release the GIL and their symbolics are thread-safe): the case-0 start of
+        # a robust case (solve) is built and solved meanwhile; first use waits for it
+        self._build_job = _Background(self._build, f"ocp-build-case{int(self.problem.case)}")
+
+    @property
+    def _built(self) -> _Built:
+        """This OCP's NLP (waits for its build; raises the build's error)."""
+        return self._build_job.result()
+
+    @property
+    def build_time_s(self) -> float:
+        """Wall seconds this OCP's build took (the NLP and its IPOPT instance, or taking them
+        from the structure cache), in its own thread; waits for the build."""
+        self._build_job.result()
+        return self._build_job.elapsed
 
     # --------------------------------------------------------- the description
     @property
@@ -299,9 +346,9 @@ class RobustOCP:
                          **self.problem.terms()).solve()
 
     def _solve_guess(self, guess: Optional[Plan | dict]) -> Plan:
-        b = self._built
         if guess is None:
-            guess = self._default_start()
+            guess = self._default_start()           # while this OCP builds (__init__)
+        b = self._built
         z0 = np.clip(self._start(guess), b.lbz, b.ubz)
         return self._run(b.solver, z0)
 
@@ -434,6 +481,20 @@ class RobustOCP:
         b.ubz = ubz * zscale / b.zscale
         b.params = np.concatenate([model.p0, pb.worst_case_deltas().ravel(), b.zscale,
                                    b.gscale])
+
+
+def pipelined(makers: Iterable[Callable[[], "RobustOCP"]]) -> Iterator["RobustOCP"]:
+    """The OCPs of ``makers`` in order, each made (its build started, :class:`RobustOCP`)
+    as the one before it is handed out: the next NLP builds while the caller solves the
+    current one, two at a time on two cores."""
+    it = iter(makers)
+    make = next(it, None)
+    current = make() if make is not None else None
+    while current is not None:
+        make = next(it, None)
+        following = make() if make is not None else None
+        yield current
+        current = following
 
 
 def solve_case(problem, case: Case | int, guess: Optional[Plan] = None, **overrides) -> Plan:
