@@ -119,7 +119,19 @@ def lift(ocp: RobustOCP, z_start: np.ndarray) -> dict:
     return {"nlp": nlp, "lbx": np.concatenate(lbx), "ubx": np.concatenate(ubx),
             "x0": np.concatenate(x0), "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg),
             "equality": eq, "nx": nz + 1, "nu": nz, "tf_index": nz,
-            "tf_scale": float(b.zscale[itf])}
+            "tf_scale": float(b.zscale[itf]), "row_stage": first, "N": N}
+
+
+def lifted_rows(L: dict, values: np.ndarray) -> np.ndarray:
+    """Per-row values of the shipped NLP (e.g. its multipliers) in the lifted row order;
+    the copy dynamics get 0."""
+    first, N = L["row_stage"], L["N"]
+    out = []
+    for k in range(N + 1):
+        if k < N:
+            out.append(np.zeros(L["nx"]))
+        out.append(values[first == k])
+    return np.concatenate(out)
 
 
 def run(solver: ca.Function, args: dict, tf_index: int, tf_scale: float) -> dict:

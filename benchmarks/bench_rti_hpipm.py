@@ -50,24 +50,6 @@ from robust_traj_ros.core.ocp.robust_ocp import RobustOCP  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
 
 
-def lifted_multipliers(ocp: RobustOCP, lam_g: np.ndarray, nx: int) -> np.ndarray:
-    """The original rows' multipliers in the lifted row order (the copy dynamics: 0)."""
-    b, N = ocp._built, ocp.N
-    w, g = b.shared.nlp["x"], b.shared.nlp["g"]
-    node, _ = bench_fatrop.node_of_variables(ocp)
-    rows, cols = (np.asarray(a) for a in ca.jacobian(g, w).sparsity().get_triplet())
-    first = np.full(g.numel(), N + 1)
-    on = node[cols] >= 0
-    np.minimum.at(first, rows[on], node[cols[on]])
-    first[first == N + 1] = 0
-    out = []
-    for k in range(N + 1):
-        if k < N:
-            out.append(np.zeros(nx))
-        out.append(lam_g[first == k])
-    return np.concatenate(out)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--nodes", type=int, default=100)
@@ -105,7 +87,7 @@ def main(argv=None) -> int:
     qp = ca.conic("sqp_step", "hpipm", {"h": Hsp, "a": F.sparsity_out(1)},
                   {"error_on_fail": False})
     build_s = time.perf_counter() - t0
-    xk, lk, P = L["x0"].copy(), lifted_multipliers(ocp, last["lam_g"], L["nx"]), ocp._built.params
+    xk, lk, P = L["x0"].copy(), bench_fatrop.lifted_rows(L, last["lam_g"]), ocp._built.params
     gfun = ca.Function("g", [x, p], [g])
 
     def violation(xv):
