@@ -225,6 +225,14 @@ def test_a_failed_figure_worker_is_redrawn_here(tmp_path, monkeypatch, capfd, fa
         assert 'no ink' in capfd.readouterr().err
 
 
+def test_figures_are_drawn_here_when_no_worker_can_be_forked(tmp_path, monkeypatch):
+    def no_fork():
+        raise OSError(11, 'Resource temporarily unavailable')
+    monkeypatch.setattr(os, 'fork', no_fork)
+    paths = plots.render(_jobs(tmp_path, lambda name: None), workers=3)
+    assert all(p.read_text().endswith(f' by {os.getpid()}') for p in paths)
+
+
 def test_a_figure_that_cannot_be_drawn_raises_here(tmp_path):
     def behaviour(name):
         if name == 'f3.png':

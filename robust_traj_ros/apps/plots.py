@@ -183,13 +183,14 @@ def render(jobs: Sequence[FigureJob], workers: Optional[int] = None) -> list[Pat
     """Draw the figures of ``jobs`` and return their paths in order, in up to ``workers``
     processes at once (default :func:`figure_workers`; 1: one after another here).
 
-    Agg draws with the GIL held, so threads would not help; each extra group of figures
-    is drawn by a forked copy of this process (the figures' data, the style and the
-    imports come with it) while this one draws the first group. A worker that fails,
-    dies or is still drawing after :data:`WORKER_TIMEOUT_S` is killed and its figures
-    are drawn here: no figure is lost, and an error is this process's. On an interrupt
-    (:func:`~robust_traj_ros.core.atomic.discard`) the workers are killed and their
-    temporary files removed."""
+    Most of a draw is Python (layout, ticks, text) under the GIL, so threads would not
+    help; each extra group of figures is drawn by a forked copy of this process (the
+    figures' data, the style and the imports come with it) while this one draws the
+    first group. A worker that fails, dies or is still drawing after
+    :data:`WORKER_TIMEOUT_S` is killed and its figures are drawn here (so are those of a
+    worker that cannot be forked): no figure is lost, and an error is this process's. On
+    an interrupt (:func:`~robust_traj_ros.core.atomic.discard`) the workers are killed
+    and their temporary files removed."""
     n = min(figure_workers() if workers is None else max(1, int(workers)), len(jobs))
     if n <= 1:
         return [job.draw() for job in jobs]
@@ -204,7 +205,10 @@ def render(jobs: Sequence[FigureJob], workers: Optional[int] = None) -> list[Pat
     with on_discard(stop_workers):
         try:
             for group in rest:
-                children[_fork_worker(jobs, group)] = group
+                try:
+                    children[_fork_worker(jobs, group)] = group
+                except OSError:                 # no process to be had: drawn here
+                    first = first + group
             for i in first:
                 jobs[i].draw()
             deadline = time.perf_counter() + WORKER_TIMEOUT_S
