@@ -728,6 +728,7 @@ TOL_HEALTHY = {'dev': (0.6, 0.6, 0.75, 0.025, 0.025, 0.3), 'final_h': 0.75, 'fin
 TOL_LOADED = {'dev': (1.5, 2.0, 2.5, 0.05, 0.06, 1.0), 'final_h': 2.5, 'final_V': 1.0}
 
 
+@pytest.mark.realtime           # the vehicle and the bridge run on the wall clock: run alone
 def test_full_loop_over_mavlink_matches_the_inprocess_flight(full_loop):
     ref, r = full_loop
     assert r['engaged'], r['link_log']
