@@ -487,14 +487,12 @@ def pipelined(makers: Iterable[Callable[[], "RobustOCP"]]) -> Iterator["RobustOC
     """The OCPs of ``makers`` in order, each made (its build started, :class:`RobustOCP`)
     as the one before it is handed out: the next NLP builds while the caller solves the
     current one, two at a time on two cores."""
-    it = iter(makers)
-    make = next(it, None)
-    current = make() if make is not None else None
-    while current is not None:
-        make = next(it, None)
-        following = make() if make is not None else None
-        yield current
-        current = following
+    made: list[RobustOCP] = []
+    for make in makers:
+        made.append(make())                 # built from now on, beside the solve of
+        if len(made) == 2:                  # the one before it, handed out here
+            yield made.pop(0)
+    yield from made
 
 
 def solve_case(problem, case: Case | int, guess: Optional[Plan] = None, **overrides) -> Plan:
