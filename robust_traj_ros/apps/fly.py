@@ -195,9 +195,11 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, out_dir, noise_std, seed,
     ph.mark("close")
     figures = []
     if out_dir is not None:               # after the nodes are gone (figure workers fork)
+        from robust_traj_ros.apps.plots import flight_figures  # noqa: PLC0415 (matplotlib)
+
         say(f"fly: figures to {out_dir} ...")
         with Ticker(say, "fly: drawing the figures"):
-            figures = plot_flight(b.model, b.plan, flight_data(b), Path(out_dir))
+            figures = flight_figures(b.model, b.plan, flight_data(b), Path(out_dir))
     summary["figures"] = [str(p) for p in figures]
     ph.mark("plots")
     summary["wall_time_phases"] = ph.phases
@@ -310,15 +312,6 @@ def flight_data(b):
         est_var=arr([e[2] for e in est], npar),
         p_true=np.array([b.true_parameters[n] for n in m.parameter_names]),
         title=f"case {b.case}, {b.mode}, true {_truth(b)}", period=b.period)
-
-
-def plot_flight(model, plan, data, out_dir: Path) -> list[Path]:
-    """The PNG figures of a finished flight (:func:`robust_traj_ros.apps.plots.
-    flight_figures`, drawn in parallel): deviation, states, controls, track, estimate.
-    ``data``: the flight's :func:`flight_data`."""
-    from robust_traj_ros.apps.plots import flight_figures  # noqa: PLC0415 (matplotlib)
-
-    return flight_figures(model, plan, data, out_dir)
 
 
 # --------------------------------------------------------------------- CLI
