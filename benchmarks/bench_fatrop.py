@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -42,6 +41,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from run_all import stamp  # noqa: E402
 
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
@@ -188,8 +190,7 @@ def main(argv=None) -> int:
             "lifted_variables": int(L["x0"].size), "lifted_rows": int(L["lbg"].size),
             "stage_states": L["nx"], "stage_controls": L["nu"], "lift_s": lift_s,
             "build_ipopt_lifted_s": build_ipopt, "build_fatrop_s": build_fatrop,
-            "load": os.getloadavg()[0], "date": time.strftime("%Y-%m-%d %H:%M UTC",
-                                                             time.gmtime())}
+            **stamp()}
     print(f"case {a.case} (flight), N = {a.nodes}, rho = {a.rho:g}: {meta['variables']} "
           f"variables, {meta['rows']} rows; lifted {meta['lifted_variables']} variables, "
           f"{meta['lifted_rows']} rows, stages of {L['nx']} states + {L['nu']} controls; "

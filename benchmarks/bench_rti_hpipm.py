@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
 import bench_fatrop  # noqa: E402
+from run_all import stamp  # noqa: E402
 
 from robust_traj_ros.core.ocp.replan import shrunk_parameters  # noqa: E402
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP  # noqa: E402
@@ -126,9 +126,7 @@ def main(argv=None) -> int:
     meta = {"nodes": a.nodes, "eig_min": a.eig_min, "hpipm_build_s": build_s,
             "ipopt_warm": {"iterations": ref.stats.iterations,
                            "solve_s": ref.stats.solve_time_s, "tf": ref.tf},
-            "start": {"violation": violation(L["x0"]), "tf": tf_of(L["x0"])},
-            "load": os.getloadavg()[0],
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "start": {"violation": violation(L["x0"]), "tf": tf_of(L["x0"])}, **stamp()}
     print(f"case 3 (flight), N = {a.nodes}: CD0 estimate 0.0165, P +-3 sigma; IPOPT warm "
           f"re-solve {ref.stats.iterations} it, {ref.stats.solve_time_s:.2f} s, tf "
           f"{ref.tf:.7f}; start violation {meta['start']['violation']:.1e}; HPIPM build "

@@ -439,6 +439,13 @@ def machine():
             "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
 
 
+def stamp() -> dict:
+    """When, where and under what load a measurement ran: ``date`` (UTC), ``machine``
+    (:func:`machine`) and ``load`` (1-minute load average)."""
+    return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "machine": machine(), "load": os.getloadavg()[0]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
