@@ -13,6 +13,7 @@ The time from the signal to the exit is bounded here by 3 s (liveness: the solve
 flights interrupted take longer); the measured times are in docs/reliability.md.
 """
 
+import contextlib
 import json
 import os
 import signal
@@ -75,6 +76,20 @@ class Run:
                 pass
         return pids
 
+    def descendants(self) -> list[int]:
+        """Every process below this one (children, theirs, ...)."""
+        found, todo = [], [self.proc.pid]
+        while todo:
+            pid = todo.pop()
+            for task in Path(f'/proc/{pid}/task').glob('*'):
+                try:
+                    kids = [int(p) for p in (task / 'children').read_text().split()]
+                except OSError:
+                    continue
+                found += kids
+                todo += kids
+        return found
+
     def signal(self, name) -> float:
         t0 = time.monotonic()
         self.proc.send_signal(getattr(signal, f'SIG{name}'))
@@ -111,6 +126,17 @@ def _check_outputs(root: Path):
         elif p.suffix == '.parquet':
             import pyarrow.parquet as pq
             pq.read_table(p)
+
+
+def _alive(pids, wait_s=5.0) -> list[int]:
+    """The processes of ``pids`` still running (not zombies) after up to ``wait_s``."""
+    end = time.monotonic() + wait_s
+    alive = list(pids)
+    while alive and time.monotonic() < end:
+        alive = [p for p in alive if Path(f'/proc/{p}').exists()
+                 and 'Z' not in Path(f'/proc/{p}/stat').read_text().split()[2]]
+        time.sleep(0.05)
+    return alive
 
 
 def _check_ended(run: Run, sig: str, dt: float):
@@ -155,10 +181,14 @@ def test_a_signal_ends_the_command_at_once(tmp_path, name, args, marker, delay, 
         time.sleep(delay)
         if run.proc.poll() is not None:
             pytest.fail(f'{name}: ended before the signal\n' + ''.join(run.err[-20:]))
+        below = run.descendants()
         dt = run.signal(sig)
     finally:
         run.kill()
     _check_ended(run, sig, dt)
+    if name.startswith('fly'):          # fly's figure process (and its worker) is gone too
+        assert not _alive(below), f'{name}: processes of the command outlived it'
+        assert below, f'{name}: no figure process'
     if name.endswith('figures'):        # no figure worker outlives the command
         files = sorted(out.rglob('*'))
         time.sleep(2.0)
@@ -166,6 +196,27 @@ def test_a_signal_ends_the_command_at_once(tmp_path, name, args, marker, delay, 
     _check_outputs(out)
     if 'fly' in name:
         assert not (out / 'rec').exists()           # the recording it had started is gone
+
+
+def test_the_figure_process_of_a_killed_fly_ends_by_itself(tmp_path):
+    """SIGKILL leaves fly no time to clean up: its figure process sees the job pipe close
+    and exits without drawing."""
+    out = tmp_path / 'out'
+    run = Run(['fly', '--case', '0', '--out-dir', out], tmp_path)
+    below = []
+    try:
+        run.wait_for('flying ...')
+        below = run.descendants()
+        os.kill(run.proc.pid, signal.SIGKILL)          # the command alone, not its group
+        run.proc.wait(timeout=30)
+        assert below
+        assert not _alive(below, wait_s=10.0)
+    finally:
+        run.kill()
+        for pid in below:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert not list(out.glob('*.png')) and not list(out.glob('.*.tmp-*'))
 
 
 @pytest.mark.parametrize('sig', ['TERM', 'INT'])
@@ -216,12 +267,7 @@ def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
     _check_ended(run, sig, dt)
     _check_outputs(out)
     assert children
-    end = time.monotonic() + 5
-    alive = children
-    while alive and time.monotonic() < end:
-        alive = [p for p in alive if Path(f'/proc/{p}').exists()
-                 and 'Z' not in Path(f'/proc/{p}/stat').read_text().split()[2]]
-        time.sleep(0.05)
+    alive = _alive(children)
     # the worker processes are gone (the resource tracker ends by itself when its pipe does)
     workers = [p for p in alive if 'spawn_main' in Path(f'/proc/{p}/cmdline').read_text()]
     assert not workers, workers

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from plan_cache import get_plan
 
-from robust_traj_ros.apps import cli, common, compare, plots
+from robust_traj_ros.apps import cli, common, compare, figure_process, plots
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
@@ -239,6 +239,76 @@ def test_a_figure_that_cannot_be_drawn_raises_here(tmp_path):
             raise RuntimeError('f3 is broken')
     with pytest.raises(RuntimeError, match='f3 is broken'):
         plots.render(_jobs(tmp_path, behaviour), workers=2)
+
+
+# the figure process fly forks before its nodes (apps/figure_process.py)
+def _fields(d):
+    return {f: getattr(d, f) for f in plots.FlightData.__dataclass_fields__}
+
+
+def test_the_figure_process_draws_the_figures_here_drawn(problem, flown_data, tmp_path):
+    plan, d = flown_data
+    here = plots.flight_figures(problem.model, plan, d, tmp_path / 'here', workers=1)
+    with figure_process.FigureProcess(tmp_path / 'there') as fp:
+        child = fp.pid
+        assert child is not None and child != os.getpid()
+        there = fp.flight_figures(problem.model, plan, _fields(d))
+        assert fp.note is None                          # drawn by the figure process
+    assert [p.name for p in there] == [p.name for p in here]
+    for a, b in zip(here, there):
+        assert a.read_bytes() == b.read_bytes(), a.name
+    assert sorted(f.name for f in (tmp_path / 'there').iterdir()) == sorted(
+        p.name for p in here)                                    # no temporary file left
+    assert not Path(f'/proc/{child}').exists()                    # reaped
+
+
+@pytest.mark.parametrize('failure', ['killed', 'hangs', 'unpicklable'])
+def test_a_failed_figure_process_leaves_the_figures_to_this_one(problem, flown_data,
+                                                                tmp_path, monkeypatch,
+                                                                capfd, failure):
+    plan, d = flown_data
+    me = os.getpid()
+    fields = _fields(d)
+    real = plots.flight_figures
+    monkeypatch.setattr(figure_process, 'TIMEOUT_S', 2.0)
+
+    def drawing(model, plan, data, out_dir, workers=None):
+        if os.getpid() != me and failure == 'hangs':             # the figure process
+            with atomic.atomic_open(out_dir / 'states.png', 'w') as fh:
+                fh.write('half')
+                time.sleep(60)                                   # killed at 2 s
+        return real(model, plan, data, out_dir, workers=1)
+    monkeypatch.setattr(plots, 'flight_figures', drawing)
+
+    def no_pickle(obj, *args, **kw):
+        raise TypeError('cannot pickle this')
+    with figure_process.FigureProcess(tmp_path) as fp:
+        child = fp.pid
+        if failure == 'killed':
+            os.kill(child, signal.SIGKILL)
+        if failure == 'unpicklable':                   # (the child is forked already)
+            monkeypatch.setattr(figure_process.pickle, 'dumps', no_pickle)
+        paths = fp.flight_figures(problem.model, plan, fields)
+    assert fp.note == {'killed': "the figure process did not take the figures' data",
+                       'hangs': 'the figure process did not answer within 2 s',
+                       'unpicklable': "the figures' data cannot be sent to the figure "
+                                      "process (TypeError('cannot pickle this'))"}[failure]
+    assert 'drawing them here' in capfd.readouterr().err
+    assert [p.name for p in paths] == ['deviation.png', 'states.png', 'controls.png',
+                                       'track.png', 'estimate.png']
+    assert all(p.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' for p in paths)
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted(p.name for p in paths)
+    time.sleep(0.2)
+    assert not Path(f'/proc/{child}').exists() or \
+        'Z' in Path(f'/proc/{child}/stat').read_text().split()[2]
+
+
+def test_a_figure_process_not_asked_is_gone_with_its_block(tmp_path):
+    with figure_process.FigureProcess(tmp_path) as fp:
+        child = fp.pid
+        assert Path(f'/proc/{child}').exists()
+    assert not Path(f'/proc/{child}').exists()
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_compare_figures_have_units(problem, plans, tmp_path, monkeypatch):

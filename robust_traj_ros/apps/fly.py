@@ -28,8 +28,9 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   (process start to :func:`fly`: interpreter, imports; Linux only), ``bringup`` (node
   modules and nodes), ``plan`` (until the controller holds the first plan), ``flight``,
   ``summary``, ``close`` (the nodes) and ``plots`` (the figures: drawn after the nodes are
-  closed, in parallel processes, :func:`robust_traj_ros.apps.plots.render`); CPU time
-  counts every thread of this process, not the figure workers.
+  closed by the figure process forked before them, which has imported matplotlib during
+  the flight, :mod:`robust_traj_ros.apps.figure_process`, and its worker); CPU time
+  counts every thread of this process, not the figure processes.
 
 ``register(subparsers)`` and ``run(args)`` plug it into the ``robust-traj`` command line
 (also ``python -m robust_traj_ros.apps.fly``): ``robust-traj fly [--case N] [--mode
@@ -72,6 +73,7 @@ from robust_traj_ros.apps.common import (
     standalone,
     stderr,
 )
+from robust_traj_ros.apps.figure_process import FigureProcess
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, check_number
 
@@ -148,14 +150,19 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
 
     lock = DirectoryLock(out_dir) if out_dir is not None else None
     try:
-        return _fly(ph, case, mode, true_cd0, config, record_dir, out_dir, noise_std, seed,
-                    hold_time, plan_file, overwrite, discovery, sim_params, **bringup_kw)
+        with contextlib.ExitStack() as stack:
+            # forked before the nodes (no ROS thread yet): imports matplotlib meanwhile
+            figures = None if out_dir is None else stack.enter_context(
+                FigureProcess(Path(out_dir)))
+            return _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std,
+                        seed, hold_time, plan_file, overwrite, discovery, sim_params,
+                        **bringup_kw)
     finally:
         if lock is not None:
             lock.release()
 
 
-def _fly(ph, case, mode, true_cd0, config, record_dir, out_dir, noise_std, seed, hold_time,
+def _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std, seed, hold_time,
          plan_file, overwrite, discovery, sim_params, **bringup_kw) -> dict:
     from robust_traj_ros.apps.bringup import Bringup  # noqa: PLC0415 (rclpy: only to fly)
 
@@ -193,14 +200,12 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, out_dir, noise_std, seed,
     finally:
         b.close()
     ph.mark("close")
-    figures = []
-    if out_dir is not None:               # after the nodes are gone (figure workers fork)
-        from robust_traj_ros.apps.plots import flight_figures  # noqa: PLC0415 (matplotlib)
-
-        say(f"fly: figures to {out_dir} ...")
+    paths = []
+    if figures is not None:               # after the nodes are gone (figure workers fork)
+        say(f"fly: figures to {figures.out_dir} ...")
         with Ticker(say, "fly: drawing the figures"):
-            figures = flight_figures(b.model, b.plan, flight_data(b), Path(out_dir))
-    summary["figures"] = [str(p) for p in figures]
+            paths = figures.flight_figures(b.model, b.plan, flight_data(b))
+    summary["figures"] = [str(p) for p in paths]
     ph.mark("plots")
     summary["wall_time_phases"] = ph.phases
     if record_dir is not None and b.recorder is not None:
@@ -284,12 +289,11 @@ def hold_summary(b) -> Optional[dict]:
 
 
 # ------------------------------------------------------------------- plots
-def flight_data(b):
-    """The :class:`~robust_traj_ros.apps.plots.FlightData` of a finished flight (also
-    after :meth:`Bringup.close <robust_traj_ros.apps.bringup.Bringup.close>`: the logs
-    stay)."""
-    from robust_traj_ros.apps.plots import FlightData  # noqa: PLC0415 (matplotlib)
-
+def flight_data(b) -> dict:
+    """The fields of the :class:`~robust_traj_ros.apps.plots.FlightData` of a finished
+    flight (also after :meth:`Bringup.close <robust_traj_ros.apps.bringup.Bringup.close>`:
+    the logs stay), as a dict: matplotlib is not imported here (``FlightData(**fields)``
+    in the process that draws)."""
     m = b.model
     t0 = b.start_time
     outs = [o for o in b.controller.core.recorded if o.valid]
@@ -304,7 +308,7 @@ def flight_data(b):
     # also mark a nominal control that rides its rate limit, clipped by 1e-16)
     tol = 1e-6 * np.array([c.scale for c in m.controls])
     within = np.clip(u_law, m.u_lb, m.u_ub)
-    return FlightData(
+    return dict(
         t=np.asarray(b.log.t) - t0, x=np.asarray(b.log.x_true),
         ctl_t=np.array([o.t - t0 for o in outs]), u_law=u_law, u=u,
         saturated=np.abs(u_law - within) > tol, rate_limited=np.abs(u - within) > tol,

@@ -19,13 +19,10 @@ keeps its inline figures) and nothing opens a window.
 from __future__ import annotations
 
 import contextlib
+import io
 import math
 import os
-import signal
-import sys
 import time
-import traceback
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -37,6 +34,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from robust_traj_ros.apps import forked
 from robust_traj_ros.core.atomic import on_discard, save_figure, temp_files_of
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
@@ -89,6 +87,25 @@ def save(fig: Figure, path: Path) -> Path:
         return save_figure(fig, path, **_PNG)
 
 
+def warm_up() -> None:
+    """Build, draw and encode a small throwaway figure in the style: the fonts, the Agg
+    canvas, the text layout and the PNG encoder are loaded once, ahead of the figures
+    (nothing is written; the figures drawn afterwards are the same)."""
+    import PIL.Image  # noqa: PLC0415 (what save_figure imports at its first call)
+
+    with style():
+        fig = figure((2.0, 1.5))
+        ax = fig.add_subplot()
+        ax.plot([0.0, 1.0], [0.0, 1.0], label="a")
+        ax.set_xlabel(label("t", "s"))
+        ax.set_ylabel(label("h", "m"))
+        _legend_above(fig, ax.get_legend_handles_labels()[0], "warm-up")
+        fig.canvas.draw()
+        w, h = fig.canvas.get_width_height()
+        PIL.Image.frombuffer("RGBA", (w, h), fig.canvas.buffer_rgba(), "raw", "RGBA", 0,
+                             1).save(io.BytesIO(), format="png", **_PNG)
+
+
 # ------------------------------------------------------- figures in parallel
 #: how long a figure worker may take before its figures are drawn here instead
 WORKER_TIMEOUT_S = 120.0
@@ -107,7 +124,7 @@ class FigureJob:
 def figure_workers() -> int:
     """Processes that may draw figures at once: the CPUs this process may run on, 1
     where ``os.fork`` is missing."""
-    if not hasattr(os, "fork"):
+    if not forked.available():
         return 1
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -130,46 +147,13 @@ def _fork_worker(jobs: Sequence[FigureJob], group: list[int]) -> int:
     """Fork a process that draws the jobs of ``group`` and exits (status 0: all
     written). The child only draws and writes its PNG files: it touches no lock of the
     parent's other threads (ROS, DDS; the ones of :mod:`~robust_traj_ros.core.atomic`
-    are renewed at the fork) and leaves with ``os._exit``, past every handler of the
-    parent."""
-    sys.stderr.flush()
-    with warnings.catch_warnings():           # Python >= 3.12 warns of fork with threads
-        warnings.simplefilter("ignore", DeprecationWarning)
-        pid = os.fork()
-    if pid:
-        return pid
-    status = 1
-    try:
-        signal.signal(signal.SIGINT, signal.SIG_DFL)   # the parent cleans up after it
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    are renewed at the fork)."""
+    def draw():
         for i in group:
             jobs[i].draw()
-        status = 0
-    except BaseException:                       # noqa: BLE001 (reported, drawn again)
-        print(f"figure worker {os.getpid()}: drawing "
-              f"{', '.join(jobs[i].path.name for i in group)} failed (drawn again in the "
-              f"main process):\n{traceback.format_exc()}", file=sys.stderr, flush=True)
-    finally:
-        os._exit(status)
-
-
-def _reap(pid: int, deadline: float) -> bool:
-    """Wait for worker ``pid`` until ``deadline`` (perf_counter); kill it then. True if it
-    exited with status 0."""
-    while True:
-        done, status = os.waitpid(pid, os.WNOHANG)
-        if done:
-            return os.waitstatus_to_exitcode(status) == 0
-        if time.perf_counter() > deadline:
-            _kill(pid)
-            return False
-        time.sleep(0.005)
-
-
-def _kill(pid: int) -> None:
-    with contextlib.suppress(ProcessLookupError, ChildProcessError):
-        os.kill(pid, signal.SIGKILL)
-        os.waitpid(pid, 0)
+    names = ", ".join(jobs[i].path.name for i in group)
+    return forked.fork(draw, f"figure worker: drawing {names} (drawn again in the main "
+                             "process)")
 
 
 def _remove_temps(jobs: Sequence[FigureJob], group: list[int], pid: int) -> None:
@@ -199,7 +183,7 @@ def render(jobs: Sequence[FigureJob], workers: Optional[int] = None) -> list[Pat
 
     def stop_workers():
         for pid, group in list(children.items()):
-            _kill(pid)
+            forked.kill(pid)
             _remove_temps(jobs, group, pid)
 
     with on_discard(stop_workers):
@@ -214,7 +198,7 @@ def render(jobs: Sequence[FigureJob], workers: Optional[int] = None) -> list[Pat
             deadline = time.perf_counter() + WORKER_TIMEOUT_S
             for pid in list(children):
                 group = children[pid]
-                ok = _reap(pid, deadline)
+                ok = forked.reap(pid, deadline)
                 del children[pid]
                 if not ok:
                     _remove_temps(jobs, group, pid)
