@@ -115,13 +115,12 @@ def subparsers(ap):
 
 def test_every_subcommand_is_registered_with_help_and_func():
     sub = subparsers(cli.build_parser())
-    assert set(sub.choices) == SUBCOMMANDS
+    assert set(sub.choices) == SUBCOMMANDS == set(cli.COMMANDS)
     helps = {a.dest: a.help for a in sub._choices_actions}
-    for app in cli.COMMANDS:
-        name = app.__name__.rpartition('.')[2]
+    for name in cli.COMMANDS:
         p = sub.choices[name]
-        assert helps[name] and len(helps[name]) > 10, name
-        assert p.get_default('func') is app.run, name      # the module's own handler
+        assert helps[name] == cli.COMMANDS[name] and len(helps[name]) > 10, name
+        assert p.get_default('func') is cli.command_module(name).run, name  # its own handler
 
 
 def test_every_app_with_register_is_in_the_table():
@@ -129,7 +128,7 @@ def test_every_app_with_register_is_in_the_table():
     mods = [m.name for m in pkgutil.iter_modules(apps.__path__)]
     with_register = {m for m in mods
                      if 'def register(' in (Path(apps.__path__[0]) / f'{m}.py').read_text()}
-    assert with_register == {app.__name__.rpartition('.')[2] for app in cli.COMMANDS}
+    assert with_register == set(cli.COMMANDS)
 
 
 def test_help_lists_every_subcommand():
@@ -142,9 +141,39 @@ def test_help_lists_every_subcommand():
     assert '``' not in r.stdout                          # no RST markup in the terminal
 
 
-@pytest.mark.parametrize('app', cli.COMMANDS, ids=lambda a: a.__name__.rpartition('.')[2])
-def test_subcommand_help(app, capsys):
-    name = app.__name__.rpartition('.')[2]
+_IMPORTED = """
+import sys
+from robust_traj_ros.apps import cli
+try:
+    cli.main(sys.argv[1:])
+except SystemExit:
+    pass
+print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in (
+    'robust_traj_ros', 'rclpy', 'matplotlib', 'casadi', 'scipy', 'filterpy', 'pymavlink'))))
+"""
+
+
+@pytest.mark.parametrize('argv, absent', [
+    (['--help'], {'casadi', 'scipy', 'rclpy', 'robust_traj_ros.apps.common'}),
+    (['--version'], {'casadi', 'rclpy'}),
+    (['solve', '--help'], {'rclpy', 'matplotlib', 'filterpy', 'pymavlink',
+                           'robust_traj_ros.apps.fly', 'robust_traj_ros.apps.sitl'}),
+    (['fly', '--help'], {'matplotlib', 'robust_traj_ros.apps.sitl',
+                         'robust_traj_ros.apps.compare'}),
+])
+def test_a_command_line_imports_only_its_command(argv, absent):
+    """robust-traj --help imports no command, robust-traj solve only solve's module."""
+    r = subprocess.run([sys.executable, '-c', _IMPORTED, *argv], capture_output=True,
+                       text=True, timeout=120, env=ENV)
+    assert r.returncode == 0, r.stderr
+    loaded = set(r.stdout.split())
+    assert not absent & loaded, absent & loaded
+    own = f'robust_traj_ros.apps.{argv[0]}'
+    assert (own in loaded) == (argv[0] in cli.COMMANDS)
+
+
+@pytest.mark.parametrize('name', list(cli.COMMANDS))
+def test_subcommand_help(name, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main([name, '--help'])
     assert e.value.code == 0

@@ -1,8 +1,9 @@
 """Applications: the ``robust-traj`` command line and its jobs (compare, stress, fly, ...).
 
 Each subcommand's module exports ``register(subparsers)`` (its parser, ``func`` set to its
-``run(args)``); :data:`robust_traj_ros.apps.cli.COMMANDS` lists them. Every module here
-may import any library layer; nothing imports an app but another app.
+``run(args)``); :data:`robust_traj_ros.apps.cli.COMMANDS` lists them with their summary
+lines, and a command line imports only its own command's module. Every module here may
+import any library layer; nothing imports an app but another app.
 
 When this package is imported by the ``robust-traj`` command itself (the console script,
 or ``python -m robust_traj_ros.apps.<module>``), SIGINT and SIGTERM end the process at once

@@ -25,7 +25,7 @@ EXIT_OK, EXIT_CONFIG, EXIT_FAILED_BATCHES, EXIT_CLUSTER, EXIT_INTERRUPTED = 0, 2
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``campaign`` to the ``robust-traj`` subcommands."""
     p = subparsers.add_parser(
-        "campaign", help="Monte Carlo dispersions and Pareto sweeps on Dask (local by default)",
+        "campaign",
         epilog=exit_codes("4 finished with failed batches (--resume retries them), 5 the "
                           "cluster could not be reached or failed, "),
         description="Run a robustness campaign: OCP solves and closed-loop runs as Dask "

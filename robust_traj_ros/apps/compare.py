@@ -54,9 +54,7 @@ CASE_NAMES = {0: "nominal min-time", 1: "open-loop sensitivity penalty",
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``compare`` to the ``robust-traj`` subcommands."""
-    p = subparsers.add_parser("compare",
-                              help="solve and validate cases 0-3, print a table, plot",
-                              epilog=exit_codes(),
+    p = subparsers.add_parser("compare", epilog=exit_codes(),
                               description="Solve cases 0-3 of the robust OCP, fly each plan "
                               "with its own law through an independent nonlinear simulation "
                               "at every corner of P, at random parameters and (case 3) with an "

@@ -375,7 +375,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     """Add ``fly`` to the ``robust-traj`` subcommands (it registers without rclpy, which
     the flight imports)."""
     p = subparsers.add_parser(
-        "fly", help="fly a case through the ROS nodes (simulated UAV, lockstep)",
+        "fly",
         epilog=exit_codes("3 no plan, 4 simulation failure, "),
         description="Plan, estimate, control and simulate one flight in one process on "
                     "simulated time, then hold the final altitude, course and speed for "

@@ -18,8 +18,7 @@ from robust_traj_ros.apps.common import exit_codes, print_output, standalone
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``jsbsim`` (with its tool ``fit``) to the ``robust-traj`` subcommands."""
-    p = subparsers.add_parser("jsbsim", help="JSBSim 6-DOF aircraft tools: fit the point "
-                              "mass to an aircraft",
+    p = subparsers.add_parser("jsbsim",
                               description="Tools for the JSBSim aircraft (docs/jsbsim.md).",
                               epilog=exit_codes(own=""))
     p.set_defaults(func=run, exit_now=True)   # no teardown: see common.exit_now

@@ -50,7 +50,7 @@ STOP_GRACE_S = 0.7
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``sitl`` to the ``robust-traj`` subcommands."""
     p = subparsers.add_parser(
-        'sitl', help='run the simulated UAV as a MAVLink vehicle (PX4-like by default)',
+        'sitl',
         epilog=exit_codes('1 a link could not be opened, '),
         description='The spec model behind a MAVLink 2 endpoint: HEARTBEAT, telemetry, '
                     'COMMAND_LONG, SET_ATTITUDE_TARGET in OFFBOARD/GUIDED.')

@@ -34,8 +34,7 @@ from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``solve`` to the ``robust-traj`` subcommands."""
-    p = subparsers.add_parser("solve", help="solve one case and optionally save the plan",
-                              epilog=exit_codes(),
+    p = subparsers.add_parser("solve", epilog=exit_codes(),
                               description="Solve one case of the robust OCP with IPOPT; print "
                               "tf, the cost and the solver's statistics, and write the plan "
                               "with --out (fly it with 'robust-traj fly --plan FILE').")

@@ -54,10 +54,7 @@ MAX_SEEDS = 1000
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``stress`` to the ``robust-traj`` subcommands."""
-    p = subparsers.add_parser("stress", help="fly cases 0-3 through the sampled, saturated, "
-                              "rate-limited loop with the EKF, at both ends of P and several "
-                              "seeds",
-                              epilog=exit_codes(),
+    p = subparsers.add_parser("stress", epilog=exit_codes(),
                               description="Solve the plans that fly (cases 0, 1 as in "
                               "compare; 2, 3 with the flight options; the article's case 2 "
                               "for comparison) and fly each at both ends of P for every seed "
