@@ -173,6 +173,15 @@ def test_a_command_line_imports_only_its_command(argv, absent):
 
 
 @pytest.mark.parametrize('name', list(cli.COMMANDS))
+def test_every_command_runs_as_its_module(name):
+    """python -m robust_traj_ros.apps.NAME is robust-traj NAME (apps/__init__.py)."""
+    r = subprocess.run([sys.executable, '-m', f'robust_traj_ros.apps.{name}', '--help'],
+                       capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f'usage: robust-traj {name}')
+
+
+@pytest.mark.parametrize('name', list(cli.COMMANDS))
 def test_subcommand_help(name, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main([name, '--help'])

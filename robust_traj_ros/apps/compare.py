@@ -36,6 +36,7 @@ from robust_traj_ros.apps.common import (
     print_json,
     print_output,
     problem_from_args,
+    standalone,
     stderr,
 )
 from robust_traj_ros.core.evaluation.validation import CaseValidation, validate_plan
@@ -298,3 +299,12 @@ def _case_notes(c: str, s: dict) -> list[str]:
         out.append(f"case {c}: updated controls leave their limits at the corners of P: "
                    f"bounds by {viol['bounds']:.3g}, rates by {viol['rate']:.3g}/s")
     return out
+
+
+def main(argv=None) -> int:
+    """``python -m robust_traj_ros.apps.compare ...`` (= ``robust-traj compare``)."""
+    return standalone(register, "compare", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -26,6 +26,7 @@ from robust_traj_ros.apps.common import (
     print_json,
     print_output,
     problem_from_args,
+    standalone,
     stderr,
 )
 from robust_traj_ros.core.ocp import certificate
@@ -92,3 +93,12 @@ def run(args) -> int:
                      f"{plan.stats.solve_time_s:.3f} s; certificate "
                      f"{certificate.summary(plan.certificate)}")
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m robust_traj_ros.apps.solve ...`` (= ``robust-traj solve``)."""
+    return standalone(register, "solve", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -34,6 +34,7 @@ from robust_traj_ros.apps.common import (
     print_json,
     print_output,
     problem_from_args,
+    standalone,
     stderr,
 )
 from robust_traj_ros.core.checks import ConfigError, check_number
@@ -291,3 +292,12 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
                      f"{'yes' if c['diverged'] else 'no':>8} "
                      f"{certificate.summary(c.get('certificate')):>11}")
     return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``python -m robust_traj_ros.apps.stress ...`` (= ``robust-traj stress``)."""
+    return standalone(register, "stress", argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
