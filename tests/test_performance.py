@@ -2,6 +2,7 @@
 give the same plan (tf, cost) as the reference formulation; the timings are in
 benchmarks/run_all.py and docs/performance.md."""
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -12,7 +13,7 @@ from robust_traj_ros.core.ocp.robust_ocp import (
     clear_build_cache,
     discrete_sensitivity,
 )
-from robust_traj_ros.core.ocp.solve import ipopt_options
+from robust_traj_ros.core.ocp.solve import WARM_START_OPTIONS, ipopt_options
 
 N = 30
 REL = 1e-6
@@ -32,6 +33,31 @@ def small(problem):
     for c in (1, 2, 3):
         plans[c] = RobustOCP(problem.model, st, c).solve(plans[0])
     return st, plans
+
+
+# ------------------------------------------------ derivatives generated once
+def test_the_derivatives_given_to_ipopt_are_the_ones_it_would_generate(problem):
+    """ipopt_derivatives against IPOPT's interface's own functions (a solver built without
+    them): the same values, bit for bit, at random points."""
+    ocp = RobustOCP(problem.model, problem.ocp.with_(nodes=N), 3)
+    sh = ocp._built.shared
+    own = ca.nlpsol("reference", "ipopt", sh.nlp, sh.opts)     # generates its own
+    rng = np.random.default_rng(7)
+    for name in ("nlp_grad_f", "nlp_jac_g", "nlp_hess_l"):
+        ours, ref = sh.solver.get_function(name), own.get_function(name)
+        assert ours.sparsity_out(ours.n_out() - 1) == ref.sparsity_out(ref.n_out() - 1)
+        args = [rng.standard_normal(ref.sparsity_in(i).shape) for i in range(ref.n_in())]
+        for a, b in zip(ours.call(args), ref.call(args)):
+            assert np.array_equal(np.array(a), np.array(b)), name
+
+
+def test_the_warm_solver_takes_the_cold_ones_derivatives(problem):
+    sh = RobustOCP(problem.model, problem.ocp.with_(nodes=N), 2)._built.shared
+    warm = sh.warm(WARM_START_OPTIONS)
+    for name, key in (("nlp_grad_f", "grad_f"), ("nlp_jac_g", "jac_g"),
+                      ("nlp_hess_l", "hess_lag")):
+        assert hash(sh.solver.get_function(name)) == hash(sh.derivatives[key]) == \
+            hash(warm.get_function(name)), name                  # one function, not a copy
 
 
 # ------------------------------------------------------------ structure cache

@@ -35,6 +35,9 @@ class SharedSolver:
     gidx: np.ndarray    # row -> entry of the row-scale table (nlp.RowScales)
     terms: ca.Function  # (z, params) -> (mayer, sensitivity, gain regularization)
     opts: dict
+    #: the derivative functions of :attr:`nlp` that every IPOPT instance of it takes
+    #: (:func:`~robust_traj_ros.core.ocp.solve.ipopt_derivatives`)
+    derivatives: dict = field(default_factory=dict)
     name: str = "robust_ocp"
     warm_solver: Optional[ca.Function] = None
     #: one IPOPT instance per structure: one solve at a time
@@ -47,7 +50,8 @@ class SharedSolver:
             opts = dict(self.opts)
             for key, val in warm_options.items():
                 opts[f"ipopt.{key}"] = val
-            solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp, opts)
+            solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp,
+                               dict(opts, **self.derivatives))
             with CACHE.lock:
                 if self.warm_solver is None:
                     self.warm_solver = solver

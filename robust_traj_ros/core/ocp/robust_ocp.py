@@ -50,6 +50,7 @@ from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
     WARM_START_OPTIONS,
     SolveError,
+    ipopt_derivatives,
     ipopt_options,
     make_plan,
     run_ipopt,
@@ -236,9 +237,10 @@ class RobustOCP:
         if shared is None:
             graph = NLPBuilder(pb, tr, V, len(deltas)).build()
             name = f"robust_ocp_case{int(pb.case)}"
+            derivatives = ipopt_derivatives(graph.nlp)     # once for the cold and warm
             shared = CACHE.put(key, SharedSolver(
-                graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp, opts), graph.lbg, graph.ubg,
-                graph.gidx, graph.terms, opts, name))
+                graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp, dict(opts, **derivatives)),
+                graph.lbg, graph.ubg, graph.gidx, graph.terms, opts, derivatives, name))
         gscale = RowScales.table(pb.scales())[shared.gidx]
         params = np.concatenate([pb.model.p0, deltas.ravel(), zscale, gscale])
         return _Built(shared, V, lbz, ubz, zscale, shared.lo / gscale, shared.hi / gscale,

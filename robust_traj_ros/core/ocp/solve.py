@@ -79,6 +79,22 @@ def ipopt_options(case: int, solver_options: dict) -> dict:
 _CASE_KEY = re.compile(r"^case(\d+)$")
 
 
+def ipopt_derivatives(nlp: dict) -> dict:
+    """The derivative functions IPOPT's interface would generate for ``nlp`` (the
+    gradient of f, the Jacobian of g, the upper triangle of the Hessian of the
+    Lagrangian), made by the same ``Function.factory`` calls, as nlpsol options
+    (``grad_f``, ``jac_g``, ``hess_lag``). Given to every IPOPT instance of one NLP (the
+    cold and the warm one), they are generated once (~1.2 s of the 1.45 s IPOPT build of
+    the flown case 3): the same functions, so the same iterates bit for bit."""
+    f = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]], ["x", "p"], ["f", "g"])
+    return {
+        "grad_f": f.factory("nlp_grad_f", ["x", "p"], ["f", "grad:f:x"]),
+        "jac_g": f.factory("nlp_jac_g", ["x", "p"], ["g", "jac:g:x"]),
+        "hess_lag": f.factory("nlp_hess_l", ["x", "p", "lam:f", "lam:g"],
+                              ["triu:hess:gamma:x:x"], {"gamma": ["f", "g"]}),
+    }
+
+
 def _per_case(key: str):
     """(case, option) of a ``case<N>.<option>`` key, else None."""
     head, _, rest = key.partition(".")
