@@ -33,6 +33,17 @@ EXIT_BOUND_S = 3.0
 CODES = {'INT': 130, 'TERM': 143}
 
 
+def _children_of(pid: int) -> list[int]:
+    """The child processes of ``pid`` (of every thread of it)."""
+    pids = []
+    for task in Path(f'/proc/{pid}/task').glob('*'):
+        try:
+            pids += [int(p) for p in (task / 'children').read_text().split()]
+        except OSError:
+            pass
+    return pids
+
+
 class Run:
     """``robust-traj ARGS`` with stderr read line by line on a thread."""
 
@@ -68,26 +79,15 @@ class Run:
         pytest.fail(f'no {text!r} within {timeout} s\n' + ''.join(self.err[-30:]))
 
     def children(self) -> list[int]:
-        pids = []
-        for task in Path(f'/proc/{self.proc.pid}/task').glob('*'):
-            try:
-                pids += [int(p) for p in (task / 'children').read_text().split()]
-            except OSError:
-                pass
-        return pids
+        return _children_of(self.proc.pid)
 
     def descendants(self) -> list[int]:
         """Every process below this one (children, theirs, ...)."""
         found, todo = [], [self.proc.pid]
         while todo:
-            pid = todo.pop()
-            for task in Path(f'/proc/{pid}/task').glob('*'):
-                try:
-                    kids = [int(p) for p in (task / 'children').read_text().split()]
-                except OSError:
-                    continue
-                found += kids
-                todo += kids
+            kids = _children_of(todo.pop())
+            found += kids
+            todo += kids
         return found
 
     def signal(self, name) -> float:

@@ -54,14 +54,15 @@ def _close(*fds: Optional[int]) -> None:
                 os.close(fd)
 
 
-def _write_all(fd: int, data: bytes, deadline: float) -> bool:
-    """Write ``data`` to pipe ``fd`` before ``deadline``; False if the reader is gone or
-    too slow."""
+def _write_all(fd: int, data: bytes, deadline: Optional[float] = None) -> bool:
+    """Write ``data`` to pipe ``fd`` (before ``deadline``, if given); False if the reader
+    is gone or too slow."""
     view = memoryview(data)
     while view:
-        left = deadline - time.perf_counter()
-        if left <= 0 or not select.select([], [fd], [], left)[1]:
-            return False
+        if deadline is not None:
+            left = deadline - time.perf_counter()
+            if left <= 0 or not select.select([], [fd], [], left)[1]:
+                return False
         try:
             view = view[os.write(fd, view[:_CHUNK]):]
         except BrokenPipeError:
@@ -94,10 +95,7 @@ def _serve(job_fd: int, answer_fd: int) -> None:
         return
     model, plan, fields, out_dir = pickle.loads(job)
     paths = plots.flight_figures(model, plan, plots.FlightData(**fields), Path(out_dir))
-    answer = pickle.dumps([str(p) for p in paths])
-    view = memoryview(answer)
-    while view:
-        view = view[os.write(answer_fd, view):]
+    _write_all(answer_fd, pickle.dumps([str(p) for p in paths]))
 
 
 class FigureProcess:
@@ -148,7 +146,7 @@ class FigureProcess:
         self._job_fd = self._answer_fd = None
         if pid is not None:
             forked.kill(pid, group=True)
-            for tmp in self.out_dir.glob(".*.png.tmp-*"):
+            for tmp in atomic.temp_files_in(self.out_dir, "*.png"):
                 with contextlib.suppress(OSError):
                     tmp.unlink()
 

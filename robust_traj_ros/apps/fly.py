@@ -201,7 +201,7 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std, seed,
         b.close()
     ph.mark("close")
     paths = []
-    if figures is not None:               # after the nodes are gone (figure workers fork)
+    if figures is not None:               # after the nodes are gone (a fallback forks here)
         say(f"fly: figures to {figures.out_dir} ...")
         with Ticker(say, "fly: drawing the figures"):
             paths = figures.flight_figures(b.model, b.plan, flight_data(b))

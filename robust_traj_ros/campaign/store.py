@@ -196,7 +196,7 @@ class Store:
         for d in (self.out, self.parts, self.plans_dir):
             d.mkdir(parents=True, exist_ok=True)
         for d in (self.out, self.parts, self.plans_dir):   # leftovers of a crash mid-write
-            for tmp in d.glob(".*.tmp-*"):
+            for tmp in atomic.temp_files_in(d):
                 tmp.unlink(missing_ok=True)
         m = self.manifest
         m.setdefault("format", MANIFEST_FORMAT)

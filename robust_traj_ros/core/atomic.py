@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
-           "on_discard", "discarded", "temp_files_of"]
+           "on_discard", "discarded", "temp_files_of", "temp_files_in"]
 
 _lock = threading.Lock()
 _discarded = False
@@ -49,11 +49,23 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
+def _temp_pattern(name: str, pid="*", n="*") -> str:
+    """The name of a temporary file of :func:`atomic_open` for target ``name`` (``*``:
+    a glob)."""
+    return f".{name}.tmp-{pid}-{n}"
+
+
 def temp_files_of(path, pid: int) -> list[Path]:
     """The temporary files that process ``pid`` left beside ``path`` (see
     :func:`atomic_open`): what to remove after killing a worker that was writing it."""
     path = Path(path)
-    return sorted(path.parent.glob(f".{path.name}.tmp-{pid}-*"))
+    return sorted(path.parent.glob(_temp_pattern(path.name, pid)))
+
+
+def temp_files_in(directory, name: str = "*") -> list[Path]:
+    """The temporary files of any process in ``directory``, for targets matching ``name``
+    (a glob): what is left of writes a crash or a kill interrupted."""
+    return sorted(Path(directory).glob(_temp_pattern(name)))
 
 
 def discarded() -> bool:
@@ -62,7 +74,7 @@ def discarded() -> bool:
 
 
 def _temp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{next(_counter)}")
+    return path.with_name(_temp_pattern(path.name, os.getpid(), next(_counter)))
 
 
 @contextlib.contextmanager
