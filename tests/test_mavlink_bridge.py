@@ -638,7 +638,6 @@ def body_full_loop(out_dir, speed=1.0, cd0=CD0, margin=0.3):
     X = np.array([s[1] for s in states])
     tau = T - t0
     off = [float(np.interp(0.0, tau, X[:, i])) for i in (0, 1)]
-    out['start_state'] = [float(np.interp(0.0, tau, X[:, i])) for i in range(6)]
     out['tau'] = tau.tolist()
     out['x'] = (X - np.array(off + [0, 0, 0, 0])).tolist()
     out['cd0_estimate'] = float(ests[-1][1][0]) if ests else None
@@ -739,10 +738,20 @@ def test_full_loop_over_mavlink_matches_the_inprocess_flight(full_loop):
     assert not any('Traceback' in t for t in r['stderr_tails'][:2]), r['stderr_tails'][:2]
     assert abs(r['tf'] - ref['tf']) < 1e-6                  # the same plan
     assert r['ref_lead_s'] > 0.05                            # the reference came before t0
-    # the flight started from the plan's initial state (trimmed, x offset removed)
-    s0 = r['start_state']
-    assert s0[2] == pytest.approx(30.0, abs=1e-3) and s0[5] == pytest.approx(17.0, abs=1e-3)
-    assert abs(s0[3]) < 1e-6 and abs(s0[4]) < 1e-6
+    # the vehicle held the plan's initial state (trimmed, x offset removed) until the plan's
+    # first control reached it: its own state at its last sample before that arrival (or
+    # before the plan's start, if the control came late). The plan's first thrust is 0.41
+    # above the trim's, so from the arrival on V grows at ~4 m/s^2: a control that a stalled
+    # vehicle process gets 2.5 ms early has V 0.01 off at tau = 0 -- a timing matter, which
+    # _timing_ok and the tolerances below judge, not the hold's.
+    arrival = r['first_control_arrival_tau']
+    assert arrival is not None, 'no control of the plan reached the vehicle'
+    tt, tx = np.array(r['truth_tau']), np.array(r['truth_x'])
+    before = np.flatnonzero(tt <= min(0.0, arrival) + 1e-9)
+    assert len(before) and tt[before[-1]] > min(0.0, arrival) - 0.05, tt[:3]
+    s0 = tx[before[-1]]
+    assert s0[2] == pytest.approx(30.0, abs=1e-3) and s0[5] == pytest.approx(17.0, abs=1e-3), s0
+    assert abs(s0[3]) < 1e-6 and abs(s0[4]) < 1e-6, s0
     healthy, timing = _timing_ok(r)
     tol = TOL_HEALTHY if healthy else TOL_LOADED
     # compare the vehicle's true states with the in-process flight over [0, tf]
