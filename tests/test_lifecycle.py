@@ -12,7 +12,9 @@ node process on SIGINT / SIGTERM.
   key fails;
 * a 20 000-point reference arriving while the controller ticks at 50 Hz (wall clock): the
   worst gap between ticks stays far below the conversion time of that plan;
-* SIGINT and SIGTERM to every node executable: exit within 1 s with 130 / 143, no traceback.
+* SIGINT and SIGTERM to every node executable: exit within 1 s with 130 / 143, no traceback;
+  a teardown that hangs is cut short after ``runner.TEARDOWN_S`` with the same status, a
+  line saying so and every thread's stack (or, stuck holding the GIL, by faulthandler).
 
 Every ROS body runs in its own subprocess (tests/ros_harness.py).
 """
@@ -480,3 +482,66 @@ def test_a_signal_ends_every_node_within_a_second_without_a_traceback(sig, want)
     finally:
         for pr in procs:
             pr.close()
+
+
+# a node whose teardown hangs: with the GIL released (a sleep, like a wait inside DDS) or held
+# (a C call through ctypes.PyDLL, which keeps the GIL)
+HANGING_NODE = """
+import ctypes, sys, time
+import rclpy.node
+from robust_traj_ros.nodes.runner import run_node
+
+class Hanging(rclpy.node.Node):
+    def __init__(self):
+        super().__init__('hanging')
+        self.get_logger().info('spinning')
+
+    def destroy_node(self):
+        if sys.argv[1] == 'gil':
+            ctypes.PyDLL(None).sleep(60)
+        else:
+            time.sleep(60)
+        return super().destroy_node()
+
+sys.exit(run_node(Hanging, 'hanging'))
+"""
+
+
+@pytest.mark.parametrize('hold_gil', [False, True], ids=['released', 'gil-held'])
+def test_a_teardown_that_hangs_is_cut_short(hold_gil):
+    from robust_traj_ros.nodes.runner import LAST_RESORT_S, TEARDOWN_S
+    lock = domain_lock()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain), PYTHONUNBUFFERED='1',
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    p = subprocess.Popen([sys.executable, '-c', HANGING_NODE, 'gil' if hold_gil else 'sleep'],
+                         cwd=str(REPO_DIR), env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, '')),
+                              daemon=True)
+    reader.start()
+    try:
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and not any('spinning' in ln for ln in lines):
+            assert p.poll() is None, ''.join(lines)
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=LAST_RESORT_S + 20.0)
+        dt = time.monotonic() - t0
+        reader.join(timeout=2.0)
+        text = ''.join(lines)
+        if hold_gil:           # faulthandler's thread: its dump, status 1
+            assert rc == 1 and 'Timeout (0:00:0' in text, (rc, text[-3000:])
+            assert LAST_RESORT_S - 0.5 < dt < LAST_RESORT_S + 10.0, dt
+        else:
+            assert rc == 143, (rc, text[-3000:])
+            assert (f'[FATAL] [hanging]: teardown did not finish {TEARDOWN_S:g} s after '
+                    f'SIGTERM; exiting with status 143') in text, text[-3000:]
+            assert TEARDOWN_S - 0.5 < dt < TEARDOWN_S + 10.0, dt
+        assert 'in destroy_node' in text, text[-3000:]     # where it hung, named
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        lock.release()

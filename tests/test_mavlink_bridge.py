@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -627,9 +628,19 @@ def body_full_loop(out_dir, speed=1.0, cd0=CD0, margin=0.3):
         out['alive_at_end'] = [p.poll() is None for p in procs]
         for p in procs[::-1]:
             p.terminate()
-        res = [p.communicate(timeout=20) for p in procs]
+        res = []
+        for p in procs:
+            try:
+                res.append(p.communicate(timeout=20))
+            except subprocess.TimeoutExpired:       # (a node cuts its own end at 3 s)
+                p.kill()
+                o_, e_ = p.communicate(timeout=20)
+                res.append((o_, e_ + '\n[test] SIGKILLed: still running 20 s after SIGTERM'))
     out['exit'] = [p.returncode for p in procs]         # sim, bridge, planner, controller, est.
     out['stderr_tails'] = [r_[1][-600:] for r_ in res]
+    # a teardown that nodes/runner.py had to cut short says so; with where it hung
+    out['cut_short'] = [[i, r_[1][r_[1].find('[FATAL]'):][-3000:]] for i, r_ in enumerate(res)
+                        if 'teardown did not finish' in r_[1] or '[test] SIGKILLed' in r_[1]]
     out['sim_summary'] = json.loads(res[0][0]) if res[0][0].strip() else res[0][1][-2000:]
     out['tf'], out['t0'] = plan.tf, t0
     out['bridge_stderr_tail'] = res[1][1][-1500:]
@@ -736,6 +747,9 @@ def test_full_loop_over_mavlink_matches_the_inprocess_flight(full_loop):
     # commands: apps/common.py; a node: nodes/runner.py), no traceback
     assert r['exit'][:2] == [143, 143], r['stderr_tails'][:2]
     assert not any('Traceback' in t for t in r['stderr_tails'][:2]), r['stderr_tails'][:2]
+    assert not [i for i, _ in r['cut_short'] if i < 2], r['cut_short']
+    for _, text in r['cut_short']:  # the planner, controller or estimator: the run stands
+        warnings.warn(f'a node of the full loop did not end by itself on SIGTERM:\n{text}')
     assert abs(r['tf'] - ref['tf']) < 1e-6                  # the same plan
     assert r['ref_lead_s'] > 0.05                            # the reference came before t0
     # the vehicle held the plan's initial state (trimmed, x offset removed) until the plan's

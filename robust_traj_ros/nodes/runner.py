@@ -7,13 +7,23 @@ convention, which ``ros2 launch`` reports as such). A signal ends the node withi
 fraction of a second (rclpy's signal handler shuts the context down, which wakes the
 executor), with no traceback: what the shutdown interrupts (a wait set, a publisher of a
 timer callback that is still running) is part of the requested end.
+
+The end after a signal is bounded. A teardown that has not finished :data:`TEARDOWN_S`
+seconds after the signal (a DDS participant that does not close while another process
+discovers on the same domain, a solve the planner's worker cannot leave) is cut short: the
+process logs why, dumps every thread's stack to stderr and exits at once with the signal's
+status. That needs the GIL; if a C call holds it, faulthandler's own thread, which does
+not, dumps the stacks and exits with status 1 two seconds later. The bound holds until the
+process exits (a caller of :func:`run_node` is ending the process after a signal).
 """
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import sys
+import threading
 from typing import Callable, Optional
 
 import rclpy
@@ -24,10 +34,16 @@ from rclpy.node import Node
 
 from robust_traj_ros.core.checks import ConfigError
 
-__all__ = ["run_node", "autostart", "destroy_entities", "SIGNAL_EXIT_STATUS"]
+__all__ = ["run_node", "autostart", "destroy_entities", "SIGNAL_EXIT_STATUS", "TEARDOWN_S"]
 
 #: The exit status after each handled signal.
 SIGNAL_EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+#: Seconds a node's teardown may take after a signal before the process exits regardless
+#: (module docstring); ``ros2 launch`` escalates to SIGKILL after 5 s.
+TEARDOWN_S = 3.0
+#: faulthandler's exit (status 1), for a teardown stuck in a C call holding the GIL
+LAST_RESORT_S = TEARDOWN_S + 2.0
 
 
 def autostart(node, enabled: bool, error: type = ConfigError) -> None:
@@ -63,9 +79,11 @@ class _Signals:
     rclpy's own handler (which shuts the context down) chains to them: they only record
     which signal came."""
 
-    def __init__(self):
+    def __init__(self, name: str):
+        self.name = name
         self.received: Optional[int] = None
         self._saved = {}
+        self._watchdog: Optional[threading.Timer] = None
         for sig in SIGNAL_EXIT_STATUS:
             try:
                 self._saved[sig] = signal.signal(sig, self._handle)
@@ -75,8 +93,26 @@ class _Signals:
     def _handle(self, signum, frame) -> None:
         if self.received is None:
             self.received = signum
+            self._watchdog = threading.Timer(TEARDOWN_S, self._cut_short)
+            self._watchdog.daemon = True
+            self._watchdog.start()
+            faulthandler.dump_traceback_later(LAST_RESORT_S, exit=True)
+
+    def _cut_short(self) -> None:
+        """The teardown overran :data:`TEARDOWN_S`: say so, show where it is, exit."""
+        sig = signal.Signals(self.received)
+        status = SIGNAL_EXIT_STATUS.get(sig, 128 + int(sig))
+        # straight to fd 2: the logger may be what is stuck
+        os.write(2, (f"[FATAL] [{self.name}]: teardown did not finish {TEARDOWN_S:g} s after "
+                     f"{sig.name}; exiting with status {status}. Where each thread "
+                     f"was:\n").encode())
+        faulthandler.dump_traceback(all_threads=True)
+        os._exit(status)
 
     def restore(self) -> None:
+        """The previous handlers back. The bound on the end, once a signal started it,
+        stays until the process exits: the interpreter's own finalization (non-daemon
+        threads, atexit, rclpy's context) is part of the teardown."""
         for sig, old in self._saved.items():
             try:
                 signal.signal(sig, old)
@@ -91,7 +127,7 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
     node's own error type is, or an rclpy parameter exception) or rcl its arguments (a
     ``--params-file`` that is missing or lacks ``ros__parameters``; the reason is logged as
     fatal, without a traceback), 130 / 143 after SIGINT / SIGTERM, else 0."""
-    signals = _Signals()
+    signals = _Signals(name)
     try:
         rclpy.init(args=args)
     except Exception as e:  # noqa: BLE001 - rcl refuses its arguments (a --params-file)
