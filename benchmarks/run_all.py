@@ -3,7 +3,8 @@
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/run_all.py [--repeats 3]
         [--nodes 50 100 200 400]
-        [--sections solves flight np weights levers gain_hold replan control e2e rockit]
+        [--sections solves flight np weights levers gain_hold replan replan_fixed_gains
+                    control e2e rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -24,6 +25,8 @@ Sections:
   deviations of the validation simulations, ``core.validation``);
 * ``replan``: case 3 re-solved after the CD0 estimate or the initial state changed,
   warm (primal-dual, :meth:`RobustOCP.resolve`) and cold, and core.replan.replan_remaining;
+* ``replan_fixed_gains`` (not in the default list): the flown case 3's warm re-plan with its
+  gains held at the previous plan's, against the full warm re-plan (a lever not kept);
 * ``control``: the control law (:func:`~robust_traj_ros.core.control.law.command`) and
   TrackingController.step per call (median; per law with the ideal and the shipped
   flight settings; benchmarks/bench_control.py);
@@ -352,6 +355,59 @@ def section_replan(problem, repeats, out, N=100):
     out["replan"] = rows
 
 
+
+def section_replan_fixed_gains(problem, repeats, out):
+    """A lever measured, not kept: the warm re-plan of the flown case 3 (flight
+    formulation, the planner's N) with its gains K held at the previous plan's (their
+    bounds pinned, so IPOPT takes them as parameters: ``fixed_variable_treatment``
+    make_parameter), against the full warm re-plan. Without K the 15 free gain directions
+    per node are gone, and so is the re-centring they cost a warm start."""
+    from robust_traj_ros.core.ocp.replan import shrunk_parameters  # noqa: PLC0415
+
+    m, st = problem.model, problem.flight_ocp
+    o = RobustOCP(m, st, 3)
+    plan = o.solve()
+    o.warm_solver()
+    last = dict(o._last)
+    scen = {"CD0 estimate +10 %, P shrunk to +-3 sigma":
+            dict(parameters=shrunk_parameters(m, [0.0165], [0.0005])),
+            "CD0 estimate -10 %, P shrunk to +-3 sigma":
+            dict(parameters=shrunk_parameters(m, [0.0135], [0.0005])),
+            "initial state h +0.5 m, V -0.2 m/s":
+            dict(x0=plan.x[0] + np.array([0, 0, 0.5, 0, 0, -0.2]))}
+    rows = []
+    for label, kw in scen.items():
+        r = {"label": label, "N": plan.N, "load": load()}
+        for variant in ("full", "gains_fixed"):
+            its, walls, tfs = [], [], []
+            for _ in range(repeats):
+                ow = RobustOCP(m, st, 3)
+                ow._last = dict(last)
+                if variant == "full":
+                    p = ow.resolve(**kw)
+                else:
+                    mm = m.with_initial_state(kw["x0"]) if "x0" in kw else m
+                    mm = mm.with_parameters(kw["parameters"]) if "parameters" in kw else mm
+                    ow._rebound(mm)
+                    b = ow._built
+                    sl = b.vars.slices["K"][0]
+                    b.lbz[sl] = b.ubz[sl] = last["z"][sl]
+                    p = ow._run(ow.warm_solver(), np.clip(last["z"], b.lbz, b.ubz),
+                                last["lam_x"], last["lam_g"])
+                its.append(p.stats.iterations)
+                walls.append(p.stats.solve_time_s)
+                tfs.append(p.tf)
+            r[variant] = {"iterations": int(med(its)), "solve_s": med(walls),
+                          "ms_per_iteration": 1e3 * med(walls) / max(med(its), 1),
+                          "tf": tfs[-1], "status": p.stats.status}
+        r["tf_gains_fixed_minus_full"] = r["gains_fixed"]["tf"] - r["full"]["tf"]
+        rows.append(r)
+        f, g = r["full"], r["gains_fixed"]
+        print(f"replan, gains fixed: {label:42s} full {f['iterations']:3d} it "
+              f"{f['solve_s']:.3f} s | K fixed {g['iterations']:3d} it {g['solve_s']:.3f} s"
+              f" | tf {r['tf_gains_fixed_minus_full']:+.1e} s load {r['load']}", flush=True)
+    out["replan_fixed_gains"] = rows
+
 def section_control(problem, out, n=20000, repeats=5):
     """Per call, in-process, per law: the control law alone and TrackingController.step,
     with the ideal and the shipped flight settings (benchmarks/bench_control.py: 50 Hz
@@ -480,6 +536,8 @@ def main(argv=None) -> int:
             section_gain_hold(problem, args.repeats, out)
         elif sec == "replan":
             section_replan(problem, args.repeats, out)
+        elif sec == "replan_fixed_gains":
+            section_replan_fixed_gains(problem, args.repeats, out)
         elif sec == "control":
             section_control(problem, out)
         elif sec == "e2e":
