@@ -14,7 +14,8 @@ node process on SIGINT / SIGTERM.
   worst gap between ticks stays far below the conversion time of that plan;
 * SIGINT and SIGTERM to every node executable: exit within 1 s with 130 / 143, no traceback;
   a teardown that hangs is cut short after ``runner.TEARDOWN_S`` with the same status, a
-  line saying so and every thread's stack (or, stuck holding the GIL, by faulthandler).
+  line saying so and every thread's stack (or, stuck holding the GIL, by faulthandler);
+  the planner destroyed in the middle of a solve stops the solve instead of waiting for it.
 
 Every ROS body runs in its own subprocess (tests/ros_harness.py).
 """
@@ -545,3 +546,45 @@ def test_a_teardown_that_hangs_is_cut_short(hold_gil):
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
         lock.release()
+
+
+
+def body_planner_destroyed_in_a_solve():
+    import rclpy
+
+    from robust_traj_ros.core.ocp import robust_ocp
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    entered, calls = threading.Event(), []
+    real = robust_ocp.run_ipopt
+
+    def run_ipopt(solver, args, lock, case):       # marks the case-3 IPOPT call
+        if int(case) == 3:
+            entered.set()
+        try:
+            return real(solver, args, lock, case)
+        except Exception as e:
+            calls.append([int(case), getattr(e, 'status', repr(e))])
+            raise
+
+    robust_ocp.run_ipopt = run_ipopt
+    rclpy.init()
+    node = PlannerNode()                            # the flown case 3, N = 100: solves at once
+    assert entered.wait(120.0), 'the case-3 solve never started'
+    time.sleep(0.3)                                 # inside IPOPT's iterations
+    t0 = time.monotonic()
+    node.destroy_node()
+    dt = time.monotonic() - t0
+    rclpy.try_shutdown()
+    return {'destroy_s': dt, 'worker_alive': node._worker.is_alive(), 'failed': calls,
+            'plan': node.plan is not None}
+
+
+def test_a_planner_destroyed_in_a_solve_stops_it():
+    """The planner's end in the middle of a solve: destroy_node (what SIGINT / SIGTERM and
+    a launch's shutdown lead to) stops the running IPOPT solve at its next iteration
+    (core/ocp/solve.py ``stoppable``) instead of waiting up to 30 s for it to finish."""
+    r = run_ros('test_lifecycle:body_planner_destroyed_in_a_solve', timeout=TIMEOUT)
+    assert r['failed'] == [[3, 'User_Requested_Stop']], r
+    assert not r['worker_alive'] and not r['plan'], r
+    assert r['destroy_s'] < 0.5, r

@@ -2,6 +2,8 @@
 give the same plan (tf, cost) as the reference formulation; the timings are in
 benchmarks/run_all.py and docs/performance.md."""
 
+import threading
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -13,7 +15,12 @@ from robust_traj_ros.core.ocp.robust_ocp import (
     clear_build_cache,
     discrete_sensitivity,
 )
-from robust_traj_ros.core.ocp.solve import WARM_START_OPTIONS, ipopt_options
+from robust_traj_ros.core.ocp.solve import (
+    WARM_START_OPTIONS,
+    SolveError,
+    ipopt_options,
+    stoppable,
+)
 
 N = 30
 REL = 1e-6
@@ -58,6 +65,60 @@ def test_the_warm_solver_takes_the_cold_ones_derivatives(problem):
                       ("nlp_hess_l", "hess_lag")):
         assert hash(sh.solver.get_function(name)) == hash(sh.derivatives[key]) == \
             hash(warm.get_function(name)), name                  # one function, not a copy
+
+
+
+# ------------------------------------------------------------------ stop check
+def test_the_stop_check_leaves_the_iterates_bit_for_bit(problem, small):
+    """Every IPOPT instance carries the iteration callback of ``stoppable``; a solver built
+    without it reaches the same solution, bit for bit, in the same iterations."""
+    st, plans = small
+    ocp = RobustOCP(problem.model, st, 3)
+    b, sh = ocp._built, ocp._built.shared
+    assert "iteration_callback" in sh.stop
+    args = dict(x0=ocp._start(plans[0]), lbx=b.lbz, ubx=b.ubz, lbg=b.lbg, ubg=b.ubg,
+                p=b.params)
+    plain = ca.nlpsol("plain", "ipopt", sh.nlp, dict(sh.opts, **sh.derivatives))
+    a, c = sh.solver(**args), plain(**args)
+    assert sh.solver.stats()["iter_count"] == plain.stats()["iter_count"]
+    assert sh.solver.stats()["return_status"] == "Solve_Succeeded"
+    for key in ("x", "lam_g", "lam_x"):
+        assert np.array_equal(np.array(a[key]), np.array(c[key])), key
+
+
+class _SetAfter(threading.Event):
+    """An event that reads as set from its n-th check on: the stop check asks once per
+    IPOPT iteration (iteration 0 included)."""
+
+    def __init__(self, n):
+        super().__init__()
+        self.n, self.checks = n, 0
+
+    def is_set(self):
+        self.checks += 1
+        return self.checks >= self.n
+
+
+def test_stoppable_ends_the_solve_of_its_thread_at_the_next_iteration(problem, small):
+    st, plans = small
+    ocp = RobustOCP(problem.model, st, 3)
+    ev = _SetAfter(5)
+    with stoppable(ev), pytest.raises(SolveError) as e:
+        ocp.solve(plans[0])
+    assert e.value.status == "User_Requested_Stop" and e.value.iterations == 4
+    assert ev.checks == 5
+    # the same event, already set, in another thread's scope: this thread's solve runs on
+    done = threading.Event()
+    done.set()
+    box = {}
+    th = threading.Thread(target=lambda: box.update(cm=stoppable(done).__enter__()))
+    th.start()
+    th.join()
+    assert ocp.solve(plans[0]).stats.status == "Solve_Succeeded"
+    # and after the block, nothing stops this thread's solves
+    with stoppable(done):
+        pass
+    assert ocp.solve(plans[0]).stats.status == "Solve_Succeeded"
 
 
 # ------------------------------------------------------------ structure cache

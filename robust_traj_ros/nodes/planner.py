@@ -4,7 +4,8 @@
 re-solves on ``~/replan`` (``std_srvs/Trigger``; ``/planner/replan`` without a namespace)
 and on every change of a solve parameter. Solves run on a worker thread, warm-started from
 the last good plan, so the executor keeps spinning (the service answers at once: 'replan
-started' or 'busy').
+started' or 'busy'); each is logged when it starts (``solving case N (reason)``). Destroying
+the node (a signal, a launch's shutdown) stops a running solve at its next IPOPT iteration.
 
 Publications
 
@@ -106,7 +107,7 @@ from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.plan_file import load_plan_for
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
 from robust_traj_ros.core.ocp.settings import METHODS, OCPSettings
-from robust_traj_ros.core.ocp.solve import SolveError
+from robust_traj_ros.core.ocp.solve import SolveError, stoppable
 from robust_traj_ros.core.problem import Problem, load_problem
 from robust_traj_ros.nodes.runner import run_node
 from robust_traj_ros.ros import conversions, topics
@@ -218,6 +219,7 @@ class PlannerNode(Node):
         super().__init__("planner", **kwargs)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
+        self._stop_solve = threading.Event()      # set by destroy_node: a solve ends
         self._pending: Optional[SolveRequest] = None
         self._busy = False
         self._shutdown = False
@@ -375,10 +377,12 @@ class PlannerNode(Node):
                 self._busy = True
                 guess = self.plan
             self._result = None
+            self.get_logger().info(f"solving case {req.case} ({req.reason})")
             self._publish_diag_solving(req)
             t0 = time.perf_counter()
             try:
-                plan = self._ocp(req).solve(guess=guess)
+                with stoppable(self._stop_solve):
+                    plan = self._ocp(req).solve(guess=guess)
                 outcome = plan
             except SolveError as e:
                 outcome = e
@@ -516,9 +520,13 @@ class PlannerNode(Node):
             pass
 
     def destroy_node(self):
+        """End the worker: a solve in progress stops at its next IPOPT iteration
+        (:func:`~robust_traj_ros.core.ocp.solve.stoppable`; an NLP still being built
+        finishes its build first)."""
         with self._lock:
             self._shutdown = True
             self._wake.notify_all()
+        self._stop_solve.set()
         worker = getattr(self, "_worker", None)     # absent if the parameters were refused
         if worker is not None:
             worker.join(timeout=30.0)

@@ -38,6 +38,9 @@ class SharedSolver:
     #: the derivative functions of :attr:`nlp` that every IPOPT instance of it takes
     #: (:func:`~robust_traj_ros.core.ocp.solve.ipopt_derivatives`)
     derivatives: dict = field(default_factory=dict)
+    #: the iteration callback of :func:`~robust_traj_ros.core.ocp.solve.stoppable`, which
+    #: every IPOPT instance of :attr:`nlp` takes too (kept here: it must outlive them)
+    stop: dict = field(default_factory=dict)
     name: str = "robust_ocp"
     warm_solver: Optional[ca.Function] = None
     #: one IPOPT instance per structure: one solve at a time
@@ -51,7 +54,7 @@ class SharedSolver:
             for key, val in warm_options.items():
                 opts[f"ipopt.{key}"] = val
             solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp,
-                               dict(opts, **self.derivatives))
+                               dict(opts, **self.derivatives, **self.stop))
             with CACHE.lock:
                 if self.warm_solver is None:
                     self.warm_solver = solver

@@ -11,6 +11,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from typing import Mapping, Optional
@@ -93,6 +94,62 @@ def ipopt_derivatives(nlp: dict) -> dict:
         "hess_lag": f.factory("nlp_hess_l", ["x", "p", "lam:f", "lam:g"],
                               ["triu:hess:gamma:x:x"], {"gamma": ["f", "g"]}),
     }
+
+
+class _StopCheck(ca.Callback):
+    """IPOPT's iteration callback (nlpsol ``iteration_callback``): a nonzero answer ends
+    the solve at this iteration with status ``User_Requested_Stop``. It answers 1 once the
+    stop event of the thread that solves is set (:func:`stoppable`), else 0; it reads
+    nothing of the iterate, so the iterates are the same with or without it."""
+
+    def __init__(self, nx: int, ng: int, npar: int):
+        ca.Callback.__init__(self)
+        self._sizes = {"x": nx, "f": 1, "g": ng, "lam_x": nx, "lam_g": ng, "lam_p": npar}
+        self.construct("stop_check", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self._sizes[ca.nlpsol_out(i)])
+
+    def eval(self, arg):
+        event = getattr(_STOP, "event", None)
+        return [1 if event is not None and event.is_set() else 0]
+
+
+_STOP = threading.local()
+
+
+@contextlib.contextmanager
+def stoppable(event: threading.Event):
+    """Within the block, every IPOPT solve of this thread ends at its next iteration once
+    ``event`` is set (another thread sets it), raising :class:`SolveError` with status
+    ``User_Requested_Stop``. The planner node's end uses it: a running solve need not
+    finish before the node can go."""
+    before = getattr(_STOP, "event", None)
+    _STOP.event = event
+    try:
+        yield
+    finally:
+        _STOP.event = before
+
+
+def stop_check(nlp: dict) -> dict:
+    """The nlpsol options that let :func:`stoppable` end a solve of ``nlp``; every IPOPT
+    instance of the NLP takes them (the callback object must outlive its solvers: the
+    shared entry of the build cache keeps the dict)."""
+    return {"iteration_callback": _StopCheck(nlp["x"].numel(), nlp["g"].numel(),
+                                             nlp["p"].numel())}
 
 
 def _per_case(key: str):
