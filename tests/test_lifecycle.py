@@ -15,7 +15,8 @@ node process on SIGINT / SIGTERM.
 * SIGINT and SIGTERM to every node executable: exit within 1 s with 130 / 143, no traceback;
   a teardown that hangs is cut short after ``runner.TEARDOWN_S`` with the same status, a
   line saying so and every thread's stack (or, stuck holding the GIL, by faulthandler);
-  the planner destroyed in the middle of a solve stops the solve instead of waiting for it.
+  the planner destroyed in the middle of a solve stops the solve instead of waiting for it,
+  and a solve parameter changed during a solve stops it and solves anew.
 
 Every ROS body runs in its own subprocess (tests/ros_harness.py).
 """
@@ -588,3 +589,59 @@ def test_a_planner_destroyed_in_a_solve_stops_it():
     assert r['failed'] == [[3, 'User_Requested_Stop']], r
     assert not r['worker_alive'] and not r['plan'], r
     assert r['destroy_s'] < 0.5, r
+
+
+def body_planner_superseded_in_a_solve():
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.ocp import robust_ocp
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    entered, calls = threading.Event(), []
+    real = robust_ocp.run_ipopt
+
+    def run_ipopt(solver, args, lock, case):
+        if int(case) == 3:
+            entered.set()
+        try:
+            sol = real(solver, args, lock, case)
+            calls.append([int(case), sol.stats.status])
+            return sol
+        except Exception as e:
+            calls.append([int(case), getattr(e, 'status', repr(e))])
+            raise
+
+    robust_ocp.run_ipopt = run_ipopt
+    rclpy.init()
+    node = PlannerNode()                  # the flown case 3, N = 100, solving at once
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    end = time.monotonic() + 120.0
+    while not entered.is_set() and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    assert entered.is_set(), 'the case-3 solve never started'
+    time.sleep(0.3)                       # inside IPOPT's iterations
+    n_before = len(calls)
+    res = node.set_parameters([Parameter('nodes', value=40)])
+    assert res[0].successful, res[0].reason
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    out = {'N': None if node.plan is None else node.plan.N, 'solves': node.solves,
+           'failures': node.failures, 'published': node.plans_published,
+           'stopped': calls[n_before:n_before + 1], 'busy': node.busy}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_solve_parameter_changed_during_a_solve_stops_it_and_solves_anew():
+    """``nodes`` set while the first solve (N = 100) is in IPOPT: that solve stops at its
+    next iteration (it solves for a parameter that no longer holds), is not counted as a
+    failure, and the N = 40 plan is the one published. Before, the N = 100 solve ran to its
+    end and was published first."""
+    r = run_ros('test_lifecycle:body_planner_superseded_in_a_solve', timeout=TIMEOUT)
+    assert r['stopped'] == [[3, 'User_Requested_Stop']], r
+    assert r['N'] == 40 and r['solves'] == 1 and r['failures'] == 0, r
+    assert r['published'] == 1 and not r['busy'], r

@@ -4,8 +4,10 @@
 re-solves on ``~/replan`` (``std_srvs/Trigger``; ``/planner/replan`` without a namespace)
 and on every change of a solve parameter. Solves run on a worker thread, warm-started from
 the last good plan, so the executor keeps spinning (the service answers at once: 'replan
-started' or 'busy'); each is logged when it starts (``solving case N (reason)``). Destroying
-the node (a signal, a launch's shutdown) stops a running solve at its next IPOPT iteration.
+started' or 'busy'); each is logged when it starts (``solving case N (reason)``). A solve
+parameter changed during a solve stops that solve at its next IPOPT iteration (logged as
+superseded) and solves anew; destroying the node (a signal, a launch's shutdown) stops it
+too.
 
 Publications
 
@@ -219,11 +221,14 @@ class PlannerNode(Node):
         super().__init__("planner", **kwargs)
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._stop_solve = threading.Event()      # set by destroy_node: a solve ends
+        self._stop_solve = threading.Event()      # the running solve's: set, it ends
+        self._superseded_by: Optional[str] = None  # the request that stopped it
         self._pending: Optional[SolveRequest] = None
-        self._busy = False
+        self._in_flight = 0       # solves taken by the worker whose result is not handled
         self._shutdown = False
-        self._result = None                # (request, plan | exception) handed to the executor
+        #: (request, plan | SolveError, wall s, superseded by) of each finished solve, in
+        #: order, for the executor (a solve can finish before the last one is handled)
+        self._results: list = []
         self.plan: Optional[Plan] = None   # last good plan (published)
         self.start_time: Optional[float] = None    # [s] ROS time of t = 0 of the plan
         self.solves = 0
@@ -321,17 +326,21 @@ class PlannerNode(Node):
     @property
     def busy(self) -> bool:
         with self._lock:
-            return self._busy or self._pending is not None
+            return self._in_flight > 0 or self._pending is not None
 
     def request_solve(self, reason: str, force: bool = False) -> bool:
         """Queue a solve with the current parameters. Without ``force`` a busy planner
-        refuses (returns False); with it the request replaces any queued one and runs
-        after the current solve."""
+        refuses (returns False); with it the request replaces any queued one, and a
+        running solve, which solves for parameters that no longer hold, is stopped at
+        its next IPOPT iteration: the new one starts at once."""
         req = self.solve_request(reason)
         with self._lock:
-            if (self._busy or self._pending is not None) and not force:
+            if (self._in_flight > 0 or self._pending is not None) and not force:
                 return False
             self._pending = req
+            if self._in_flight > 0 and not self._stop_solve.is_set():
+                self._superseded_by = reason
+                self._stop_solve.set()
             self._wake.notify_all()
         return True
 
@@ -374,14 +383,15 @@ class PlannerNode(Node):
                 if self._shutdown:
                     return
                 req, self._pending = self._pending, None
-                self._busy = True
+                self._in_flight += 1
+                self._stop_solve = stop = threading.Event()
+                self._superseded_by = None
                 guess = self.plan
-            self._result = None
             self.get_logger().info(f"solving case {req.case} ({req.reason})")
             self._publish_diag_solving(req)
             t0 = time.perf_counter()
             try:
-                with stoppable(self._stop_solve):
+                with stoppable(stop):
                     plan = self._ocp(req).solve(guess=guess)
                 outcome = plan
             except SolveError as e:
@@ -391,7 +401,8 @@ class PlannerNode(Node):
                                      time.perf_counter() - t0)
                 self.get_logger().error("solver raised:\n" + traceback.format_exc())
             with self._lock:
-                self._result = (req, outcome, time.perf_counter() - t0)
+                self._results.append((req, outcome, time.perf_counter() - t0,
+                                      self._superseded_by))
             try:
                 self._done_gc.trigger()
             except Exception:  # noqa: BLE001 - node destroyed during a solve
@@ -399,10 +410,18 @@ class PlannerNode(Node):
 
     def _on_solve_done(self) -> None:
         with self._lock:
-            res, self._result = self._result, None
-        if res is None:
+            results, self._results = self._results, []
+        for res in results:
+            self._handle_result(*res)
+
+    def _handle_result(self, req, outcome, wall: float, superseded: Optional[str]) -> None:
+        if isinstance(outcome, SolveError) and superseded is not None and \
+                outcome.status == "User_Requested_Stop":
+            self.get_logger().info(f"case {req.case} solve ({req.reason}) stopped after "
+                                   f"{wall:.2f} s: superseded ({superseded})")
+            with self._lock:
+                self._in_flight -= 1
             return
-        req, outcome, wall = res
         self.solves += 1
         if isinstance(outcome, SolveError):
             self.failures += 1
@@ -427,7 +446,7 @@ class PlannerNode(Node):
                 f"{wall:.2f} s ({plan.stats.status})")
             self._publish_plan()
         with self._lock:
-            self._busy = False
+            self._in_flight -= 1
 
     # --------------------------------------------------------------- publish
     def _now_available(self) -> Optional["rclpy.time.Time"]:
@@ -526,7 +545,7 @@ class PlannerNode(Node):
         with self._lock:
             self._shutdown = True
             self._wake.notify_all()
-        self._stop_solve.set()
+            self._stop_solve.set()
         worker = getattr(self, "_worker", None)     # absent if the parameters were refused
         if worker is not None:
             worker.join(timeout=30.0)
