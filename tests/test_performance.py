@@ -16,6 +16,7 @@ from robust_traj_ros.core.ocp.robust_ocp import (
     discrete_sensitivity,
 )
 from robust_traj_ros.core.ocp.solve import (
+    STOPPED,
     WARM_START_OPTIONS,
     SolveError,
     ipopt_options,
@@ -105,7 +106,7 @@ def test_stoppable_ends_the_solve_of_its_thread_at_the_next_iteration(problem, s
     ev = _SetAfter(5)
     with stoppable(ev), pytest.raises(SolveError) as e:
         ocp.solve(plans[0])
-    assert e.value.status == "User_Requested_Stop" and e.value.iterations == 4
+    assert e.value.status == STOPPED and e.value.iterations == 4
     assert ev.checks == 5
     # the same event, already set, in another thread's scope: this thread's solve runs on
     done = threading.Event()
@@ -119,6 +120,28 @@ def test_stoppable_ends_the_solve_of_its_thread_at_the_next_iteration(problem, s
     with stoppable(done):
         pass
     assert ocp.solve(plans[0]).stats.status == "Solve_Succeeded"
+
+
+
+def test_a_stopped_start_stops_a_solve_of_several_starts(problem, small, monkeypatch):
+    """Case 1 tries several starts (``ocp.starts``). Stopped during its second start, after
+    the first succeeded, the solve raises the stop: no plan of the starts so far."""
+    st, plans = small
+    ocp = RobustOCP(problem.model, st, 1)
+    starts = st.starts_of(1)
+    assert len(starts) > 1 and starts[0] == "guess", starts
+    ev, seen, real = threading.Event(), [], RobustOCP._solve_start
+
+    def solve_start(self, name, guess):
+        seen.append(name)
+        if len(seen) == 2:
+            ev.set()
+        return real(self, name, guess)
+
+    monkeypatch.setattr(RobustOCP, "_solve_start", solve_start)
+    with stoppable(ev), pytest.raises(SolveError) as e:
+        ocp.solve(plans[0])
+    assert e.value.status == STOPPED and seen == list(starts[:2]), (e.value, seen)
 
 
 # ------------------------------------------------------------ structure cache

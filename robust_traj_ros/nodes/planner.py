@@ -109,7 +109,7 @@ from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.plan_file import load_plan_for
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
 from robust_traj_ros.core.ocp.settings import METHODS, OCPSettings
-from robust_traj_ros.core.ocp.solve import SolveError, stoppable
+from robust_traj_ros.core.ocp.solve import STOPPED, SolveError, stoppable
 from robust_traj_ros.core.problem import Problem, load_problem
 from robust_traj_ros.nodes.runner import run_node
 from robust_traj_ros.ros import conversions, topics
@@ -415,9 +415,12 @@ class PlannerNode(Node):
             self._handle_result(*res)
 
     def _handle_result(self, req, outcome, wall: float, superseded: Optional[str]) -> None:
-        if isinstance(outcome, SolveError) and superseded is not None and \
-                outcome.status == "User_Requested_Stop":
-            self.get_logger().info(f"case {req.case} solve ({req.reason}) stopped after "
+        if superseded is not None and (not isinstance(outcome, SolveError) or
+                                       outcome.status == STOPPED):
+            # solved for parameters that no longer hold: the next solve's plan is the one
+            what = ("stopped" if isinstance(outcome, SolveError) else
+                    "finished before it could stop; not published")
+            self.get_logger().info(f"case {req.case} solve ({req.reason}) {what} after "
                                    f"{wall:.2f} s: superseded ({superseded})")
             with self._lock:
                 self._in_flight -= 1

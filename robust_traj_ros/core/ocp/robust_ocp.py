@@ -48,6 +48,7 @@ from robust_traj_ros.core.ocp.nlp import NLPBuilder, RowScales, declare_variable
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
+    STOPPED,
     WARM_START_OPTIONS,
     SolveError,
     ipopt_derivatives,
@@ -375,7 +376,8 @@ class RobustOCP:
 
         The plan's ``stats`` carry the winning ``start`` and every start's tf, cost,
         status and iterations (``starts``); ``solve_time_s`` is the time of all of them.
-        Raise the first :class:`SolveError` if no start succeeds.
+        Raise the first :class:`SolveError` if no start succeeds, and at once the one of a
+        start that :func:`~.solve.stoppable` stopped.
         """
         tried, best, first_error, wall = {}, None, None, 0.0
         if guess is None and ("guess" in starts or "continuation" in starts):
@@ -384,6 +386,8 @@ class RobustOCP:
             try:
                 plan = self._solve_start(name, guess)
             except SolveError as e:
+                if e.status == STOPPED:      # stoppable: no plan from the starts so far
+                    raise
                 first_error = first_error or e
                 wall += e.solve_time_s
                 tried[name] = {"status": e.status, "iterations": e.iterations}

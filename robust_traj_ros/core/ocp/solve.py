@@ -26,6 +26,8 @@ from robust_traj_ros.core.ocp.plan import Plan, SolverStats
 from robust_traj_ros.core.ocp.transcription import Transcription
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: IPOPT's status of a solve ended by :func:`stoppable`
+STOPPED = "User_Requested_Stop"
 
 #: IPOPT options of the warm re-solve (:meth:`RobustOCP.resolve`): start from the
 #: previous primal-dual solution, with a small barrier parameter and bound push
@@ -134,8 +136,9 @@ _STOP = threading.local()
 def stoppable(event: threading.Event):
     """Within the block, every IPOPT solve of this thread ends at its next iteration once
     ``event`` is set (another thread sets it), raising :class:`SolveError` with status
-    ``User_Requested_Stop``. The planner node's end uses it: a running solve need not
-    finish before the node can go."""
+    :data:`STOPPED`; a solve of several starts (:meth:`RobustOCP.solve_from_starts`)
+    raises it too, even after a start succeeded. The planner node's end uses it: a running
+    solve need not finish before the node can go."""
     before = getattr(_STOP, "event", None)
     _STOP.event = event
     try:
