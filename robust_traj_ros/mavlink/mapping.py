@@ -266,7 +266,7 @@ def quaternion_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
     v = [float(c) for c in q]
     if len(v) != 4 or not all(math.isfinite(c) for c in v):
         raise ValueError(f'quaternion: expected 4 finite values, got {q!r}')
-    nrm = math.sqrt(sum(c * c for c in v))
+    nrm = math.hypot(*v)                  # (scaled: no overflow before the result's)
     if abs(nrm - 1.0) > 1e-3:
         raise ValueError(f'quaternion: norm {nrm:.6g} is not 1 (within 1e-3)')
     w, x, y, z = (c / nrm for c in v)

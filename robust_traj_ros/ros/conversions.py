@@ -56,6 +56,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from robust_traj_ros.core.ocp.plan import Plan, PlanFileError, SolverStats
+from robust_traj_ros.mavlink import mapping as frames
 from robust_traj_ros.ros.topics import BASE_FRAME, MANOEUVRE_FRAME, MAP_FRAME, VARIANCE_SUFFIX
 
 #: ``meta/method`` codes of the two transcriptions.
@@ -459,25 +460,21 @@ def trajectory_to_plan(msg, frame_id: Optional[str] = MANOEUVRE_FRAME) -> tuple[
 
 # =============================================================== path
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> Quaternion:
-    """ZYX Euler angles -> ``geometry_msgs/Quaternion`` (q = Rz(yaw) Ry(pitch) Rx(roll))."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return Quaternion(w=cr * cp * cy + sr * sp * sy, x=sr * cp * cy - cr * sp * sy,
-                      y=cr * sp * cy + sr * cp * sy, z=cr * cp * sy - sr * sp * cy)
+    """ZYX Euler angles -> ``geometry_msgs/Quaternion`` (q = Rz(yaw) Ry(pitch) Rx(roll);
+    the rotation of :func:`~robust_traj_ros.mavlink.mapping.euler_to_quaternion`)."""
+    w, x, y, z = frames.euler_to_quaternion(roll, pitch, yaw)
+    return Quaternion(w=w, x=x, y=y, z=z)
 
 
 def quaternion_to_euler(q) -> tuple[float, float, float]:
-    """``geometry_msgs/Quaternion`` -> (roll, pitch, yaw), ZYX; rejects non-unit quaternions."""
+    """``geometry_msgs/Quaternion`` -> (roll, pitch, yaw), ZYX
+    (:func:`~robust_traj_ros.mavlink.mapping.quaternion_to_euler`); rejects non-finite and
+    non-unit quaternions (norm not within 1e-3 of 1) with a :class:`MessageError`."""
     v = _finite_vector([q.w, q.x, q.y, q.z], 4, 'orientation')
-    n = float(np.linalg.norm(v))
-    if abs(n - 1.0) > 1e-3:
-        raise MessageError(f'orientation: quaternion norm {n:.6g} is not 1 (within 1e-3)')
-    w, x, y, z = v / n
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+    try:
+        return frames.quaternion_to_euler(v)
+    except ValueError as e:
+        raise MessageError(f'orientation: {e}') from None
 
 
 def _orientation(chi: float, gamma: float, mu: float = 0.0) -> Quaternion:
