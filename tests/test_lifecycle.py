@@ -550,25 +550,36 @@ def test_a_teardown_that_hangs_is_cut_short(hold_gil):
 
 
 
-def body_planner_destroyed_in_a_solve():
-    import rclpy
-
+def _watch_ipopt():
+    """Wrap the OCP's IPOPT call: the event is set when a case-3 call starts, the list gets
+    [case, status] of every call as it ends."""
     from robust_traj_ros.core.ocp import robust_ocp
-    from robust_traj_ros.nodes.planner import PlannerNode
 
     entered, calls = threading.Event(), []
     real = robust_ocp.run_ipopt
 
-    def run_ipopt(solver, args, lock, case):       # marks the case-3 IPOPT call
+    def run_ipopt(solver, args, lock, case):
         if int(case) == 3:
             entered.set()
         try:
-            return real(solver, args, lock, case)
+            sol = real(solver, args, lock, case)
+            calls.append([int(case), sol.stats.status])
+            return sol
         except Exception as e:
             calls.append([int(case), getattr(e, 'status', repr(e))])
             raise
 
     robust_ocp.run_ipopt = run_ipopt
+    return entered, calls
+
+
+def body_planner_destroyed_in_a_solve():
+    import rclpy
+
+    from robust_traj_ros.core.ocp.solve import SUCCESS
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    entered, calls = _watch_ipopt()
     rclpy.init()
     node = PlannerNode()                            # the flown case 3, N = 100: solves at once
     assert entered.wait(120.0), 'the case-3 solve never started'
@@ -577,8 +588,8 @@ def body_planner_destroyed_in_a_solve():
     node.destroy_node()
     dt = time.monotonic() - t0
     rclpy.try_shutdown()
-    return {'destroy_s': dt, 'worker_alive': node._worker.is_alive(), 'failed': calls,
-            'plan': node.plan is not None}
+    return {'destroy_s': dt, 'worker_alive': node._worker.is_alive(),
+            'failed': [c for c in calls if c[1] not in SUCCESS], 'plan': node.plan is not None}
 
 
 def test_a_planner_destroyed_in_a_solve_stops_it():
@@ -596,24 +607,9 @@ def body_planner_superseded_in_a_solve():
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from robust_traj_ros.core.ocp import robust_ocp
     from robust_traj_ros.nodes.planner import PlannerNode
 
-    entered, calls = threading.Event(), []
-    real = robust_ocp.run_ipopt
-
-    def run_ipopt(solver, args, lock, case):
-        if int(case) == 3:
-            entered.set()
-        try:
-            sol = real(solver, args, lock, case)
-            calls.append([int(case), sol.stats.status])
-            return sol
-        except Exception as e:
-            calls.append([int(case), getattr(e, 'status', repr(e))])
-            raise
-
-    robust_ocp.run_ipopt = run_ipopt
+    entered, calls = _watch_ipopt()
     rclpy.init()
     node = PlannerNode()                  # the flown case 3, N = 100, solving at once
     ex = SingleThreadedExecutor()

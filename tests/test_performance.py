@@ -19,6 +19,7 @@ from robust_traj_ros.core.ocp.solve import (
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
+    ipopt_derivatives,
     ipopt_options,
     stoppable,
 )
@@ -64,7 +65,7 @@ def test_the_warm_solver_takes_the_cold_ones_derivatives(problem):
     warm = sh.warm(WARM_START_OPTIONS)
     for name, key in (("nlp_grad_f", "grad_f"), ("nlp_jac_g", "jac_g"),
                       ("nlp_hess_l", "hess_lag")):
-        assert hash(sh.solver.get_function(name)) == hash(sh.derivatives[key]) == \
+        assert hash(sh.solver.get_function(name)) == hash(sh.instance_options[key]) == \
             hash(warm.get_function(name)), name                  # one function, not a copy
 
 
@@ -76,10 +77,10 @@ def test_the_stop_check_leaves_the_iterates_bit_for_bit(problem, small):
     st, plans = small
     ocp = RobustOCP(problem.model, st, 3)
     b, sh = ocp._built, ocp._built.shared
-    assert "iteration_callback" in sh.stop
+    assert "iteration_callback" in sh.instance_options
     args = dict(x0=ocp._start(plans[0]), lbx=b.lbz, ubx=b.ubz, lbg=b.lbg, ubg=b.ubg,
                 p=b.params)
-    plain = ca.nlpsol("plain", "ipopt", sh.nlp, dict(sh.opts, **sh.derivatives))
+    plain = ca.nlpsol("plain", "ipopt", sh.nlp, dict(sh.opts, **ipopt_derivatives(sh.nlp)))
     a, c = sh.solver(**args), plain(**args)
     assert sh.solver.stats()["iter_count"] == plain.stats()["iter_count"]
     assert sh.solver.stats()["return_status"] == "Solve_Succeeded"

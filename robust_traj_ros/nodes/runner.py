@@ -83,7 +83,6 @@ class _Signals:
         self.name = name
         self.received: Optional[int] = None
         self._saved = {}
-        self._watchdog: Optional[threading.Timer] = None
         for sig in SIGNAL_EXIT_STATUS:
             try:
                 self._saved[sig] = signal.signal(sig, self._handle)
@@ -93,19 +92,22 @@ class _Signals:
     def _handle(self, signum, frame) -> None:
         if self.received is None:
             self.received = signum
-            self._watchdog = threading.Timer(TEARDOWN_S, self._cut_short)
-            self._watchdog.daemon = True
-            self._watchdog.start()
+            watchdog = threading.Timer(TEARDOWN_S, self._cut_short)
+            watchdog.daemon = True
+            watchdog.start()
             faulthandler.dump_traceback_later(LAST_RESORT_S, exit=True)
+
+    def status(self) -> int:
+        """The exit status after the signal received (128 + its number if unlisted)."""
+        return SIGNAL_EXIT_STATUS.get(self.received, 128 + int(self.received))
 
     def _cut_short(self) -> None:
         """The teardown overran :data:`TEARDOWN_S`: say so, show where it is, exit."""
-        sig = signal.Signals(self.received)
-        status = SIGNAL_EXIT_STATUS.get(sig, 128 + int(sig))
+        status = self.status()
         # straight to fd 2: the logger may be what is stuck
         os.write(2, (f"[FATAL] [{self.name}]: teardown did not finish {TEARDOWN_S:g} s after "
-                     f"{sig.name}; exiting with status {status}. Where each thread "
-                     f"was:\n").encode())
+                     f"{signal.Signals(self.received).name}; exiting with status {status}. "
+                     f"Where each thread was:\n").encode())
         faulthandler.dump_traceback(all_threads=True)
         os._exit(status)
 
@@ -179,7 +181,7 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
         rclpy.try_shutdown()
         signals.restore()
     if signals.received is not None:
-        return SIGNAL_EXIT_STATUS.get(signals.received, 128 + int(signals.received))
+        return signals.status()
     return 0
 
 

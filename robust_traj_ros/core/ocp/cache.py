@@ -35,12 +35,11 @@ class SharedSolver:
     gidx: np.ndarray    # row -> entry of the row-scale table (nlp.RowScales)
     terms: ca.Function  # (z, params) -> (mayer, sensitivity, gain regularization)
     opts: dict
-    #: the derivative functions of :attr:`nlp` that every IPOPT instance of it takes
-    #: (:func:`~robust_traj_ros.core.ocp.solve.ipopt_derivatives`)
-    derivatives: dict = field(default_factory=dict)
-    #: the iteration callback of :func:`~robust_traj_ros.core.ocp.solve.stoppable`, which
-    #: every IPOPT instance of :attr:`nlp` takes too (kept here: it must outlive them)
-    stop: dict = field(default_factory=dict)
+    #: the options every IPOPT instance of :attr:`nlp` takes beside :attr:`opts`: its
+    #: derivative functions and the stop check
+    #: (:func:`~robust_traj_ros.core.ocp.solve.instance_options`; kept here: the
+    #: callback must outlive the instances)
+    instance_options: dict = field(default_factory=dict)
     name: str = "robust_ocp"
     warm_solver: Optional[ca.Function] = None
     #: one IPOPT instance per structure: one solve at a time
@@ -54,7 +53,7 @@ class SharedSolver:
             for key, val in warm_options.items():
                 opts[f"ipopt.{key}"] = val
             solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp,
-                               dict(opts, **self.derivatives, **self.stop))
+                               dict(opts, **self.instance_options))
             with CACHE.lock:
                 if self.warm_solver is None:
                     self.warm_solver = solver

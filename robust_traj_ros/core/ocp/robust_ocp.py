@@ -51,11 +51,10 @@ from robust_traj_ros.core.ocp.solve import (
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
-    ipopt_derivatives,
+    instance_options,
     ipopt_options,
     make_plan,
     run_ipopt,
-    stop_check,
 )
 from robust_traj_ros.core.ocp.transcription import (
     HermiteSimpson,
@@ -239,12 +238,10 @@ class RobustOCP:
         if shared is None:
             graph = NLPBuilder(pb, tr, V, len(deltas)).build()
             name = f"robust_ocp_case{int(pb.case)}"
-            derivatives = ipopt_derivatives(graph.nlp)     # once for the cold and warm
-            stop = stop_check(graph.nlp)
+            shared_opts = instance_options(graph.nlp)     # once for the cold and warm
             shared = CACHE.put(key, SharedSolver(
-                graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp,
-                                     dict(opts, **derivatives, **stop)),
-                graph.lbg, graph.ubg, graph.gidx, graph.terms, opts, derivatives, stop, name))
+                graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp, dict(opts, **shared_opts)),
+                graph.lbg, graph.ubg, graph.gidx, graph.terms, opts, shared_opts, name))
         gscale = RowScales.table(pb.scales())[shared.gidx]
         params = np.concatenate([pb.model.p0, deltas.ravel(), zscale, gscale])
         return _Built(shared, V, lbz, ubz, zscale, shared.lo / gscale, shared.hi / gscale,

@@ -148,11 +148,18 @@ def stoppable(event: threading.Event):
 
 
 def stop_check(nlp: dict) -> dict:
-    """The nlpsol options that let :func:`stoppable` end a solve of ``nlp``; every IPOPT
-    instance of the NLP takes them (the callback object must outlive its solvers: the
-    shared entry of the build cache keeps the dict)."""
+    """The nlpsol options that let :func:`stoppable` end a solve of ``nlp`` (the callback
+    object must outlive its solvers)."""
     return {"iteration_callback": _StopCheck(nlp["x"].numel(), nlp["g"].numel(),
                                              nlp["p"].numel())}
+
+
+def instance_options(nlp: dict) -> dict:
+    """The nlpsol options every IPOPT instance of ``nlp`` takes, cold or warm: its
+    derivative functions (:func:`ipopt_derivatives`) and the stop check
+    (:func:`stop_check`). Made once per NLP; the shared entry of the build cache keeps
+    them."""
+    return {**ipopt_derivatives(nlp), **stop_check(nlp)}
 
 
 def _per_case(key: str):
