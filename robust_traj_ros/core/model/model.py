@@ -231,6 +231,18 @@ class Model:
             [fx, ca.jacobian(fx, x), ca.jacobian(fx, u), ca.jacobian(fx, p)],
             ["x", "u", "p"], ["f", "f_x", "f_u", "f_p"])
 
+    def derivatives_along(self, X, U, p) -> tuple[np.ndarray, ...]:
+        """(f, f_x, f_u, f_p) at the points (X[k], U[k]) at p, stacked: (n, nx), (n, nx,
+        nx), (n, nx, nu), (n, nx, np); one mapped call of :meth:`derivatives` (the same
+        numbers as one call per point, bit for bit)."""
+        X, U = np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(U, float))
+        n, nx = len(X), self.nx
+        out = self.derivatives().map(n)(X.T, U.T, np.tile(np.ravel(p), (n, 1)).T)
+        f, fx, fu, fp = (np.array(v) for v in out)
+        return (f.T, fx.reshape(nx, n, nx).transpose(1, 0, 2),
+                fu.reshape(nx, n, self.nu).transpose(1, 0, 2),
+                fp.reshape(nx, n, self.np).transpose(1, 0, 2))
+
     def with_initial_state(self, x0: Sequence[float]) -> "Model":
         """Same model with every initial state fixed to ``x0``, e.g. to re-plan the rest of
         a flight from the current state. A perturbed flight may already be outside a state

@@ -45,7 +45,8 @@ plan (:attr:`Plan.certificate`, its JSON form, saved with the plan file).
 from __future__ import annotations
 
 import itertools
-import weakref
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional
 
@@ -78,7 +79,27 @@ def corners(model: Model) -> np.ndarray:
     return np.array([np.array(c) - model.p0 for c in pts])
 
 
-_FN_CACHE: "weakref.WeakKeyDictionary[Model, dict]" = weakref.WeakKeyDictionary()
+#: the integrator functions by the dynamics they integrate (the serialized f: a re-plan's
+#: model, rebuilt for its initial state or parameters, has the same f) and their shape;
+#: the oldest are dropped beyond :data:`_FN_CACHE_SIZE`
+_FN_CACHE: "OrderedDict[tuple, ca.Function]" = OrderedDict()
+_FN_CACHE_SIZE = 32
+
+
+_FN_LOCK = threading.Lock()
+
+
+def _cached(model: Model, key: tuple, make) -> ca.Function:
+    key = (model.f.serialize(), *key)
+    with _FN_LOCK:
+        fn = _FN_CACHE.get(key)
+    if fn is None:
+        fn = make()                       # (outside the lock: two threads may both make it)
+        with _FN_LOCK:
+            _FN_CACHE[key] = fn
+            while len(_FN_CACHE) > _FN_CACHE_SIZE:
+                _FN_CACHE.popitem(last=False)
+    return fn
 
 
 def _step_function(model: Model, law: str, n_corners: int) -> ca.Function:
@@ -88,10 +109,10 @@ def _step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     corner offsets (row-major). The sensitivity part is linear, with the Jacobians at the
     plan's interpolants; the state parts fly the law (unsaturated) at p0 and p0 + d.
     """
-    cache = _FN_CACHE.setdefault(model, {})
-    key = (law, n_corners)
-    if key in cache:
-        return cache[key]
+    return _cached(model, (law, n_corners), lambda: _make_step_function(model, law, n_corners))
+
+
+def _make_step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     nx, nu, npar = model.nx, model.nu, model.np
     nref = _nref(model, law)
     derivs = model.derivatives()
@@ -134,10 +155,15 @@ def _step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     k2 = rhs(1, z + dt / 2 * k1)
     k3 = rhs(1, z + dt / 2 * k2)
     k4 = rhs(2, z + dt * k3)
-    fn = ca.Function("certificate_rk4", [z, refs, dt, p0, D],
-                     [z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
-    cache[key] = fn
-    return fn
+    return ca.Function("certificate_rk4", [z, refs, dt, p0, D],
+                       [z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
+def _accumulated(model: Model, law: str, n_corners: int, steps: int) -> ca.Function:
+    """:func:`_step_function` accumulated over ``steps`` steps (``mapaccum``, made once per
+    model, law and length: 15 ms each time at N = 100 otherwise)."""
+    return _cached(model, (law, n_corners, steps), lambda: _step_function(
+        model, law, n_corners).mapaccum("certificate", steps))
 
 
 def _nref(model: Model, law: str) -> int:
@@ -192,7 +218,6 @@ def integrate(plan: Plan, model: Model, substeps: int = 20,
     if law != "open_loop" and plan.K is None:
         raise ValueError(f"certificate: law {law!r} needs the gains of the plan")
     D = corners(model)
-    fn = _step_function(model, law, len(D))
     tt = _substep_times(plan, substeps)                  # 2 n + 1 points
     R = _refs(plan, law, tt)
     refs = np.hstack([R[0:-1:2], R[1::2], R[2::2]]).T    # (3 nref, n)
@@ -200,7 +225,7 @@ def integrate(plan: Plan, model: Model, substeps: int = 20,
     dts = np.diff(t)
     nx, npar = model.nx, model.np
     z0 = np.concatenate([np.zeros(nx * npar), np.tile(plan.x[0], 1 + len(D))])
-    run = fn.mapaccum("certificate", len(dts))
+    run = _accumulated(model, law, len(D), len(dts))
     zs = np.array(run(z0, refs, dts[None, :], plan.p0, D.ravel()))
     Z = np.hstack([z0[:, None], zs]).T                   # (T, nz)
     nS = nx * npar

@@ -492,9 +492,10 @@ class RobustProblem:
 
     # ----------------------------------------------------------- numeric pieces
     @staticmethod
-    def rates(derivs: ca.Function, x, u, p, S=None, K=None, G=None):
-        """Numeric (f, Sdot) at one point, as :meth:`rhs` (Sdot None without S)."""
-        f, fx, fu, fp = (np.array(v) for v in derivs(x, u, p))
+    def rates(d: tuple, S=None, K=None, G=None):
+        """Numeric (f, Sdot) at one point, as :meth:`rhs` (Sdot None without S), from the
+        model's derivatives there, d = (f, f_x, f_u, f_p) (:meth:`Model.derivatives_along`)."""
+        f, fx, fu, fp = (np.asarray(v) for v in d)
         if S is None:
             return f.ravel(), None
         if G is not None:

@@ -103,12 +103,8 @@ def discrete_sensitivity(model: Model, t, X, U, K: Optional[np.ndarray] = None) 
     with A = f_x (+ f_u K). Used for initial guesses and to show case 0's open-loop
     sensitivity, which case 0 does not compute.
     """
-    derivs = model.derivatives()
-    A, Fp = [], []
-    for k in range(len(t)):
-        _, fx, fu, fp = (np.array(v) for v in derivs(X[k], U[k], model.p0))
-        A.append(fx + (fu @ K[k] if K is not None else 0))
-        Fp.append(fp)
+    _, FX, FU, Fp = model.derivatives_along(X, U, model.p0)
+    A = [FX[k] + (FU[k] @ K[k] if K is not None else 0) for k in range(len(t))]
     S = np.zeros((len(t), model.nx, model.np))
     eye = np.eye(model.nx)
     for k in range(len(t) - 1):

@@ -327,11 +327,11 @@ def make_plan(problem: RobustProblem, transcription: Transcription, vals: dict,
     m, N = problem.model, problem.N
     tf = float(vals["tf"][0])
     X, U, S = vals["x"], vals["u"], vals.get("S")
-    derivs = m.derivatives()
+    d = m.derivatives_along(X, U, m.p0)
     xdot = np.zeros_like(X)
     Sdot = None if S is None else np.zeros_like(S)
     for k in range(N + 1):
-        f, Sd = problem.rates(derivs, X[k], U[k], m.p0, None if S is None else S[k],
+        f, Sd = problem.rates([v[k] for v in d], None if S is None else S[k],
                               None if K is None else K[k])
         xdot[k] = f
         if S is not None:

@@ -152,7 +152,7 @@ class HermiteSimpson(Transcription):
                "xdot_mid": np.array([np.array(m.f(Xm[k], Um[k], m.p0)).ravel()
                                      for k in range(N)])}
         if "S_mid" in vals:
-            derivs = m.derivatives()
+            d = m.derivatives_along(Xm, Um, m.p0)
             Sm = vals["S_mid"]
             Km = 0.5 * (K[:-1] + K[1:]) if K is not None else None
             Gm = None
@@ -161,8 +161,7 @@ class HermiteSimpson(Transcription):
                 Gm = 0.5 * (G[:-1] + G[1:])
             out["S_mid"] = Sm
             out["Sdot_mid"] = np.array([
-                problem.rates(derivs, Xm[k], Um[k], m.p0, Sm[k],
-                              None if Km is None else Km[k],
+                problem.rates([v[k] for v in d], Sm[k], None if Km is None else Km[k],
                               None if Gm is None else Gm[k])[1] for k in range(N)])
         return out
 
