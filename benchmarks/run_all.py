@@ -3,8 +3,8 @@
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/run_all.py [--repeats 3]
         [--nodes 50 100 200 400]
-        [--sections solves flight np weights levers gain_hold replan replan_fixed_gains
-                    control e2e rockit]
+        [--sections solves flight np weights levers gain_hold replan replan_flight
+                    replan_fixed_gains control e2e rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -25,6 +25,9 @@ Sections:
   deviations of the validation simulations, ``core.validation``);
 * ``replan``: case 3 re-solved after the CD0 estimate or the initial state changed,
   warm (primal-dual, :meth:`RobustOCP.resolve`) and cold, and core.replan.replan_remaining;
+* ``replan_flight``: the estimate-driven re-plan of the flown case 3 mid-climb by
+  ``replan_remaining``'s two methods (``zero_order``, the default, and ``full``), and the
+  stress loop flown with each and without a re-plan (worst deviations, re-plan solve times);
 * ``replan_fixed_gains`` (not in the default list): the flown case 3's warm re-plan with its
   gains held at the previous plan's, against the full warm re-plan (a lever not kept);
 * ``control``: the control law (:func:`~robust_traj_ros.core.control.law.command`) and
@@ -341,12 +344,15 @@ def section_replan(problem, repeats, out, N=100):
     sim = simulate(plan3, m, np.array([[0.0165]]))
     k = int(np.argmin(np.abs(sim.t - 3.0)))
     fst = problem.ocp.with_(nodes=N)
-    for label, clear in (("replan_remaining (new structure: build + solve)", True),
-                         ("replan_remaining (structure cached)", False)):
+    for label, clear, method in (
+            ("replan_remaining full (new structure: build + solve)", True, "full"),
+            ("replan_remaining full (structure cached)", False, "full"),
+            ("replan_remaining zero_order (new structure)", True, "zero_order"),
+            ("replan_remaining zero_order (structure cached)", False, "zero_order")):
         if clear:
             clear_build_cache()
         new, w, c = timed(lambda: replan_remaining(m, fst, 3, plan3, 3.0, sim.x[0, k],
-                                                   [0.0165], [0.0005]))
+                                                   [0.0165], [0.0005], method=method))
         r = {"label": label, "N": new.N, "warm_iterations": new.stats.iterations,
              "warm_solve_s": new.stats.solve_time_s, "total_s": w, "cpu_s": c, "load": load()}
         rows.append(r)
@@ -354,6 +360,65 @@ def section_replan(problem, repeats, out, N=100):
               f" s, total {w:.3f} s (N = {new.N}) load {r['load']}", flush=True)
     out["replan"] = rows
 
+
+
+def section_replan_flight(problem, repeats, out):
+    """The estimate-driven re-plan of the flown case 3 (flight formulation, N = 100):
+    ``replan_remaining``'s two methods mid-climb (t = 4 s, from the plan's state and
+    control there, CD0 estimate 0.0165 or 0.0185 +- 0.0005), medians of ``repeats``
+    after one call that builds; then the stress loop (five seeds, both ends of P,
+    latency 0.1 s) flown without a re-plan and with each method: worst deviations and the
+    re-plans' solve times."""
+    from robust_traj_ros.apps.stress import run_stress  # noqa: PLC0415 (this section only)
+    from robust_traj_ros.core.ocp.replan import METHODS, replan_remaining  # noqa: PLC0415
+
+    m, st = problem.model, problem.flight_ocp
+    plan = RobustOCP(m, st, 3).solve()
+    t_now = 4.0
+    x_now, u_now = plan.state(t_now), plan.control(t_now)
+    rows = []
+    for estimate in (0.0165, 0.0185):
+        for method in METHODS:
+            def once():
+                return replan_remaining(m, st, 3, plan, t_now, x_now, [estimate], [0.0005],
+                                        u_now=u_now, method=method)
+            _, first, _ = timed(once)               # builds the method's NLP (cached after)
+            runs = [timed(once) for _ in range(repeats)]
+            new = runs[-1][0]
+            r = {"estimate": estimate, "method": new.config["replan"]["method"],
+                 "requested": method, "first_call_s": first,
+                 "solve_s": med([p.stats.solve_time_s for p, _, _ in runs]),
+                 "total_s": med([w for _, w, _ in runs]), "cpu_s": med([c for _, _, c in runs]),
+                 "iterations": new.stats.iterations, "tf_remaining": new.tf,
+                 "cost": new.cost["total"], "sensitivity_cost": new.cost["sensitivity"],
+                 "zero_order": new.config.get("zero_order"), "load": load()}
+            rows.append(r)
+            print(f"replan_flight CD0 {estimate} {method:10s} {r['iterations']:3d} it solve "
+                  f"{r['solve_s']:.3f} s total {r['total_s']:.3f} s (first {first:.2f} s) "
+                  f"tf {new.tf:.4f} sens {r['sensitivity_cost']:.2e} load {r['load']}",
+                  flush=True)
+    flights = []
+    for method in (None, *METHODS):
+        t0 = time.perf_counter()
+        res = run_stress(problem, seeds=range(5), plans={"3": plan}, replan=method is not None,
+                         replan_latency=0.1, replan_method=method or "zero_order",
+                         progress=lambda *a, **k: None)["cases"]["3"]
+        events = [e for run in res["per_run"] for e in run["replans"]]
+        f = {"replan": method or "none", "x_dev_max_m": res["x_dev_max_m"],
+             "h_dev_max_m": res["h_dev_max_m"], "h_tf_m": res["terminal_error"]["h"],
+             "V_tf_m_s": res["terminal_error"]["V"],
+             "replan_methods": sorted({e.get("method", "") for e in events}),
+             "replan_solve_s": med([e["solve_time_s"] for e in events if "solve_time_s" in e]),
+             "replan_solve_max_s": max((e["solve_time_s"] for e in events
+                                        if "solve_time_s" in e), default=float("nan")),
+             "wall_s": time.perf_counter() - t0, "load": load()}
+        flights.append(f)
+        print(f"replan_flight stress {f['replan']:10s} x {f['x_dev_max_m']:.3f} m h "
+              f"{f['h_dev_max_m']:.3f} m h(tf) {f['h_tf_m']:.3f} m V(tf) {f['V_tf_m_s']:.3f}"
+              f" | re-plan solve median {f['replan_solve_s']:.3f} s max "
+              f"{f['replan_solve_max_s']:.3f} s ({f['wall_s']:.0f} s) load {f['load']}",
+              flush=True)
+    out["replan_flight"] = {"N": plan.N, "t_now": t_now, "rows": rows, "flights": flights}
 
 
 def section_replan_fixed_gains(problem, repeats, out):
@@ -508,7 +573,7 @@ def main(argv=None) -> int:
     ap.add_argument("--nodes", type=int, nargs="+", default=[50, 100, 200, 400])
     ap.add_argument("--sections", nargs="+",
                     default=["solves", "flight", "np", "weights", "levers", "gain_hold",
-                             "replan", "control", "rockit"])
+                             "replan", "replan_flight", "control", "rockit"])
     ap.add_argument("--rockit-expanded-only", action="store_true",
                     help="skip rockit's default MX variant (its build takes minutes)")
     ap.add_argument("--lever-repeats", type=int, default=1,
@@ -536,6 +601,8 @@ def main(argv=None) -> int:
             section_gain_hold(problem, args.repeats, out)
         elif sec == "replan":
             section_replan(problem, args.repeats, out)
+        elif sec == "replan_flight":
+            section_replan_flight(problem, args.repeats, out)
         elif sec == "replan_fixed_gains":
             section_replan_fixed_gains(problem, args.repeats, out)
         elif sec == "control":

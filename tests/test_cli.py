@@ -123,6 +123,21 @@ def test_every_subcommand_is_registered_with_help_and_func():
         assert p.get_default('func') is cli.command_module(name).run, name  # its own handler
 
 
+def test_stress_replan_takes_an_optional_method():
+    parse = cli.build_parser(['stress']).parse_args
+    assert parse(['stress']).replan is None
+    assert parse(['stress', '--replan']).replan == 'zero_order'
+    assert parse(['stress', '--replan', '--json']).replan == 'zero_order'
+    assert parse(['stress', '--replan', 'full']).replan == 'full'
+    with pytest.raises(SystemExit):
+        parse(['stress', '--replan', 'fast'])
+    summary = {'problem': 'p', 'rate_hz': 50.0, 'seeds': [0], 'estimator': True,
+               'hold_compensation': True, 'replan': 'zero_order', 'noise_std': {},
+               'cases': {}}
+    assert 're-plan (zero_order) once the estimate converged' in stress.format_stress(
+        summary, ['CD0'])
+
+
 def test_every_app_with_register_is_in_the_table():
     """An app module that can register a subcommand is in cli.COMMANDS (none forgotten)."""
     mods = [m.name for m in pkgutil.iter_modules(apps.__path__)]

@@ -238,15 +238,18 @@ def test_resolve_without_a_previous_solve_is_solve(problem, small):
     same(a, plans[0])
 
 
-def test_replan_remaining_reuses_the_built_solver(problem, small):
-    """A re-plan of the remaining flight keeps N, so it has the original's structure and
-    hits the build cache (no new NLP), on a finer grid of the remaining time."""
+@pytest.mark.parametrize("method", ["full", "zero_order"])
+def test_replan_remaining_reuses_the_built_solver(problem, small, method):
+    """A re-plan of the remaining flight keeps N, so it has the structure of the original
+    (full) or of the original's zero-order NLP, and hits the build cache (no new NLP), on a
+    finer grid of the remaining time."""
     st, plans = small
-    RobustOCP(problem.model, st, 3)                        # the original, built
+    RobustOCP(problem.model, st, 3, zero_order=method == "zero_order")._built   # built
     keys = CACHE.keys()
     t_now = 3.0
     new = replan_remaining(problem.model, st, 3, plans[3], t_now, plans[3].state(t_now),
-                           [0.0165], [0.0005], u_now=plans[3].control(t_now))
+                           [0.0165], [0.0005], u_now=plans[3].control(t_now), method=method)
+    assert new.config["replan"]["method"] == method
     assert CACHE.keys() == keys
     assert len(new.t) == N + 1
     np.testing.assert_allclose(new.x[0], plans[3].state(t_now), atol=1e-9)

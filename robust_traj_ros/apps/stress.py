@@ -43,6 +43,7 @@ from robust_traj_ros.core.evaluation.metrics import run_metrics
 from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
+from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined
 from robust_traj_ros.core.problem import Problem
 
@@ -70,9 +71,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="feed the true parameter instead of the EKF estimate")
     p.add_argument("--no-hold-compensation", action="store_true",
                    help="take the reference at the sample instant (naive sample and hold)")
-    p.add_argument("--replan", action="store_true",
+    p.add_argument("--replan", nargs="?", const="zero_order", default=None,
+                   choices=REPLAN_METHODS, metavar="METHOD",
                    help="re-plan the rest of the flight once the parameter estimate has "
-                        "converged")
+                        "converged; METHOD zero_order (default: the gains held, the "
+                        "sensitivities propagated, the full re-solve if it fails) or full "
+                        "(gains and sensitivities optimized)")
     p.add_argument("--vehicle", choices=("point_mass", "jsbsim"), default="point_mass",
                    help="what flies: the point mass (default) or the 6-DOF JSBSim aircraft "
                         "(then at CD0 x 0.7, 1.0, 1.3, against the plan and the aircraft's "
@@ -93,7 +97,9 @@ def run(args) -> int:
         summary = run_stress_jsbsim(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                                     estimator=not args.no_estimator,
                                     hold_compensation=not args.no_hold_compensation,
-                                    replan=args.replan, aircraft=args.aircraft)
+                                    replan=args.replan is not None,
+                                    replan_method=args.replan or "zero_order",
+                                    aircraft=args.aircraft)
         if args.json:
             print_json(summary)
         else:
@@ -103,7 +109,9 @@ def run(args) -> int:
         raise ConfigError("--aircraft: only with --vehicle jsbsim")
     summary = run_stress(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                          estimator=not args.no_estimator,
-                         hold_compensation=not args.no_hold_compensation, replan=args.replan)
+                         hold_compensation=not args.no_hold_compensation,
+                         replan=args.replan is not None,
+                         replan_method=args.replan or "zero_order")
     if args.json:
         print_json({**summary, "cases": {k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
                                          for k, v in summary["cases"].items()}})
@@ -152,7 +160,7 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     m = problem.model
     out = {"problem": problem.name, "rate_hz": settings.rate_hz, "seeds": list(seeds),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           "replan": settings.replan,
+           "replan": settings.replan and settings.replan_method,
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
@@ -216,7 +224,8 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     out = {"problem": problem.name, "vehicle": "jsbsim", "aircraft": aircraft,
            "rate_hz": settings.rate_hz, "seeds": list(seeds), "scales": list(scales),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           "replan": settings.replan, "noise_std": settings.noise_std, "cases": {}}
+           "replan": settings.replan and settings.replan_method,
+           "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
         ocp = problem.flight_ocp if key in ("2", "3") else problem.ocp
@@ -235,7 +244,8 @@ def format_stress_jsbsim(summary: dict) -> str:
     head = (f"{'case':>10} {'CD0':>5} | {'x dev':>6} {'h dev':>6} | {'x nom':>6} {'h nom':>6} | "
             f"{'x pred':>6} {'h pred':>6} | {'x(tf)':>7} {'h(tf)':>7} | {'V(tf)':>6} "
             f"{'gam(tf)':>7} | {'CD0 err%':>8}")
-    replan = ", re-plan once the estimate converged" if summary.get("replan") else ""
+    replan = (f", re-plan ({summary['replan']}) once the estimate converged"
+              if summary.get("replan") else "")
     lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {summary['rate_hz']:g} Hz "
              f"sample and hold{' (reference mid-hold)' if summary['hold_compensation'] else ''}"
              f", noise {summary['noise_std']}, EKF in the loop: {summary['estimator']}{replan}; "
@@ -272,7 +282,8 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     """The stress table (one row per plan); ``parameter_names``: the model's uncertain
     parameters (``Model.parameter_names``; the estimate error is that of the first)."""
     names = ", ".join(parameter_names)
-    replan = ", re-plan once the estimate converged" if summary.get("replan") else ""
+    replan = (f", re-plan ({summary['replan']}) once the estimate converged"
+              if summary.get("replan") else "")
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
             f"{'V(tf)':>7} {'sat [s]':>7} {parameter_names[0] + ' err%':>8} {'diverged':>8} "
             f"{'certificate':>11}")

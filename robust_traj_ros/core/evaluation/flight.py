@@ -58,6 +58,7 @@ class LoopSettings:
     #                                        estimate has converged (other laws: ignored)
     replan_sigma: float = 0.1              # ... when sigma_est < this x P's half width
     replan_latency: float = 0.5            # s between the decision and the new plan flying
+    replan_method: str = "zero_order"      # replan_remaining's: "zero_order" | "full"
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":
@@ -371,10 +372,13 @@ class _Replan(LoopHooks):
             try:
                 u_go = command(plan, "predicted", t_go, p_est=p, lead=lead)
                 new = replan_remaining(model, self.ocp_settings, plan.case, plan, t_go, x_go,
-                                       p, np.sqrt(var), u_now=u_go)
+                                       p, np.sqrt(var), u_now=u_go,
+                                       method=st.replan_method)
                 self.pending = (t_go, new)
                 self.events.append({"t": t, "t_start": t_go, "status": new.stats.status,
                                     "tf_remaining": new.tf, "p0": new.p0.tolist(),
+                                    "iterations": new.stats.iterations,
+                                    "solve_time_s": new.stats.solve_time_s,
                                     **new.config.get("replan", {})})
             except SolveError as e:
                 self.events.append({"t": t, "status": e.status, "error": str(e)})

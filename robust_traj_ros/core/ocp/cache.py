@@ -42,8 +42,19 @@ class SharedSolver:
     instance_options: dict = field(default_factory=dict)
     name: str = "robust_ocp"
     warm_solver: Optional[ca.Function] = None
+    rows: Optional[ca.Function] = None
     #: one IPOPT instance per structure: one solve at a time
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def row_function(self) -> ca.Function:
+        """(z, params) -> the NLP's (scaled) constraint rows g (built on first use, kept)."""
+        if self.rows is None:
+            fn = ca.Function(f"{self.name}_rows", [self.nlp["x"], self.nlp["p"]],
+                             [self.nlp["g"]])
+            with CACHE.lock:
+                if self.rows is None:
+                    self.rows = fn
+        return self.rows
 
     def warm(self, warm_options: dict) -> ca.Function:
         """The IPOPT instance with ``warm_options`` added (built on first use, then kept

@@ -21,6 +21,12 @@ Constraint rows (:class:`NLPBuilder`, in this order):
    the states the controls act on directly
    (:func:`~robust_traj_ros.core.model.trim.trim_states`): the plan ends on a trim.
 
+The zero-order NLP (``frozen``, :meth:`~.robust_ocp.RobustOCP.solve_zero_order`) takes S
+and K as NLP parameters (:func:`declare_frozen`): it has no rows of the sensitivity ODE and
+no gain-rate rows (with K held, their limit is a bound on tf), and (14), (15) become
+numbers: the control bounds tightened by K S d (variable bounds) and the nominal rate rows
+tightened by the worst-case change of K S d over each interval (NLP parameters).
+
 Cost: the Mayer term (27) (or the given one) + the transcription's quadrature of the
 Lagrange term l(x, u, p0) (when given) and of sum_ij w_ij S_ij^2 (1), (29) + the
 terminal sensitivity penalty + rho int ||K||^2 dt (``gain_regularization``,
@@ -42,6 +48,7 @@ the nodes too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import casadi as ca
 import numpy as np
@@ -52,8 +59,10 @@ from robust_traj_ros.core.ocp.transcription import Point, Transcription
 from robust_traj_ros.core.ocp.variables import Variables, reshape_rows
 
 
-def declare_variables(problem: RobustProblem, transcription: Transcription) -> Variables:
-    """The decision variables with their bounds and scales (numbers only)."""
+def declare_variables(problem: RobustProblem, transcription: Transcription,
+                      frozen: bool = False) -> Variables:
+    """The decision variables with their bounds and scales (numbers only); ``frozen``:
+    without S and K, which the zero-order NLP takes as parameters (:func:`declare_frozen`)."""
     m, N, case = problem.model, problem.N, problem.case
     nx, nu, npar = m.nx, m.nu, m.np
     sc = problem.scales()
@@ -63,13 +72,36 @@ def declare_variables(problem: RobustProblem, transcription: Transcription) -> V
     V.add("u", (N + 1, nu), *problem.control_bounds(), sc.u)
     if transcription.has_midpoints:
         V.add("x_mid", (N, nx), np.tile(m.x_lb, (N, 1)), np.tile(m.x_ub, (N, 1)), sc.x)
-    if case.has_sensitivity:
+    if case.has_sensitivity and not frozen:
         V.add("S", (N + 1, nx, npar), *problem.sensitivity_bounds(), sc.S)
         if transcription.has_midpoints:
             V.add("S_mid", (N, nx, npar), -np.inf, np.inf, sc.S)
-    if case.has_gains:
+    if case.has_gains and not frozen:
         V.add("K", (problem.gain_blocks(), nu, nx), *problem.gain_bounds(), sc.K)
     return V
+
+
+def declare_frozen(problem: RobustProblem, transcription: Transcription) -> Variables:
+    """The blocks that the zero-order NLP takes as NLP parameters instead of variables
+    (physical values, unscaled): S (with ``S_mid``) and K, laid out as in
+    :func:`declare_variables`, and with (14), (15) the back-offs of the rate limits per
+    interval, max(0, max_d (G_{k+1} - G_k) d) above and max(0, -min_d ...) below for the
+    update gain G = K S (the rate rows of the updated controls folded into the nominal
+    ones; the control bounds of the updated controls are variable bounds,
+    :meth:`~.robust_ocp.RobustOCP.solve_zero_order`)."""
+    m, N, case = problem.model, problem.N, problem.case
+    F = Variables()
+    if case.has_sensitivity:
+        F.add("S", (N + 1, m.nx, m.np), -np.inf, np.inf, 1.0)
+        if transcription.has_midpoints:
+            F.add("S_mid", (N, m.nx, m.np), -np.inf, np.inf, 1.0)
+    if case.has_gains:
+        F.add("K", (problem.gain_blocks(), m.nu, m.nx), -np.inf, np.inf, 1.0)
+    if problem.has_update_constraints:
+        nr = problem.rate_limited().size
+        F.add("rate_backoff_hi", (N, nr), 0.0, np.inf, 1.0)
+        F.add("rate_backoff_lo", (N, nr), 0.0, np.inf, 1.0)
+    return F
 
 
 class RowScales:
@@ -114,7 +146,8 @@ class NLPGraph:
     """The NLP's expressions, its constraint bounds before row scaling, the row-scale
     index of each row, and the cost terms as a function (z, p) -> (Mayer, sensitivity,
     gain regularization[, Lagrange term when the problem has one]). Parameters p: [p0,
-    worst-case offsets (row-major), variable scales, row scales]."""
+    worst-case offsets (row-major), variable scales, row scales, the zero-order NLP's
+    frozen blocks (:func:`declare_frozen`; none otherwise)]."""
 
     nlp: dict
     lbg: np.ndarray
@@ -127,8 +160,11 @@ class NLPBuilder:
     """Builds the :class:`NLPGraph` of a problem, transcription and variable layout."""
 
     def __init__(self, problem: RobustProblem, transcription: Transcription,
-                 variables: Variables, n_deltas: int):
+                 variables: Variables, n_deltas: int, frozen: Optional[Variables] = None):
         self.problem, self.tr, self.V = problem, transcription, variables
+        #: the zero-order NLP's parameter blocks S, K (:func:`declare_frozen`), or None
+        self.F = frozen
+        self.Pf = ca.SX.sym("frozen", frozen.size) if frozen is not None else ca.SX(0, 1)
         m = problem.model
         self.nx, self.nu, self.npar = m.nx, m.nu, m.np
         self.R = RowScales(m.nx, m.nu, m.np)
@@ -156,7 +192,7 @@ class NLPBuilder:
         J, mayer, sens, reg, lag = self.cost(nodes, interior)
         gidx = np.concatenate(self.rows.scale)
         Pg = ca.SX.sym("gscale", len(gidx))
-        P = ca.vertcat(self.Pp, self.Pz, Pg)
+        P = ca.vertcat(self.Pp, self.Pz, Pg, self.Pf)
         nlp = {"x": self.z, "p": P, "f": J, "g": ca.vertcat(*self.rows.g) / Pg}
         outs = [mayer, sens, reg] + ([lag] if self.problem.lagrange is not None else [])
         terms = ca.Function("terms", [self.z, P], outs)
@@ -165,7 +201,9 @@ class NLPBuilder:
 
     # ------------------------------------------------------------------ points
     def _row(self, name: str, k: int, width: int) -> ca.SX:
-        return self.V.block(self.zp, name)[k * width:(k + 1) * width]
+        frozen = self.F is not None and name in self.F.slices
+        block = self.F.block(self.Pf, name) if frozen else self.V.block(self.zp, name)
+        return block[k * width:(k + 1) * width]
 
     def _S(self, name: str, k: int) -> ca.SX:
         return reshape_rows(self._row(name, k, self.nx * self.npar), self.nx, self.npar)
@@ -204,28 +242,33 @@ class NLPBuilder:
             a, b, mids = nodes[k], nodes[k + 1], interior[k]
             for e in self.tr.defects(h, a.x, b.x, a.f, b.f, [(p.x, p.f) for p in mids]):
                 rows.add(e, 0, 0, R.x)
-            if a.S is not None:
+            if a.S is not None and self.F is None:    # (frozen S: a parameter)
                 for e in self.tr.defects(h, a.S, b.S, a.Sdot, b.Sdot,
                                          [(p.S, p.Sdot) for p in mids]):
                     rows.add(e, 0, 0, R.S)
-            self.rate_limit(b.u - a.u)
+            self.rate_limit(b.u - a.u, k)
 
-    def rate_limit(self, du: ca.SX) -> None:
+    def rate_limit(self, du: ca.SX, k: Optional[int] = None) -> None:
         """h r_lb <= du <= h r_ub for the rate-limited controls (two one-sided rows,
-        linear for a fixed tf)."""
+        linear for a fixed tf); in the zero-order NLP the nominal rows of interval ``k``
+        carry the worst-case back-offs (:func:`declare_frozen`)."""
         if not self.ridx.size:
             return
         m, ridx = self.problem.model, self.ridx
         dv = du[ridx.tolist()]
-        self.rows.add(dv - self.h * ca.DM(m.rate_ub[ridx]), -np.inf, 0, self.R.u[ridx])
-        self.rows.add(dv - self.h * ca.DM(m.rate_lb[ridx]), 0, np.inf, self.R.u[ridx])
+        hi = lo = 0
+        if k is not None and self.F is not None and "rate_backoff_hi" in self.F.slices:
+            hi = self._row("rate_backoff_hi", k, ridx.size)
+            lo = self._row("rate_backoff_lo", k, ridx.size)
+        self.rows.add(dv - self.h * ca.DM(m.rate_ub[ridx]) + hi, -np.inf, 0, self.R.u[ridx])
+        self.rows.add(dv - self.h * ca.DM(m.rate_lb[ridx]) - lo, 0, np.inf, self.R.u[ridx])
 
     def gain_rate_limits(self, nodes: list[Point]) -> None:
         """|K_{k+1} - K_k| <= kdot_max h element-wise (real actuators cannot follow gains
         that switch between their bounds from node to node); none inside a gain block."""
         pb = self.problem
         kr = pb.settings.gain_rate_limit
-        if not pb.case.has_gains or kr is None:
+        if not pb.case.has_gains or kr is None or self.F is not None:
             return
         for k in range(pb.N):
             if (k + 1) % pb.settings.gain_hold:   # same block: dK = 0
@@ -238,7 +281,7 @@ class NLPBuilder:
         """(14), (15): the updated controls (13) at each worst-case offset within the
         control bounds at every node and within the rate limits between nodes."""
         pb = self.problem
-        if not pb.has_update_constraints:
+        if not pb.has_update_constraints or self.F is not None:   # zero order: folded in
             return
         m = pb.model
         for d in self.deltas:

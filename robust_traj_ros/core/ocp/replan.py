@@ -5,7 +5,21 @@ be re-solved from the current state with the estimate as the new nominal p0
 and a parameter interval shrunk to the estimate's confidence (p0 +- n_sigma
 sigma, inside the original P). The re-plan is warm-started from the current
 plan shifted to the current time; it needs no update delay any more (the
-estimate is there). The result is a plan whose t = 0 is "now"."""
+estimate is there). The result is a plan whose t = 0 is "now".
+
+Two methods (``method``):
+
+* ``zero_order`` (the default): the gains of the current plan are held and the
+  sensitivities frozen in the NLP (:meth:`RobustOCP.solve_zero_order`, zoRO), which then
+  has the size of case 0; S is propagated along each new trajectory and the NLP solved
+  again until the worst-case rows (13)-(15) hold with it. A feasible plan of the robust
+  problem with those gains, not its optimum; if it fails, the full re-solve runs;
+* ``full``: the robust OCP of the case, gains and sensitivities optimized
+  (:meth:`RobustOCP.solve`).
+
+Flown in the stress loop both re-plans deviate alike; the zero-order one solves in a
+tenth of the time (docs/performance.md, "The zero-order re-plan").
+"""
 
 from __future__ import annotations
 
@@ -19,7 +33,7 @@ from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
 from robust_traj_ros.core.ocp.settings import OCPSettings
-from robust_traj_ros.core.ocp.solve import SolveError
+from robust_traj_ros.core.ocp.solve import STOPPED, SolveError
 
 
 def shrunk_parameters(model: Model, p_hat, sigma, n_sigma: float = 3.0) -> list[Parameter]:
@@ -45,6 +59,9 @@ def shifted_guess(plan: Plan, t_now: float, nodes: int) -> dict:
     return g
 
 
+#: the re-plan methods of :func:`replan_remaining`
+METHODS = ("zero_order", "full")
+
 #: a re-plan that continues from the applied control widens the state bounds of its first
 #: :data:`WIDEN_TIME` seconds by :data:`WIDEN_FRACTION` of each state's scale
 #: (:meth:`RobustOCP.widen_state_bounds`; V 1 m/s, chi and gamma 1.5 deg for the UAV)
@@ -56,7 +73,8 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
                      t_now: float, x_now, p_hat, sigma, n_sigma: float = 3.0,
                      nodes: Optional[int] = None, u_now=None,
                      widen_time: float = WIDEN_TIME,
-                     widen_fraction: float = WIDEN_FRACTION) -> Plan:
+                     widen_fraction: float = WIDEN_FRACTION,
+                     method: str = "zero_order") -> Plan:
     """Re-solve the rest of the flight of ``plan`` from (t_now, x_now) with p_hat,
     continuing from the applied control ``u_now`` if given.
 
@@ -72,6 +90,11 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     in-process cache of :mod:`.ocp`: ~0.3 s instead of ~1 s with a rebuild), on a grid
     that is finer than the original's by plan.tf / (plan.tf - t_now).
 
+    ``method``: ``zero_order`` (gains held, sensitivities frozen and propagated; the full
+    re-solve if it fails; cases 2 and 3) or ``full`` (see the module docstring). The
+    plan's ``config["replan"]`` says which one made it (``method``) and, after a failed
+    zero-order solve, its status (``zero_order_status``).
+
     Raises :class:`~.ocp.SolveError` if the re-plan fails (the caller keeps ``plan``).
     """
     if not 0.0 <= t_now < plan.tf:
@@ -80,6 +103,8 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
         raise ValueError(f"widen_time: {widen_time} s is outside [0, 1000]")
     if not 0.0 <= widen_fraction <= 1.0:
         raise ValueError(f"widen_fraction: {widen_fraction} is outside [0, 1]")
+    if method not in METHODS:
+        raise ValueError(f"method: {method!r} is not one of {list(METHODS)}")
     m2 = model.with_initial_state(x_now).with_parameters(
         shrunk_parameters(model, p_hat, sigma, n_sigma))
     t_rem = plan.tf - t_now
@@ -89,27 +114,40 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
                  tf_upper=max(settings.tf_upper - t_now, 1.1 * t_rem),
                  tf_guess=t_rem)
     guess = shifted_guess(plan, t_now, nodes)
-    ocp = RobustOCP(m2, st, case)
-    note = {"t_now": t_now, "initial_control_fixed": u_now is not None}
+    widened = int(np.ceil(widen_time * nodes / t_rem - 1e-9))
+    margin = widen_fraction * np.array([s.scale for s in model.states])
+
+    def solve(zero_order: bool, fixed: bool, note: dict) -> Plan:
+        ocp = RobustOCP(m2, st, case, zero_order=zero_order)
+        note.update(t_now=t_now, method="zero_order" if zero_order else "full",
+                    initial_control_fixed=fixed)
+        if fixed:
+            ocp.fix_initial_control(u_now)
+            if widened > 0 and widen_fraction > 0:
+                ocp.widen_state_bounds(widened, margin)
+                note["state_bounds_widened"] = {"until_s": widen_time, "nodes": widened,
+                                                "margin": margin.tolist()}
+        new = (ocp.solve_zero_order(guess) if zero_order
+               else ocp.solve(ocp.complete_guess(guess)))
+        new.config = {**new.config, "replan": note}
+        return new
+
+    # (zero order?, from the applied control?), in order: the zero-order re-plan falls
+    # back to the full one; the full one continuing from the applied control can still be
+    # infeasible (a bound the widening does not cover), and a free initial control is then
+    # left to the rate limiter
+    attempts = []
+    if method == "zero_order" and Case(int(case)).has_gains and plan.K is not None:
+        attempts.append((True, u_now is not None))
     if u_now is not None:
-        ocp.fix_initial_control(u_now)
-        widened = int(np.ceil(widen_time * nodes / t_rem - 1e-9))
-        if widened > 0 and widen_fraction > 0:
-            margin = widen_fraction * np.array([s.scale for s in model.states])
-            ocp.widen_state_bounds(widened, margin)
-            note["state_bounds_widened"] = {"until_s": widen_time, "nodes": widened,
-                                            "margin": margin.tolist()}
+        attempts.append((False, True))
+    attempts.append((False, False))
+    failed: dict = {}
+    for i, (zero_order, fixed) in enumerate(attempts):
         try:
-            new = ocp.solve(ocp.complete_guess(guess))
-            new.config = {**new.config, "replan": note}
-            return new
+            return solve(zero_order, fixed, dict(failed))
         except SolveError as e:
-            # continuing from the applied control can still be infeasible (a bound the
-            # widening does not cover); a free initial control is then left to the rate
-            # limiter
-            note.update(initial_control_fixed=False, fixed_control_status=e.status)
-            note.pop("state_bounds_widened", None)
-            ocp = RobustOCP(m2, st, case)
-    new = ocp.solve(ocp.complete_guess(guess))
-    new.config = {**new.config, "replan": note}
-    return new
+            if i == len(attempts) - 1 or e.status == STOPPED:
+                raise
+            failed["zero_order_status" if zero_order else "fixed_control_status"] = e.status
+    raise AssertionError("unreachable")      # the last attempt returns or raises

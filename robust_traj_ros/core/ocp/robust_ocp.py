@@ -44,8 +44,13 @@ from robust_traj_ros.core.ocp.guess import (
     discrete_sensitivity,
     guess_from_plan,
 )
-from robust_traj_ros.core.ocp.nlp import NLPBuilder, RowScales, declare_variables
-from robust_traj_ros.core.ocp.plan import Plan
+from robust_traj_ros.core.ocp.nlp import (
+    NLPBuilder,
+    RowScales,
+    declare_frozen,
+    declare_variables,
+)
+from robust_traj_ros.core.ocp.plan import Plan, SolverStats
 from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
     STOPPED,
@@ -68,6 +73,10 @@ from robust_traj_ros.core.ocp.variables import Variables
 CONTINUATION_FACTOR = 100.0
 #: relative cost difference below which two starts' optima count as equal
 TIE = 1e-6
+#: iterations of :meth:`RobustOCP.solve_zero_order` at most, and the violation of the
+#: (scaled) rows by which it ends
+ZERO_ORDER_ITERATIONS = 4
+ZERO_ORDER_TOL = 1e-6
 
 __all__ = ["Case", "HermiteSimpson", "PathConstraints", "RobustOCP", "SolveError",
            "Transcription", "Trapezoidal", "WARM_START_OPTIONS", "clear_build_cache",
@@ -86,8 +95,11 @@ class _Built:
     lbg: np.ndarray
     ubg: np.ndarray
     gscale: np.ndarray
-    params: np.ndarray  # [p0, worst-case offsets (row-major), variable scales, row scales]
+    params: np.ndarray  # [p0, worst-case offsets (row-major), variable scales, row scales,
+    #                     the zero-order NLP's S and K]
     key: str = ""
+    #: the zero-order NLP's parameter blocks S, K (:func:`~.nlp.declare_frozen`), or None
+    frozen: Optional[Variables] = None
 
     @property
     def solver(self) -> ca.Function:
@@ -159,10 +171,18 @@ class RobustOCP:
                  transcription: Optional[Transcription] = None, *,
                  lagrange: Optional[LagrangeFn] = None,
                  path_constraints: Optional[PathConstraints | tuple] = None,
-                 boundary_conditions: Optional[BoundaryFn] = None):
+                 boundary_conditions: Optional[BoundaryFn] = None,
+                 zero_order: bool = False):
         self.problem = RobustProblem(model, settings, case, mayer, lagrange,
                                      path_constraints, boundary_conditions)
         self.transcription = transcription or transcription_for(settings.method_of(case))
+        #: the NLP of the zero-order solve (:meth:`solve_zero_order`): S and K parameters
+        self.zero_order = bool(zero_order)
+        if self.zero_order and not (self.case.has_gains and isinstance(self.transcription,
+                                                                       Trapezoidal)):
+            raise ValueError(f"zero_order: needs a case with gains (2, 3) and the "
+                             f"trapezoidal transcription, got case {int(self.case)}, "
+                             f"{self.transcription.name}")
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
@@ -228,24 +248,28 @@ class RobustOCP:
     # ------------------------------------------------------------------- build
     def _build(self) -> _Built:
         pb, tr = self.problem, self.transcription
-        V = declare_variables(pb, tr)
+        V = declare_variables(pb, tr, frozen=self.zero_order)
+        F = declare_frozen(pb, tr) if self.zero_order else None
         _, lbz, ubz, zscale = V.vector()
         deltas = pb.worst_case_deltas()
         opts = ipopt_options(pb.case, self.solver_options)
         text, arrays = pb.structure()
+        if self.zero_order:
+            text = [*text, "zero_order"]
         key = structure_key([*text, repr(tr), sorted(opts.items(), key=str)], arrays)
         shared = CACHE.get(key)
         if shared is None:
-            graph = NLPBuilder(pb, tr, V, len(deltas)).build()
-            name = f"robust_ocp_case{int(pb.case)}"
+            graph = NLPBuilder(pb, tr, V, len(deltas), F).build()
+            name = f"robust_ocp_case{int(pb.case)}" + ("_zero_order" if F else "")
             shared_opts = instance_options(graph.nlp)     # once for the cold and warm
             shared = CACHE.put(key, SharedSolver(
                 graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp, dict(opts, **shared_opts)),
                 graph.lbg, graph.ubg, graph.gidx, graph.terms, opts, shared_opts, name))
         gscale = RowScales.table(pb.scales())[shared.gidx]
-        params = np.concatenate([pb.model.p0, deltas.ravel(), zscale, gscale])
+        params = np.concatenate([pb.model.p0, deltas.ravel(), zscale, gscale,
+                                 np.zeros(F.size if F else 0)])
         return _Built(shared, V, lbz, ubz, zscale, shared.lo / gscale, shared.hi / gscale,
-                      gscale, params, key)
+                      gscale, params, key, F)
 
     def widen_state_bounds(self, nodes: int, margin) -> None:
         """Widen the finite state bounds (5) of nodes 1 to ``nodes`` by ``margin`` (nx,
@@ -321,6 +345,11 @@ class RobustOCP:
         (``settings.starts``, :data:`~.settings.STARTS`) each is solved and the plan of
         the lowest total cost is kept (:meth:`solve_from_starts`).
         """
+        if self.zero_order:
+            if guess is None:
+                raise ValueError("solve: a zero-order OCP solves from a guess with gains "
+                                 "(solve_zero_order)")
+            return self.solve_zero_order(guess)
         starts = self.settings.starts_of(self.case)
         if starts != ("guess",):
             return self.solve_from_starts(starts, guess)
@@ -456,6 +485,8 @@ class RobustOCP:
         again if the initial control was fixed. Without a previous solve this is
         :meth:`solve`.
         """
+        if self.zero_order:
+            raise ValueError("resolve: a zero-order OCP re-solves with solve_zero_order")
         last = self._last
         model = self.model
         if x0 is not None:
@@ -477,7 +508,7 @@ class RobustOCP:
         """Take the variable bounds and NLP parameters of another model of the same
         structure (the built scales are kept: they are part of the NLP's expressions)."""
         pb = RobustProblem(model, self.settings, self.case, **self.problem.terms())
-        V = declare_variables(pb, self.transcription)
+        V = declare_variables(pb, self.transcription, frozen=self.zero_order)
         _, lbz, ubz, zscale = V.vector()
         b = self._built
         if V.slices != b.vars.slices:
@@ -485,8 +516,146 @@ class RobustOCP:
         self.problem = pb
         b.lbz = lbz * zscale / b.zscale     # re-scale the bounds with the built scales
         b.ubz = ubz * zscale / b.zscale
+        nf = b.frozen.size if b.frozen else 0
         b.params = np.concatenate([model.p0, pb.worst_case_deltas().ravel(), b.zscale,
-                                   b.gscale])
+                                   b.gscale, b.params[b.params.size - nf:]])
+
+    # -------------------------------------------------------------- zero order
+    def solve_zero_order(self, guess: Plan | dict,
+                         max_iterations: int = ZERO_ORDER_ITERATIONS,
+                         tol: float = ZERO_ORDER_TOL) -> Plan:
+        """A zero-order robust solve (zoRO; Zanelli et al. 2021, Frey et al. 2023) of an
+        OCP built with ``zero_order=True``: the gains K are those of ``guess`` (a Plan
+        or a dict with ``K``, re-gridded and clipped into the gain bounds (11)) and are
+        kept; the sensitivities are frozen, so the NLP has the size of case 0.
+
+        Each iteration solves the NLP over tf, x and u with S and K as parameters: (2),
+        the nominal bounds and rates (5), and (13)-(15) for the updated controls
+        u + G d, G = K S, at the worst-case offsets d, which are then numbers: the
+        control bounds tightened by max_d G d and min_d G d (variable bounds), the rate
+        rows by the change of G d over each interval (:meth:`_zero_order_numbers`); the
+        sensitivity cost (1) is int sum w S^2 dt of the frozen S; the gain-rate limit is a
+        lower bound on tf (tf >= N max |dK| / kdot_max). Then S is propagated along the
+        new trajectory by the discretized closed-loop sensitivity ODE (9) with those gains
+        (:func:`.guess.discrete_sensitivity`, the NLP's own trapezoidal recursion), and
+        the rows and bounds are evaluated again with it. Once none is violated by more
+        than ``tol`` (in the NLP's scaling) the result is a feasible point of the full
+        robust NLP of this case with the gains held, with S consistent with x, u and K;
+        it is not that NLP's optimum (the back-offs' dependence on the trajectory is left
+        out, and K is not optimized). The first iteration starts IPOPT cold from
+        ``guess``, the next ones warm from the previous primal-dual solution.
+
+        Raise :class:`SolveError` with IPOPT's status if an iteration fails, with status
+        ``zero_order_infeasible`` if the back-offs leave a control no room at a node (a
+        fixed initial control included), and with ``zero_order_not_converged`` if a row is
+        still violated after ``max_iterations``. The plan's ``config["zero_order"]``:
+        iterations, IPOPT iterations per iteration and the final violation."""
+        if not self.zero_order:
+            raise ValueError("solve_zero_order: the OCP was not built with zero_order=True")
+        if not 1 <= int(max_iterations) <= 100:
+            raise ValueError(f"max_iterations: {max_iterations} is outside [1, 100]")
+        if not 0.0 < tol < 1.0:
+            raise ValueError(f"tol: {tol} is outside (0, 1)")
+        pb, b = self.problem, self._built
+        g = self.guess_from_plan(guess) if isinstance(guess, Plan) else dict(guess)
+        if g.get("K") is None:
+            raise ValueError("solve_zero_order: the guess has no gains K to hold")
+        K = np.asarray(g["K"], float)
+        if len(K) != self.N + 1:
+            K = pb.expand_gains(K)
+        lo, hi = (pb.expand_gains(v) for v in pb.gain_bounds())
+        K = np.clip(K, lo, hi)
+        g = self.complete_guess({k: v for k, v in g.items() if k != "S"} | {"K": K})
+        S = g["S"]                      # (9) along the guess, with the held gains
+        params, lbz, ubz = self._zero_order_numbers(S, K)
+        z = np.clip(b.vars.pack(g, b.zscale), lbz, ubz)
+        lam, wall, per_iteration, violation = None, 0.0, [], np.inf
+        rows = b.shared.row_function()
+        for _ in range(int(max_iterations)):
+            b.params = params
+            args = dict(x0=z, lbx=lbz, ubx=ubz, lbg=b.lbg, ubg=b.ubg, p=params)
+            if lam is not None:
+                args.update(lam_x0=lam[0], lam_g0=lam[1])
+            solver = b.solver if lam is None else self.warm_solver()
+            try:
+                sol = run_ipopt(solver, args, b.shared.lock, self.case)
+            except SolveError as e:
+                raise SolveError(f"zero-order iteration {len(per_iteration) + 1}: the case "
+                                 f"{int(self.case)} NLP with S and K held did not converge",
+                                 e.status, sum(per_iteration) + e.iterations,
+                                 wall + e.solve_time_s) from e
+            wall += sol.stats.solve_time_s
+            per_iteration.append(sol.stats.iterations)
+            z, lam = sol.z, (sol.lam_x, sol.lam_g)
+            vals = b.vars.unpack(z, b.zscale)
+            t = np.linspace(0.0, float(vals["tf"][0]), self.N + 1)
+            S = discrete_sensitivity(self.model, t, vals["x"], vals["u"], K)
+            params, lbz, ubz = self._zero_order_numbers(S, K)
+            b.params = params
+            gz = np.asarray(rows(z, params)).ravel()
+            violation = float(max(np.max(b.lbg - gz, initial=0.0),
+                                  np.max(gz - b.ubg, initial=0.0),
+                                  np.max(lbz - z, initial=0.0), np.max(z - ubz, initial=0.0)))
+            if violation <= tol:
+                break
+        else:
+            raise SolveError(
+                f"zero-order solve: the rows are violated by {violation:.3g} with the "
+                f"propagated sensitivities after {len(per_iteration)} iterations "
+                f"(tolerance {tol:g})", "zero_order_not_converged", sum(per_iteration), wall)
+        cost = tuple(float(v) for v in b.terms(z, b.params))
+        stats = SolverStats(status=sol.stats.status, iterations=sum(per_iteration),
+                            solve_time_s=wall)
+        plan = make_plan(pb, self.transcription, {**vals, "S": S}, cost, stats, K)
+        plan.config = {**plan.config, "zero_order": {
+            "iterations": len(per_iteration), "ipopt_iterations": per_iteration,
+            "violation": violation}}
+        return plan
+
+    def _gain_rate_final_time(self, K_blocks: np.ndarray) -> float:
+        """The gain-rate limit |K_{k+1} - K_k| <= (tf / N) kdot_max with the gains held:
+        tf >= N max |dK| / kdot_max over the block boundaries (0 without the limit)."""
+        kr = self.settings.gain_rate_limit
+        if kr is None or len(K_blocks) < 2:
+            return 0.0
+        return float(self.N * np.max(np.abs(np.diff(K_blocks, axis=0))) / kr)
+
+    def _zero_order_numbers(self, S: np.ndarray, K: np.ndarray):
+        """(NLP parameters, lbz, ubz) of the zero-order NLP for the frozen S (N + 1, nx,
+        np) and the held gains K (N + 1, nu, nx): the worst-case offsets G d of the update
+        gain G = K S tighten the control bounds (14), (15) (variable bounds; a fixed
+        control, such as a re-plan's initial one, must leave room for them) and, by their
+        change over each interval, the rate rows (parameters, :func:`~.nlp.declare_frozen`);
+        the gain-rate limit bounds tf from below (:meth:`_gain_rate_final_time`)."""
+        pb, b, m = self.problem, self._built, self.model
+        blocks = K[::self.settings.gain_hold]
+        vals = {"S": S, "K": blocks}
+        lbz, ubz = b.lbz.copy(), b.ubz.copy()
+        tf_at = b.vars.slices["tf"][0].start
+        lbz[tf_at] = max(lbz[tf_at], self._gain_rate_final_time(blocks) / b.zscale[tf_at])
+        if pb.has_update_constraints:
+            off = np.einsum("kij,kjl,dl->kdi", K, S, pb.worst_case_deltas())  # G_k d
+            ridx = pb.rate_limited()
+            change = np.diff(off, axis=0)[:, :, ridx]
+            vals["rate_backoff_hi"] = np.maximum(change.max(axis=1), 0.0)
+            vals["rate_backoff_lo"] = np.maximum(-change.min(axis=1), 0.0)
+            sl = b.vars.slices["u"][0]
+            sc = b.zscale[sl]
+            lo = (m.u_lb + np.maximum(-off.min(axis=1), 0.0)).ravel() / sc
+            hi = (m.u_ub - np.maximum(off.max(axis=1), 0.0)).ravel() / sc
+            fixed = b.lbz[sl] == b.ubz[sl]
+            lbz[sl] = np.where(fixed, b.lbz[sl], np.maximum(b.lbz[sl], lo))
+            ubz[sl] = np.where(fixed, b.ubz[sl], np.minimum(b.ubz[sl], hi))
+            bad = np.flatnonzero((lbz[sl] > ubz[sl] + 1e-12)
+                                 | (fixed & ((b.lbz[sl] < lo - 1e-9) | (b.lbz[sl] > hi + 1e-9))))
+            if bad.size:
+                k, j = divmod(int(bad[0]), m.nu)
+                raise SolveError(
+                    f"zero-order solve: at node {k} the worst-case updates u + K S d leave "
+                    f"control {m.control_names[j]!r} no room within its bounds "
+                    f"[{m.u_lb[j]:g}, {m.u_ub[j]:g}]", "zero_order_infeasible", 0)
+        frozen = b.frozen.pack(vals, np.ones(b.frozen.size))
+        return np.concatenate([b.params[:b.params.size - b.frozen.size], frozen]), lbz, ubz
 
 
 def pipelined(makers: Iterable[Callable[[], "RobustOCP"]]) -> Iterator["RobustOCP"]:
