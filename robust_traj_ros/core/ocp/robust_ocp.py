@@ -77,6 +77,11 @@ TIE = 1e-6
 #: (scaled) rows by which it ends
 ZERO_ORDER_ITERATIONS = 4
 ZERO_ORDER_TOL = 1e-6
+#: IPOPT's warm start between zero-order iterations: only the frozen numbers moved, so
+#: the previous primal-dual point is all but optimal and the barrier starts at 1e-8 (the
+#: second solve of a re-plan of the flown case 3: 6 iterations instead of 14 with
+#: WARM_START_OPTIONS' 1e-6, the same plan to 1e-8)
+ZERO_ORDER_WARM_OPTIONS = {**WARM_START_OPTIONS, "mu_init": 1e-8}
 
 __all__ = ["Case", "HermiteSimpson", "PathConstraints", "RobustOCP", "SolveError",
            "Transcription", "Trapezoidal", "WARM_START_OPTIONS", "clear_build_cache",
@@ -576,7 +581,7 @@ class RobustOCP:
             args = dict(x0=z, lbx=lbz, ubx=ubz, lbg=b.lbg, ubg=b.ubg, p=params)
             if lam is not None:
                 args.update(lam_x0=lam[0], lam_g0=lam[1])
-            solver = b.solver if lam is None else self.warm_solver()
+            solver = b.solver if lam is None else b.shared.warm(ZERO_ORDER_WARM_OPTIONS)
             try:
                 sol = run_ipopt(solver, args, b.shared.lock, self.case)
             except SolveError as e:
