@@ -11,6 +11,8 @@ import threading
 import numpy as np
 import pytest
 
+from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.ocp.cache import CACHE
 from robust_traj_ros.core.ocp.replan import replan_remaining, shrunk_parameters
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
@@ -98,6 +100,8 @@ def test_misuse_is_refused_with_the_reason(problem, flight):
         ocp.solve_zero_order({"tf": np.array([plan.tf]), "x": plan.x, "u": plan.u})
     with pytest.raises(ValueError, match="the OCP was not built with zero_order=True"):
         RobustOCP(problem.model, st, 3).solve_zero_order(plan)
+    with pytest.raises(ConfigError, match="replan_method: 'fast' is not one of"):
+        LoopSettings(replan=True, replan_method="fast")
     with pytest.raises(ValueError, match="method: 'fast' is not one of"):
         replan_remaining(problem.model, st, 3, plan, 3.0, plan.state(3.0), [0.0165],
                          [5e-4], method="fast")

@@ -37,7 +37,7 @@ from robust_traj_ros.core.control.tracking import ControlOutput, TrackingControl
 from robust_traj_ros.core.estimation.drag_estimator import DragEstimator, estimator_config
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.replan import replan_remaining
+from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
 from robust_traj_ros.core.ocp.solve import SolveError
 from robust_traj_ros.core.sim.vehicle import VehicleSim
 
@@ -59,6 +59,11 @@ class LoopSettings:
     replan_sigma: float = 0.1              # ... when sigma_est < this x P's half width
     replan_latency: float = 0.5            # s between the decision and the new plan flying
     replan_method: str = "zero_order"      # replan_remaining's: "zero_order" | "full"
+
+    def __post_init__(self):
+        if self.replan_method not in REPLAN_METHODS:
+            raise ConfigError(f"replan_method: {self.replan_method!r} is not one of "
+                              f"{list(REPLAN_METHODS)}")
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":

@@ -17,8 +17,9 @@ Two methods (``method``):
 * ``full``: the robust OCP of the case, gains and sensitivities optimized
   (:meth:`RobustOCP.solve`).
 
-Flown in the stress loop both re-plans deviate alike; the zero-order one solves in a
-tenth of the time (docs/performance.md, "The zero-order re-plan").
+Flown in the stress loop both re-plans deviate alike; for the flown case 3 at N = 100 the
+zero-order one takes 0.07-0.09 s of IPOPT, the full one 1.7-3.7 s (docs/performance.md,
+"The zero-order re-plan").
 """
 
 from __future__ import annotations
