@@ -169,6 +169,10 @@ class RobustOCP:
     (or taken from the structure cache); the first use waits for them and raises an error
     of the build. :meth:`solve` without a guess solves its case-0 start meanwhile, and
     :func:`pipelined` builds the next OCP while the caller solves the current one.
+
+    ``zero_order=True`` (cases 2 and 3, trapezoidal) builds the zero-order NLP instead, S
+    and K as parameters, for :meth:`solve_zero_order` (the fast re-plan,
+    :mod:`.replan`).
     """
 
     def __init__(self, model: Model, settings: OCPSettings, case: Case | int,
@@ -471,9 +475,11 @@ class RobustOCP:
 
     # ---------------------------------------------------------------- re-solve
     def warm_solver(self) -> ca.Function:
-        """The IPOPT instance of :meth:`resolve` (built on first use, shared like the
+        """The IPOPT instance of :meth:`resolve` (of the later iterations of
+        :meth:`solve_zero_order` for a zero-order OCP; built on first use, shared like the
         cold one by every OCP of the same structure)."""
-        return self._built.shared.warm(WARM_START_OPTIONS)
+        return self._built.shared.warm(ZERO_ORDER_WARM_OPTIONS if self.zero_order
+                                       else WARM_START_OPTIONS)
 
     def resolve(self, x0=None, parameters=None, u0=None, guess=None) -> Plan:
         """Re-solve after the initial state or the parameter estimate changed, warm-started
@@ -581,7 +587,7 @@ class RobustOCP:
             args = dict(x0=z, lbx=lbz, ubx=ubz, lbg=b.lbg, ubg=b.ubg, p=params)
             if lam is not None:
                 args.update(lam_x0=lam[0], lam_g0=lam[1])
-            solver = b.solver if lam is None else b.shared.warm(ZERO_ORDER_WARM_OPTIONS)
+            solver = b.solver if lam is None else self.warm_solver()
             try:
                 sol = run_ipopt(solver, args, b.shared.lock, self.case)
             except SolveError as e:
