@@ -29,10 +29,10 @@ def flight(problem):
     return st, RobustOCP(problem.model, st, 3).solve()
 
 
-def _full_rows(problem, st, model, plan):
-    """The largest violation of the full case-3 NLP's rows and variable bounds at a plan
-    (scaled as IPOPT sees them), and the NLP's rows by block for the message."""
-    full = RobustOCP(model, st, 3)
+def _full_rows(problem, st, model, plan, case=3):
+    """The largest violation of the full NLP's rows and of its variable bounds at a plan
+    (scaled as IPOPT sees them)."""
+    full = RobustOCP(model, st, case)
     b = full._built
     z = b.vars.pack({"tf": [plan.tf], "x": plan.x, "u": plan.u, "S": plan.S,
                      "K": plan.K[::st.gain_hold]}, b.zscale)
@@ -42,20 +42,24 @@ def _full_rows(problem, st, model, plan):
     return rows, bounds
 
 
-def test_a_zero_order_plan_is_feasible_for_the_full_robust_nlp(problem, flight):
+@pytest.mark.parametrize("case", [2, 3])
+def test_a_zero_order_plan_is_feasible_for_the_full_robust_nlp(problem, flight, case):
     """A new estimate (CD0 +10 %, P shrunk): the zero-order plan satisfies every row of the
-    full case-3 NLP, whose own sensitivity defects the propagated S meets (an SX graph
-    against the numeric recursion), and the full optimum is at most as costly."""
+    full NLP of its case (case 2 with its bounded updates), whose own sensitivity defects
+    the propagated S meets (an SX graph against the numeric recursion), and the full
+    optimum is at most as costly."""
     st, plan = flight
+    if case == 2:
+        plan = RobustOCP(problem.model, st, 2).solve()
     m2 = problem.model.with_parameters(shrunk_parameters(problem.model,
                                                          1.1 * problem.model.p0, [5e-4]))
-    zo = RobustOCP(m2, st, 3, zero_order=True).solve_zero_order(plan)
+    zo = RobustOCP(m2, st, case, zero_order=True).solve_zero_order(plan)
     info = zo.config["zero_order"]
-    assert 1 <= info["iterations"] <= 4 and info["violation"] <= 1e-6
-    rows, bounds = _full_rows(problem, st, m2, zo)
+    assert 1 <= info["iterations"] <= 10 and info["violation"] <= 1e-6
+    rows, bounds = _full_rows(problem, st, m2, zo, case)
     assert rows <= 2e-6 and bounds <= 1e-7
     np.testing.assert_allclose(zo.K, plan.K, rtol=0, atol=1e-12)   # held (the same grid)
-    full = RobustOCP(m2, st, 3).solve(plan)
+    full = RobustOCP(m2, st, case).solve(plan)
     assert full.cost["total"] <= zo.cost["total"] * (1 + 1e-9)
     assert zo.tf == pytest.approx(full.tf, rel=0.015)      # observed 0.9 % at N = 30
     assert zo.stats.iterations == sum(info["ipopt_iterations"])

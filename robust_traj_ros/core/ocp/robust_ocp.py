@@ -73,9 +73,10 @@ from robust_traj_ros.core.ocp.variables import Variables
 CONTINUATION_FACTOR = 100.0
 #: relative cost difference below which two starts' optima count as equal
 TIE = 1e-6
-#: iterations of :meth:`RobustOCP.solve_zero_order` at most, and the violation of the
-#: (scaled) rows by which it ends
-ZERO_ORDER_ITERATIONS = 4
+#: iterations of :meth:`RobustOCP.solve_zero_order` at most (the flown case 3 takes 1-3,
+#: case 2 at N = 30 six: the violation contracts by ~0.3 per iteration; the later ones
+#: take 2-4 IPOPT iterations each), and the violation of the (scaled) rows by which it ends
+ZERO_ORDER_ITERATIONS = 10
 ZERO_ORDER_TOL = 1e-6
 #: IPOPT's warm start between zero-order iterations: only the frozen numbers moved, so
 #: the previous primal-dual point is all but optimal and the barrier starts at 1e-8 (the
