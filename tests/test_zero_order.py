@@ -176,6 +176,18 @@ def test_the_zero_order_replan_reuses_its_build_and_falls_back_to_the_full_one(
     np.testing.assert_array_equal(fallback.x, full.x)
 
 
+def test_a_replan_without_a_zero_order_nlp_is_the_full_one(problem, flight):
+    """Hermite-Simpson has no zero-order NLP (its S is not the trapezoidal recursion): the
+    default re-plan of such a problem is the full re-solve, not an error."""
+    st, _ = flight
+    hs = st.with_(method="hermite-simpson")
+    plan = RobustOCP(problem.model, hs, 3).solve()
+    new = _replan(problem, hs, plan)
+    note = new.config["replan"]
+    assert note["method"] == "full" and "zero_order_status" not in note
+    assert new.method == "hermite-simpson"
+
+
 def test_a_stopped_zero_order_replan_is_not_retried(problem, flight, monkeypatch):
     st, plan = flight
     calls = []

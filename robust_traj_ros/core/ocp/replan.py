@@ -35,6 +35,7 @@ from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
 from robust_traj_ros.core.ocp.settings import OCPSettings
 from robust_traj_ros.core.ocp.solve import STOPPED, SolveError
+from robust_traj_ros.core.ocp.transcription import transcription_for
 
 
 def shrunk_parameters(model: Model, p_hat, sigma, n_sigma: float = 3.0) -> list[Parameter]:
@@ -92,7 +93,8 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     that is finer than the original's by plan.tf / (plan.tf - t_now).
 
     ``method``: ``zero_order`` (gains held, sensitivities frozen and propagated; the full
-    re-solve if it fails; cases 2 and 3) or ``full`` (see the module docstring). The
+    re-solve if it fails; cases 2 and 3 with the trapezoidal transcription, the others
+    re-solve in full) or ``full`` (see the module docstring). The
     plan's ``config["replan"]`` says which one made it (``method``) and, after a failed
     zero-order solve, its status (``zero_order_status``).
 
@@ -138,7 +140,8 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
     # infeasible (a bound the widening does not cover), and a free initial control is then
     # left to the rate limiter
     attempts = []
-    if method == "zero_order" and Case(int(case)).has_gains and plan.K is not None:
+    if method == "zero_order" and plan.K is not None and RobustOCP.zero_order_supported(
+            case, transcription_for(st.method_of(case))):
         attempts.append((True, u_now is not None))
     if u_now is not None:
         attempts.append((False, True))

@@ -188,8 +188,7 @@ class RobustOCP:
         self.transcription = transcription or transcription_for(settings.method_of(case))
         #: the NLP of the zero-order solve (:meth:`solve_zero_order`): S and K parameters
         self.zero_order = bool(zero_order)
-        if self.zero_order and not (self.case.has_gains and isinstance(self.transcription,
-                                                                       Trapezoidal)):
+        if self.zero_order and not self.zero_order_supported(self.case, self.transcription):
             raise ValueError(f"zero_order: needs a case with gains (2, 3) and the "
                              f"trapezoidal transcription, got case {int(self.case)}, "
                              f"{self.transcription.name}")
@@ -200,6 +199,12 @@ class RobustOCP:
         # wheels release the GIL and their symbolics are thread-safe): the case-0 start of
         # a robust case (solve) is built and solved meanwhile; first use waits for it
         self._build_job = _Background(self._build, f"ocp-build-case{int(self.problem.case)}")
+
+    @staticmethod
+    def zero_order_supported(case: Case | int, transcription: Transcription) -> bool:
+        """A zero-order OCP (``zero_order=True``) exists for this case and transcription:
+        the case has gains (2, 3), and the propagation of S is the trapezoidal recursion."""
+        return Case(int(case)).has_gains and isinstance(transcription, Trapezoidal)
 
     @property
     def _built(self) -> _Built:
