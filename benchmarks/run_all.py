@@ -361,7 +361,6 @@ def section_replan(problem, repeats, out, N=100):
     out["replan"] = rows
 
 
-
 def section_replan_flight(problem, repeats, out):
     """The estimate-driven re-plan of the flown case 3 (flight formulation, N = 100):
     ``replan_remaining``'s two methods mid-climb (t = 4 s, from the plan's state and
@@ -472,6 +471,7 @@ def section_replan_fixed_gains(problem, repeats, out):
               f"{f['solve_s']:.3f} s | K fixed {g['iterations']:3d} it {g['solve_s']:.3f} s"
               f" | tf {r['tf_gains_fixed_minus_full']:+.1e} s load {r['load']}", flush=True)
     out["replan_fixed_gains"] = rows
+
 
 def section_control(problem, out, n=20000, repeats=5):
     """Per call, in-process, per law: the control law alone and TrackingController.step,

@@ -588,8 +588,8 @@ class RobustOCP:
         z = np.clip(b.vars.pack(g, b.zscale), lbz, ubz)
         lam, wall, per_iteration, violation = None, 0.0, [], np.inf
         rows = b.shared.row_function()
+        b.params = params
         for _ in range(int(max_iterations)):
-            b.params = params
             args = dict(x0=z, lbx=lbz, ubx=ubz, lbg=b.lbg, ubg=b.ubg, p=params)
             if lam is not None:
                 args.update(lam_x0=lam[0], lam_g0=lam[1])
