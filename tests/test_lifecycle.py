@@ -549,7 +549,6 @@ def test_a_teardown_that_hangs_is_cut_short(hold_gil):
         lock.release()
 
 
-
 def _watch_ipopt():
     """Wrap the OCP's IPOPT call: the event is set when a case-3 call starts, the list gets
     [case, status] of every call as it ends."""

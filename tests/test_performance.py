@@ -69,7 +69,6 @@ def test_the_warm_solver_takes_the_cold_ones_derivatives(problem):
             hash(warm.get_function(name)), name                  # one function, not a copy
 
 
-
 # ------------------------------------------------------------------ stop check
 def test_the_stop_check_leaves_the_iterates_bit_for_bit(problem, small):
     """Every IPOPT instance carries the iteration callback of ``stoppable``; a solver built
@@ -121,7 +120,6 @@ def test_stoppable_ends_the_solve_of_its_thread_at_the_next_iteration(problem, s
     with stoppable(done):
         pass
     assert ocp.solve(plans[0]).stats.status == "Solve_Succeeded"
-
 
 
 def test_a_stopped_start_stops_a_solve_of_several_starts(problem, small, monkeypatch):
