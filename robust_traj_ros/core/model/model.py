@@ -11,12 +11,21 @@ units of a configuration file happens in :mod:`robust_traj_ros.core.problem`.
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import casadi as ca
 import numpy as np
+
+#: functions derived from a model's dynamics, by (serialized f, key), least recently used
+#: first (:meth:`Model.cached_function`)
+_FUNCTIONS: "OrderedDict[tuple, ca.Function]" = OrderedDict()
+_FUNCTIONS_SIZE = 64
+_FUNCTIONS_LOCK = threading.Lock()
 
 
 class ModelError(ValueError):
@@ -220,8 +229,35 @@ class Model:
                        f"controls {self.control_names}, parameters {self.parameter_names}")
 
     # ------------------------------------------------ derived symbolic functions
+    @functools.cached_property
+    def _dynamics_key(self) -> str:
+        """The serialized f: equal for a model rebuilt with other bounds, initial state
+        or parameter interval (:meth:`with_initial_state`, :meth:`with_parameters`)."""
+        return self.f.serialize()
+
+    def cached_function(self, key: tuple, make: Callable[[], ca.Function]) -> ca.Function:
+        """``make()``, made once per dynamics f and ``key`` and then kept (the
+        :data:`_FUNCTIONS_SIZE` most recent): functions derived from f alone, such as
+        :meth:`derivatives` or the certificate's integrator, are the same for every model
+        with that f, and a re-plan's rebuilt model finds them made."""
+        full = (self._dynamics_key, *key)
+        with _FUNCTIONS_LOCK:
+            fn = _FUNCTIONS.get(full)
+            if fn is not None:
+                _FUNCTIONS.move_to_end(full)
+        if fn is None:
+            fn = make()                   # (outside the lock: two threads may both make it)
+            with _FUNCTIONS_LOCK:
+                _FUNCTIONS[full] = fn
+                while len(_FUNCTIONS) > _FUNCTIONS_SIZE:
+                    _FUNCTIONS.popitem(last=False)
+        return fn
+
     def derivatives(self) -> ca.Function:
         """(x, u, p) -> (f, f_x, f_u, f_p), Jacobians by CasADi AD (used in eqs. (3), (9))."""
+        return self.cached_function(("derivatives",), self._make_derivatives)
+
+    def _make_derivatives(self) -> ca.Function:
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", self.nu)
         p = ca.SX.sym("p", self.np)
@@ -237,7 +273,8 @@ class Model:
         numbers as one call per point, bit for bit)."""
         X, U = np.atleast_2d(np.asarray(X, float)), np.atleast_2d(np.asarray(U, float))
         n, nx = len(X), self.nx
-        out = self.derivatives().map(n)(X.T, U.T, np.tile(np.ravel(p), (n, 1)).T)
+        mapped = self.cached_function(("derivatives", n), lambda: self.derivatives().map(n))
+        out = mapped(X.T, U.T, np.tile(np.ravel(p), (n, 1)).T)
         f, fx, fu, fp = (np.array(v) for v in out)
         return (f.T, fx.reshape(nx, n, nx).transpose(1, 0, 2),
                 fu.reshape(nx, n, self.nu).transpose(1, 0, 2),

@@ -45,14 +45,13 @@ plan (:attr:`Plan.certificate`, its JSON form, saved with the plan file).
 from __future__ import annotations
 
 import itertools
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional
 
 import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core.codegen import compiled
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
@@ -79,29 +78,6 @@ def corners(model: Model) -> np.ndarray:
     return np.array([np.array(c) - model.p0 for c in pts])
 
 
-#: the integrator functions by the dynamics they integrate (the serialized f: a re-plan's
-#: model, rebuilt for its initial state or parameters, has the same f) and their shape;
-#: the oldest are dropped beyond :data:`_FN_CACHE_SIZE`
-_FN_CACHE: "OrderedDict[tuple, ca.Function]" = OrderedDict()
-_FN_CACHE_SIZE = 32
-
-
-_FN_LOCK = threading.Lock()
-
-
-def _cached(model: Model, key: tuple, make) -> ca.Function:
-    key = (model.f.serialize(), *key)
-    with _FN_LOCK:
-        fn = _FN_CACHE.get(key)
-    if fn is None:
-        fn = make()                       # (outside the lock: two threads may both make it)
-        with _FN_LOCK:
-            _FN_CACHE[key] = fn
-            while len(_FN_CACHE) > _FN_CACHE_SIZE:
-                _FN_CACHE.popitem(last=False)
-    return fn
-
-
 def _step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     """One RK4 step of z = [S (row-major); x at p0; x at each corner] along the plan.
 
@@ -109,7 +85,8 @@ def _step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     corner offsets (row-major). The sensitivity part is linear, with the Jacobians at the
     plan's interpolants; the state parts fly the law (unsaturated) at p0 and p0 + d.
     """
-    return _cached(model, (law, n_corners), lambda: _make_step_function(model, law, n_corners))
+    return model.cached_function(("certificate", law, n_corners),
+                                 lambda: compiled(_make_step_function(model, law, n_corners)))
 
 
 def _make_step_function(model: Model, law: str, n_corners: int) -> ca.Function:
@@ -155,14 +132,17 @@ def _make_step_function(model: Model, law: str, n_corners: int) -> ca.Function:
     k2 = rhs(1, z + dt / 2 * k1)
     k3 = rhs(1, z + dt / 2 * k2)
     k4 = rhs(2, z + dt * k3)
+    # cse: the Jacobians at the midpoint (k2, k3) and every repeated term once; the same
+    # operations on the same numbers, so the same result bit for bit (1270 -> 1018
+    # instructions, a fifth less time)
     return ca.Function("certificate_rk4", [z, refs, dt, p0, D],
-                       [z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+                       [z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)], {"cse": True})
 
 
 def _accumulated(model: Model, law: str, n_corners: int, steps: int) -> ca.Function:
     """:func:`_step_function` accumulated over ``steps`` steps (``mapaccum``, made once per
     model, law and length: 15 ms each time at N = 100 otherwise)."""
-    return _cached(model, (law, n_corners, steps), lambda: _step_function(
+    return model.cached_function(("certificate", law, n_corners, steps), lambda: _step_function(
         model, law, n_corners).mapaccum("certificate", steps))
 
 

@@ -104,12 +104,14 @@ def discrete_sensitivity(model: Model, t, X, U, K: Optional[np.ndarray] = None) 
     sensitivity, which case 0 does not compute.
     """
     _, FX, FU, Fp = model.derivatives_along(X, U, model.p0)
-    A = [FX[k] + (FU[k] @ K[k] if K is not None else 0) for k in range(len(t))]
-    S = np.zeros((len(t), model.nx, model.np))
+    A = FX + np.matmul(FU, K) if K is not None else FX
+    t = np.asarray(t, float)
+    h2 = ((t[1:] - t[:-1]) / 2)[:, None, None]
     eye = np.eye(model.nx)
+    lhs, rhs = eye - h2 * A[1:], eye + h2 * A[:-1]     # element-wise: the numbers of the
+    forcing = h2 * (Fp[:-1] + Fp[1:])                  # per-interval products, in one go
+    S = np.zeros((len(t), model.nx, model.np))
     for k in range(len(t) - 1):
-        h = t[k + 1] - t[k]
-        rhs = (eye + h / 2 * A[k]) @ S[k] + h / 2 * (Fp[k] + Fp[k + 1])
-        S[k + 1] = np.linalg.solve(eye - h / 2 * A[k + 1], rhs)
+        S[k + 1] = np.linalg.solve(lhs[k], rhs[k] @ S[k] + forcing[k])
     return S
 

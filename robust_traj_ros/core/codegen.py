@@ -1,0 +1,125 @@
+"""CasADi functions compiled to machine code once per machine, kept on disk.
+
+:func:`compiled` takes a CasADi function and returns one that computes the same numbers:
+its C code (CasADi's code generator) compiled by the C compiler into a shared library
+and loaded with ``casadi.external``. The library is kept in the cache directory under
+a hash of its source and of the compiler command, so a machine compiles each function
+once (~0.25 s for the certificate's RK4 step) and every later process loads it (~1 ms).
+
+The same numbers: the generated code performs the operations of CasADi's virtual
+machine in its order, and the compiler is told not to contract a multiplication and
+an addition into one fused operation (``-ffp-contract=off``; no ``-ffast-math``), so the
+results are the virtual machine's bit for bit (a test checks it).
+
+Where the code is not compiled, :func:`compiled` returns the function itself (the
+virtual machine, the same numbers, about twice as slow) and says why once per process
+(a ``RuntimeWarning``): ``ROBUST_TRAJ_CODEGEN=0`` turns compilation off; no compiler
+(``CC``, else ``cc``), a failed compilation or an unwritable cache directory fall back.
+
+Environment: ``ROBUST_TRAJ_CODEGEN`` (``0`` off, default on), ``ROBUST_TRAJ_CODEGEN_DIR``
+(the cache directory; default ``$XDG_CACHE_HOME/robust_traj_ros/codegen``, else
+``~/.cache/robust_traj_ros/codegen``), ``CC`` (the compiler, default ``cc``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shlex
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import casadi as ca
+
+__all__ = ["compiled", "cache_dir", "enabled", "FLAGS"]
+
+#: the compiler's flags: optimized, position-independent, no fused multiply-add
+FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
+
+#: the longest a compilation may take [s] before the function falls back
+COMPILE_TIMEOUT_S = 300.0
+
+_lock = threading.Lock()
+_loaded: dict[str, ca.Function] = {}
+_warned: set[str] = set()
+
+
+def enabled() -> bool:
+    """Compilation is on (``ROBUST_TRAJ_CODEGEN`` is not ``0``, ``off``, ``no`` or
+    ``false``)."""
+    return os.environ.get("ROBUST_TRAJ_CODEGEN", "1").strip().lower() not in (
+        "0", "off", "no", "false")
+
+
+def cache_dir() -> Path:
+    """Where the compiled libraries are kept (module docstring)."""
+    env = os.environ.get("ROBUST_TRAJ_CODEGEN_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "robust_traj_ros" / "codegen"
+
+
+def _compiler() -> list[str]:
+    return shlex.split(os.environ.get("CC") or "cc")
+
+
+def _fall_back(fn: ca.Function, why: str) -> ca.Function:
+    with _lock:
+        first = why not in _warned
+        _warned.add(why)
+    if first:
+        warnings.warn(f"codegen: {fn.name()} runs in CasADi's virtual machine (the same "
+                      f"numbers, slower): {why}", RuntimeWarning, stacklevel=3)
+    return fn
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled to machine code (module docstring), or ``fn`` itself where it
+    cannot be. The library is built on the first call on a machine and loaded after."""
+    if not enabled():
+        return fn
+    name = fn.name()
+    gen = ca.CodeGenerator(name, {"with_header": False})
+    gen.add(fn)
+    source = gen.dump()
+    cc = _compiler()
+    key = hashlib.sha256("\0".join([source, *cc, *FLAGS, ca.__version__]).encode()
+                         ).hexdigest()[:20]
+    with _lock:
+        hit = _loaded.get(key)
+    if hit is not None:
+        return hit
+    directory = cache_dir()
+    library = directory / f"{name}_{key}.so"
+    if not library.exists():
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory, prefix=f".{name}-") as tmp:
+                src = Path(tmp) / f"{name}.c"
+                src.write_text(source)
+                out = Path(tmp) / library.name
+                run = subprocess.run([*cc, *FLAGS, str(src), "-o", str(out), "-lm"],
+                                     capture_output=True, text=True,
+                                     timeout=COMPILE_TIMEOUT_S, check=False)
+                if run.returncode != 0:
+                    said = (run.stderr or run.stdout).strip()[:300]
+                    return _fall_back(fn, f"{shlex.join(cc)} failed (exit {run.returncode})"
+                                          + (f": {said}" if said else ""))
+                os.replace(out, library)     # atomic: a reader sees all of it or nothing
+        except FileNotFoundError:
+            return _fall_back(fn, f"no C compiler {shlex.join(cc)!r} (set CC)")
+        except subprocess.TimeoutExpired:
+            return _fall_back(fn, f"{shlex.join(cc)} took more than {COMPILE_TIMEOUT_S:g} s")
+        except OSError as e:
+            return _fall_back(fn, f"cannot write the cache directory {directory}: {e}")
+    try:
+        ext = ca.external(name, str(library))
+    except RuntimeError as e:
+        return _fall_back(fn, f"cannot load {library}: {str(e).strip()[:300]}")
+    with _lock:
+        _loaded[key] = ext
+    return ext

@@ -1,0 +1,112 @@
+"""Compiled CasADi functions (core/codegen.py): the virtual machine's numbers bit for
+bit, built once and loaded after, and a fallback that says why."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from collections import OrderedDict
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from robust_traj_ros.core import codegen
+from robust_traj_ros.core.model import model as model_module
+from robust_traj_ros.core.ocp import certificate
+
+
+@pytest.fixture
+def fresh(tmp_path, monkeypatch):
+    """An empty cache directory, nothing loaded, compilation on."""
+    monkeypatch.setenv("ROBUST_TRAJ_CODEGEN_DIR", str(tmp_path / "cg"))
+    monkeypatch.delenv("ROBUST_TRAJ_CODEGEN", raising=False)
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setattr(codegen, "_loaded", {})
+    monkeypatch.setattr(codegen, "_warned", set())
+    return tmp_path / "cg"
+
+
+def _step(model):
+    """The certificate's RK4 step of the predicted law (trig, Jacobians, corners)."""
+    return certificate._make_step_function(model, "predicted", 2)
+
+
+def _inputs(fn, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.uniform(-1.0, 1.0, fn.size_in(i)) for i in range(fn.n_in())]
+
+
+def test_compiled_gives_the_virtual_machines_numbers_bit_for_bit(fresh, problem):
+    vm = _step(problem.model)
+    ext = codegen.compiled(vm)
+    assert ext.class_name() == "External"
+    assert list(fresh.glob("certificate_rk4_*.so"))
+    for seed in range(5):
+        args = _inputs(vm, seed)
+        a, b = np.array(vm(*args)), np.array(ext(*args))
+        assert np.array_equal(a, b), np.abs(a - b).max()
+    # mapped over many steps, as the certificate uses it
+    acc_vm, acc_ext = vm.mapaccum("a", 50), ext.mapaccum("a", 50)
+    z0, refs, dt, p0, d = _inputs(vm, 9)
+    refs = np.tile(refs, (1, 50))
+    dt = np.full((1, 50), 0.01)
+    assert np.array_equal(np.array(acc_vm(z0, refs, dt, p0, d)),
+                          np.array(acc_ext(z0, refs, dt, p0, d)))
+
+
+def test_a_compiled_library_is_loaded_not_rebuilt(fresh, problem, monkeypatch):
+    codegen.compiled(_step(problem.model))
+    built = sorted(fresh.glob("*.so"))
+    monkeypatch.setattr(codegen, "_loaded", {})           # another process, same machine
+
+    def no_compiler(*a, **k):
+        raise AssertionError("the compiler ran again")
+    monkeypatch.setattr(subprocess, "run", no_compiler)
+    ext = codegen.compiled(_step(problem.model))
+    assert ext.class_name() == "External"
+    assert sorted(fresh.glob("*.so")) == built
+    assert not [p for p in fresh.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_off_returns_the_function_itself(fresh, problem, monkeypatch):
+    monkeypatch.setenv("ROBUST_TRAJ_CODEGEN", "0")
+    vm = _step(problem.model)
+    assert codegen.compiled(vm) is vm
+    assert not fresh.exists()
+
+
+@pytest.mark.parametrize("cc, why", [("/nonexistent/cc", "no C compiler"),
+                                     ("false", "failed (exit 1)")])
+def test_without_a_working_compiler_it_falls_back_and_says_why(fresh, problem,
+                                                                monkeypatch, cc, why):
+    monkeypatch.setenv("CC", cc)
+    x = ca.SX.sym("x", 2)
+    fn = ca.Function("fallback_probe", [x], [ca.sin(x) * x])
+    with pytest.warns(RuntimeWarning, match="fallback_probe runs in CasADi's virtual "
+                                           "machine.*" + re.escape(why)):
+        assert codegen.compiled(fn) is fn
+    assert not list(fresh.glob("*.so"))
+
+
+def test_an_unwritable_cache_directory_falls_back(tmp_path, problem, monkeypatch, fresh):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("ROBUST_TRAJ_CODEGEN_DIR", str(blocker / "cg"))
+    vm = _step(problem.model)
+    with pytest.warns(RuntimeWarning, match="cannot write the cache directory"):
+        assert codegen.compiled(vm) is vm
+
+
+def test_the_certificate_is_the_same_compiled_or_not(fresh, problem, monkeypatch):
+    """End to end: the certificate of a case-3 plan from the compiled integrator is the
+    one of the virtual machine, every number of it."""
+    from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+    plan = RobustOCP(problem.model, problem.ocp.with_(nodes=20), 3).solve()
+    made = {}
+    for on in ("1", "0"):
+        monkeypatch.setenv("ROBUST_TRAJ_CODEGEN", on)
+        monkeypatch.setattr(model_module, "_FUNCTIONS", OrderedDict())   # made anew
+        made[on] = certificate.certify(plan, problem.model)
+    assert made["1"] == made["0"]
+    assert made["1"]["law"] == "predicted"
