@@ -167,6 +167,18 @@ def test_iteration_limit_reports_status(problem):
     assert exc.value.status == 'Maximum_Iterations_Exceeded' and exc.value.iterations == 2
 
 
+def test_solver_options_ipopt_refuses_when_it_starts_are_refused_at_construction(problem):
+    """linear_solver ma27 is a valid setting, but IPOPT loads HSL's library only when it
+    starts: without it every solve stopped with Invalid_Option (and a garbage iteration
+    count). The OCP refuses it when it is made, naming the option and IPOPT's reason."""
+    import ctypes.util
+    if ctypes.util.find_library('hsl'):
+        pytest.skip('HSL is installed here: ma27 is a solver IPOPT can load')
+    with pytest.raises(ConfigError, match=r'solver_options\.linear_solver: refused by IPOPT '
+                                          r'when it starts: libhsl'):
+        RobustOCP(problem.model, problem.ocp, 0, solver_options={'linear_solver': 'ma27'})
+
+
 # ------------------------------------------------------------------ genericity
 def cart_model():
     """A different model: a cart with uncertain viscous friction c and mass mc,

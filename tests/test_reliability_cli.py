@@ -16,6 +16,7 @@
   tests/test_cli.py; 130 and 143: tests/test_reliability_interrupts.py.)
 """
 
+import ctypes.util
 import json
 import os
 import socket
@@ -182,12 +183,18 @@ SOLVER_BAD = [
      "solver.linear_solver: 'nosuch' is not a valid setting (valid: ma27"),
     ('print_level: 0', 'print_level: 5.5', 'solver.print_level: 5.5 is outside the allowed '
      'range [0, 12]'),
+    # a valid setting whose library IPOPT loads only when it starts (CasADi's wheels ship
+    # no HSL: the solve would stop with Invalid_Option)
+    ('max_iter: 3000', 'max_iter: 3000\n  linear_solver: ma27',
+     'solver.linear_solver: refused by IPOPT when it starts: libhsl'),
 ]
 
 
 @pytest.mark.parametrize('old, new, message', SOLVER_BAD, ids=[m.split(':')[0] + m.split(':')[1]
                                                                for _, _, m in SOLVER_BAD])
 def test_ipopt_options_are_checked_at_load_time(refused, request, old, new, message):
+    if 'ma27' in new and ctypes.util.find_library('hsl'):
+        pytest.skip('HSL is installed here: ma27 is a solver IPOPT can load')
     r = refused.result(request.node.nodeid)
     assert r.returncode == 2, r.stderr[-2000:]
     assert message in r.stderr, r.stderr[-2000:]

@@ -56,6 +56,7 @@ from robust_traj_ros.core.ocp.solve import (
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
+    check_solver_options,
     instance_options,
     ipopt_options,
     make_plan,
@@ -192,6 +193,8 @@ class RobustOCP:
             raise ValueError(f"zero_order: needs a case with gains (2, 3) and the "
                              f"trapezoidal transcription, got case {int(self.case)}, "
                              f"{self.transcription.name}")
+        if solver_options:          # (settings.solver was checked when it was loaded)
+            check_solver_options(solver_options, "solver_options")
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
         self._last: Optional[dict] = None   # primal-dual solution of the last solve

@@ -206,15 +206,25 @@ def _captured_stdout():
 def _creation_error(opts: dict) -> Optional[str]:
     """Why IPOPT (through CasADi) refuses the nlpsol options ``opts`` on a one-variable
     NLP, or None: CasADi checks its own option names and types, IPOPT every name, type
-    and range against its registered options when the solver is created."""
+    and range against its registered options when the solver is created, and what an
+    option needs when IPOPT starts (the library of a linear solver: ``linear_solver
+    ma27`` is a valid setting, but without HSL's library IPOPT stops with
+    ``Invalid_Option``) when it solves that NLP."""
     x = ca.SX.sym("x")
     with _captured_stdout() as out:
         try:
-            ca.nlpsol("option_check", "ipopt", {"x": x, "f": x * x}, opts)
-            return None
+            solver = ca.nlpsol("option_check", "ipopt", {"x": x, "f": x * x},
+                               {**opts, "ipopt.print_level": 1, "error_on_fail": False})
         except Exception as e:  # noqa: BLE001 - CasADi raises RuntimeError with the reason
             text = str(e)
             printed = out()
+        else:
+            solver(x0=0.5)
+            if solver.stats().get("return_status") != "Invalid_Option":
+                return None
+            m = re.search(r"Exception message: (.+)", out())
+            return "refused by IPOPT when it starts" + (f": {m.group(1).strip()[:200]}"
+                                                        if m else "")
     if "No such IPOPT option" in text:
         return "not an IPOPT option"
     m = re.search(r"Unknown option: (\S+)", text)
@@ -307,7 +317,8 @@ def run_ipopt(solver: ca.Function, args: dict, lock, case: int) -> Solution:
         wall = time.perf_counter() - t0
         st = solver.stats()
     status = st.get("return_status", "unknown")
-    iters = int(st.get("iter_count", -1))
+    # IPOPT stopped before its first iteration: its iteration count is not set
+    iters = 0 if status == "Invalid_Option" else int(st.get("iter_count", -1))
     if status not in SUCCESS:
         raise SolveError(f"case {int(case)} OCP did not converge", status, iters, wall)
     return Solution(np.array(sol["x"]).ravel(), np.array(sol["lam_x"]).ravel(),
