@@ -110,3 +110,24 @@ def test_the_certificate_is_the_same_compiled_or_not(fresh, problem, monkeypatch
         made[on] = certificate.certify(plan, problem.model)
     assert made["1"] == made["0"]
     assert made["1"]["law"] == "predicted"
+
+
+@pytest.mark.parametrize('actuators', [dict(), dict(rate_limit=True, hold_period=0.02)],
+                         ids=['continuous', 'rate-limited, held'])
+def test_the_validation_simulation_is_the_same_compiled_or_not(fresh, problem, monkeypatch,
+                                                              actuators):
+    """The closed-loop RK4 of the validation (core/sim/simulate.py), compiled and in the
+    virtual machine: the same trajectories, commands and saturation times, every bit."""
+    from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+    from robust_traj_ros.core.sim.simulate import Actuators, simulate
+    plan = RobustOCP(problem.model, problem.ocp.with_(nodes=20), 3).solve()
+    P = np.array([[0.0105], [0.0195]])
+    runs = {}
+    for on in ("1", "0"):
+        monkeypatch.setenv("ROBUST_TRAJ_CODEGEN", on)
+        monkeypatch.setattr(model_module, "_FUNCTIONS", OrderedDict())   # made anew
+        r = simulate(plan, problem.model, P, p_est=P * 1.05, actuators=Actuators(**actuators))
+        runs[on] = (r.x, r.u, r.u_cmd, r.saturation_time)
+    assert any(f.name.startswith("closed_loop_rk4_") for f in fresh.iterdir())
+    for a, b in zip(runs["1"], runs["0"]):
+        assert np.array_equal(a, b)

@@ -15,13 +15,13 @@ transcription's discretization error.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core.codegen import compiled
 from robust_traj_ros.core.control import law as control_law
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
@@ -56,37 +56,52 @@ class SimResult:
         return self.x.shape[0]
 
 
-_STEP_CACHE: "weakref.WeakKeyDictionary[Model, dict]" = weakref.WeakKeyDictionary()
-
-
-def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> ca.Function:
-    """One RK4 step of the closed loop, as a CasADi function (cached per setting).
+def _step_function(model: Model, law: str, actuators: Actuators) -> ca.Function:
+    """One RK4 step of the closed loop, as a CasADi function, made once per dynamics, law
+    and actuator kind (:meth:`Model.cached_function`) and compiled once per machine
+    (:func:`~robust_traj_ros.core.codegen.compiled`; the same numbers).
 
     Inputs: z = [x; u_applied_prev], the law's reference at t_k, t_k + dt/2, t_k + dt
     (rows of :func:`~robust_traj_ros.core.control.law.pack` stacked), sample flag,
-    p_true, p_est, p0. Outputs: z_next, [u_cmd; u_applied; saturated flags] at t_k.
+    p_true, p_est, p0, dt, and the period the rate limits act over (dt, or the hold
+    period). Outputs: z_next, [u_cmd; u_applied; saturated flags] at t_k.
     """
-    cache = _STEP_CACHE.setdefault(model, {})   # dies with the model: no stale id reuse
-    key = (law, actuators, dt)
-    if key in cache:
-        return cache[key]
+    key = _step_key(law, actuators)
+    return model.cached_function(key, lambda: compiled(_make_step_function(model, *key[1:])))
+
+
+def _step_key(law: str, actuators: Actuators) -> tuple:
+    """What the step function's expressions depend on: the law and the actuator kind
+    (saturated, rate-limited, control held over the step); dt and the periods are inputs."""
+    held = actuators.rate_limit or actuators.hold_period is not None
+    return ("closed_loop_rk4", law, actuators.saturate, actuators.rate_limit, held)
+
+
+def _flight_function(model: Model, law: str, actuators: Actuators, n: int) -> ca.Function:
+    """The step accumulated over the n steps of a flight (one call per run)."""
+    return model.cached_function((*_step_key(law, actuators), n), lambda: _step_function(
+        model, law, actuators).mapaccum("flight", n, 1))
+
+
+def _make_step_function(model: Model, law: str, saturate: bool, rate_limit: bool,
+                        held: bool) -> ca.Function:
     nx, nu, npar = model.nx, model.nu, model.np
     nref = control_law.row_size(law, nx, nu, npar)
     z = ca.SX.sym("z", nx + nu)
     refs = ca.SX.sym("refs", 3 * nref)
     flag = ca.SX.sym("sample")
     p, pe, p0 = ca.SX.sym("p", npar), ca.SX.sym("p_est", npar), ca.SX.sym("p0", npar)
+    dt, step_dt = ca.SX.sym("dt"), ca.SX.sym("step_dt")
     x, u_prev = z[:nx], z[nx:]
     lb, ub = ca.DM(model.u_lb), ca.DM(model.u_ub)
-    step_dt = dt if actuators.hold_period is None else actuators.hold_period
 
     def law_at(stage, xs):   # the law's command (8)/(13) at an RK4 stage, as a column
         ref = control_law.unpack(law, refs[stage * nref:(stage + 1) * nref], nx, nu, npar)
         return control_law.update(ref, x=xs.T, p_est=pe.T, p0=p0.T).T
 
     def actuate(cmd, prev=None):
-        u = ca.fmin(ca.fmax(cmd, lb), ub) if actuators.saturate else cmd
-        if actuators.rate_limit and prev is not None:
+        u = ca.fmin(ca.fmax(cmd, lb), ub) if saturate else cmd
+        if rate_limit and prev is not None:
             u = prev + ca.fmin(ca.fmax(u - prev, ca.DM(model.rate_lb) * step_dt),
                                ca.DM(model.rate_ub) * step_dt)
         return u
@@ -95,7 +110,6 @@ def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> c
         return model.f(xs, us, p)
 
     cmd0 = law_at(0, x)
-    held = actuators.rate_limit or actuators.hold_period is not None
     if held:   # control constant over the step; refreshed only at sample instants
         u0 = ca.if_else(flag, actuate(cmd0, u_prev), u_prev)
         k1 = f(x, u0)
@@ -113,10 +127,8 @@ def _step_function(model: Model, law: str, actuators: Actuators, dt: float) -> c
         k4 = f(xc, actuate(law_at(2, xc)))
     x_next = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     sat = (cmd0 < lb - 1e-9) + (cmd0 > ub + 1e-9)
-    fn = ca.Function("closed_loop_rk4", [z, refs, flag, p, pe, p0],
-                     [ca.vertcat(x_next, u0), ca.vertcat(cmd0, u0, sat)])
-    cache[key] = fn
-    return fn
+    return ca.Function("closed_loop_rk4", [z, refs, flag, p, pe, p0, dt, step_dt],
+                       [ca.vertcat(x_next, u0), ca.vertcat(cmd0, u0, sat)], {"cse": True})
 
 
 def simulate(plan: Plan, model: Model, p_true, law: Optional[str] = None, p_est=None,
@@ -157,8 +169,8 @@ def simulate(plan: Plan, model: Model, p_true, law: Optional[str] = None, p_est=
     R0 = control_law.reference_rows(plan, law, t[:-1], lead) if lead else R[0:-1:2]
     refs = np.hstack([R0, R[1::2], R[2::2]]).T                        # (3 nref, n)
     flags = np.ones(n) if hold_steps is None else (np.arange(n) % hold_steps == 0).astype(float)
-    step = _step_function(model, law, actuators, dt)
-    run = step.mapaccum("flight", n, 1)
+    run = _flight_function(model, law, actuators, n)
+    step_dt = dt if actuators.hold_period is None else actuators.hold_period
     x0 = plan.x[0]
     # initial applied control: the law at t0 (initial controls are free), saturated
     u_init = np.clip(_command(plan, law, 0.0, np.tile(x0, (M, 1)), p_est, lead),
@@ -169,8 +181,10 @@ def simulate(plan: Plan, model: Model, p_true, law: Optional[str] = None, p_est=
     ua = np.zeros((M, n + 1, nu))
     uc = np.zeros((M, n + 1, nu))
     sat_time = np.zeros((M, nu))
+    refs, flags = ca.DM(refs), ca.DM(flags).T      # converted once for the M runs
     for i in range(M):   # one C call per run
-        zs, ys = run(np.concatenate([x0, u_init[i]]), refs, flags, p_true[i], p_est[i], plan.p0)
+        zs, ys = run(np.concatenate([x0, u_init[i]]), refs, flags, p_true[i], p_est[i],
+                     plan.p0, dt, step_dt)
         zs, ys = np.array(zs), np.array(ys)
         x[i, 0] = x0
         x[i, 1:] = zs[:nx].T
