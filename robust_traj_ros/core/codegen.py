@@ -97,7 +97,7 @@ def compiled(fn: ca.Function) -> ca.Function:
     library = directory / f"{name}_{key}.so"
     if not library.exists():
         try:
-            directory.mkdir(parents=True, exist_ok=True)
+            directory.mkdir(parents=True, exist_ok=True, mode=0o700)   # (loaded as code)
             with tempfile.TemporaryDirectory(dir=directory, prefix=f".{name}-") as tmp:
                 src = Path(tmp) / f"{name}.c"
                 src.write_text(source)
