@@ -69,6 +69,38 @@ def test_a_compiled_library_is_loaded_not_rebuilt(fresh, problem, monkeypatch):
     assert not [p for p in fresh.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
+def test_a_library_that_does_not_load_is_built_again(fresh, problem, monkeypatch):
+    """(Its load is made to fail once: a damaged file cannot be written over a library
+    this process has mapped, and dlopen would hand back the mapped one by its path.)"""
+    vm = _step(problem.model)
+    codegen.compiled(vm)
+    (library,) = fresh.glob("*.so")
+    before = library.stat().st_ino
+    real, calls = codegen.ca.external, []
+
+    def fails_once(name, path):
+        calls.append(path)
+        if len(calls) == 1:
+            raise RuntimeError("invalid ELF header")
+        return real(name, path)
+    monkeypatch.setattr(codegen.ca, "external", fails_once)
+    monkeypatch.setattr(codegen, "_loaded", {})
+    ext = codegen.compiled(vm)
+    assert ext.class_name() == "External" and len(calls) == 2
+    assert library.stat().st_ino != before                 # built again, renamed into place
+    args = _inputs(vm, 3)
+    assert np.array_equal(np.array(vm(*args)), np.array(ext(*args)))
+
+
+def test_a_library_that_never_loads_falls_back(fresh, problem, monkeypatch):
+    def refuse(name, path):
+        raise RuntimeError("cannot load")
+    monkeypatch.setattr(codegen.ca, "external", refuse)
+    vm = _step(problem.model)
+    with pytest.warns(RuntimeWarning, match="cannot load .*certificate_rk4_"):
+        assert codegen.compiled(vm) is vm
+
+
 def test_off_returns_the_function_itself(fresh, problem, monkeypatch):
     monkeypatch.setenv("ROBUST_TRAJ_CODEGEN", "0")
     vm = _step(problem.model)

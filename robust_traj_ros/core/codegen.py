@@ -14,7 +14,10 @@ results are the virtual machine's bit for bit (a test checks it).
 Where the code is not compiled, :func:`compiled` returns the function itself (the
 virtual machine, the same numbers, about twice as slow) and says why once per process
 (a ``RuntimeWarning``): ``ROBUST_TRAJ_CODEGEN=0`` turns compilation off; no compiler
-(``CC``, else ``cc``), a failed compilation or an unwritable cache directory fall back.
+(``CC``, else ``cc``), a failed compilation, an unwritable cache directory or a function
+CasADi cannot generate code for fall back. A library that does not load (a damaged file,
+another machine's) is built again, once. Libraries are only ever renamed into place, never
+written over, so a process that has one loaded keeps its copy.
 
 Environment: ``ROBUST_TRAJ_CODEGEN`` (``0`` off, default on), ``ROBUST_TRAJ_CODEGEN_DIR``
 (the cache directory; default ``$XDG_CACHE_HOME/robust_traj_ros/codegen``, else
@@ -31,6 +34,7 @@ import tempfile
 import threading
 import warnings
 from pathlib import Path
+from typing import Optional
 
 import casadi as ca
 
@@ -79,13 +83,17 @@ def _fall_back(fn: ca.Function, why: str) -> ca.Function:
 
 def compiled(fn: ca.Function) -> ca.Function:
     """``fn`` compiled to machine code (module docstring), or ``fn`` itself where it
-    cannot be. The library is built on the first call on a machine and loaded after."""
+    cannot be. The library is built on the first call on a machine and loaded after; a
+    library that does not load (another machine's, a damaged file) is built again once."""
     if not enabled():
         return fn
     name = fn.name()
-    gen = ca.CodeGenerator(name, {"with_header": False})
-    gen.add(fn)
-    source = gen.dump()
+    try:
+        gen = ca.CodeGenerator(name, {"with_header": False})
+        gen.add(fn)
+        source = gen.dump()
+    except RuntimeError as e:
+        return _fall_back(fn, f"CasADi cannot generate its C code: {str(e).strip()[:300]}")
     cc = _compiler()
     key = hashlib.sha256("\0".join([source, *cc, *FLAGS, ca.__version__]).encode()
                          ).hexdigest()[:20]
@@ -93,33 +101,47 @@ def compiled(fn: ca.Function) -> ca.Function:
         hit = _loaded.get(key)
     if hit is not None:
         return hit
-    directory = cache_dir()
-    library = directory / f"{name}_{key}.so"
-    if not library.exists():
+    library = cache_dir() / f"{name}_{key}.so"
+    for attempt in (1, 2):
+        if not library.exists():
+            why = _build(source, cc, library)
+            if why is not None:
+                return _fall_back(fn, why)
         try:
-            directory.mkdir(parents=True, exist_ok=True, mode=0o700)   # (loaded as code)
-            with tempfile.TemporaryDirectory(dir=directory, prefix=f".{name}-") as tmp:
-                src = Path(tmp) / f"{name}.c"
-                src.write_text(source)
-                out = Path(tmp) / library.name
-                run = subprocess.run([*cc, *FLAGS, str(src), "-o", str(out), "-lm"],
-                                     capture_output=True, text=True,
-                                     timeout=COMPILE_TIMEOUT_S, check=False)
-                if run.returncode != 0:
-                    said = (run.stderr or run.stdout).strip()[:300]
-                    return _fall_back(fn, f"{shlex.join(cc)} failed (exit {run.returncode})"
-                                          + (f": {said}" if said else ""))
-                os.replace(out, library)     # atomic: a reader sees all of it or nothing
-        except FileNotFoundError:
-            return _fall_back(fn, f"no C compiler {shlex.join(cc)!r} (set CC)")
-        except subprocess.TimeoutExpired:
-            return _fall_back(fn, f"{shlex.join(cc)} took more than {COMPILE_TIMEOUT_S:g} s")
-        except OSError as e:
-            return _fall_back(fn, f"cannot write the cache directory {directory}: {e}")
-    try:
-        ext = ca.external(name, str(library))
-    except RuntimeError as e:
-        return _fall_back(fn, f"cannot load {library}: {str(e).strip()[:300]}")
+            ext = ca.external(name, str(library))
+            break
+        except RuntimeError as e:
+            if attempt == 2:
+                return _fall_back(fn, f"cannot load {library}: {str(e).strip()[:300]}")
+            library.unlink(missing_ok=True)        # build it again, once
     with _lock:
         _loaded[key] = ext
     return ext
+
+
+def _build(source: str, cc: list[str], library: Path) -> Optional[str]:
+    """Compile ``source`` into ``library`` (written under a temporary name, then renamed:
+    a reader sees all of it or nothing); None, or why it could not."""
+    directory = library.parent
+    try:
+        directory.mkdir(parents=True, exist_ok=True, mode=0o700)   # (loaded as code)
+        with tempfile.TemporaryDirectory(dir=directory, prefix=".build-") as tmp:
+            src = Path(tmp) / "source.c"
+            src.write_text(source)
+            out = Path(tmp) / library.name
+            try:
+                run = subprocess.run([*cc, *FLAGS, str(src), "-o", str(out), "-lm"],
+                                     capture_output=True, text=True,
+                                     timeout=COMPILE_TIMEOUT_S, check=False)
+            except FileNotFoundError:
+                return f"no C compiler {shlex.join(cc)!r} (set CC)"
+            except subprocess.TimeoutExpired:
+                return f"{shlex.join(cc)} took more than {COMPILE_TIMEOUT_S:g} s"
+            if run.returncode != 0:
+                said = (run.stderr or run.stdout).strip()[:300]
+                return (f"{shlex.join(cc)} failed (exit {run.returncode})"
+                        + (f": {said}" if said else ""))
+            os.replace(out, library)
+    except OSError as e:
+        return f"cannot write the cache directory {directory}: {e}"
+    return None
