@@ -100,6 +100,8 @@ def test_misuse_is_refused_with_the_reason(problem, flight):
         ocp.solve_zero_order(plan, max_iterations=0)
     with pytest.raises(ValueError, match=r"tol: 0.0 is outside \(0, 1\)"):
         ocp.solve_zero_order(plan, tol=0.0)
+    with pytest.raises(ValueError, match=r"margin: -1e-05 is outside \[0, 0.1\]"):
+        ocp.solve_zero_order(plan, margin=-1e-5)
     with pytest.raises(ValueError, match="the guess has no gains K"):
         ocp.solve_zero_order({"tf": np.array([plan.tf]), "x": plan.x, "u": plan.u})
     with pytest.raises(ValueError, match="the OCP was not built with zero_order=True"):
@@ -109,6 +111,25 @@ def test_misuse_is_refused_with_the_reason(problem, flight):
     with pytest.raises(ValueError, match="method: 'fast' is not one of"):
         replan_remaining(problem.model, st, 3, plan, 3.0, plan.state(3.0), [0.0165],
                          [5e-4], method="fast")
+
+
+def test_a_margin_ends_the_loop_sooner_with_a_feasible_more_conservative_plan(problem,
+                                                                               flight):
+    """Without a margin the new estimate's re-plan needs a second solve (the back-offs
+    of the propagated S exceed those of the first solve's); with back-offs tightened by
+    5e-5 of each control's scale one solve is enough. The plan is feasible for the full
+    NLP all the same, and slower, the price of the margin."""
+    st, plan = flight
+    m2 = problem.model.with_parameters(shrunk_parameters(problem.model,
+                                                         1.1 * problem.model.p0, [5e-4]))
+    exact = RobustOCP(m2, st, 3, zero_order=True).solve_zero_order(plan)
+    fast = RobustOCP(m2, st, 3, zero_order=True).solve_zero_order(plan, margin=5e-5)
+    assert exact.config["zero_order"]["iterations"] >= 2
+    assert fast.config["zero_order"]["iterations"] == 1
+    assert fast.config["zero_order"]["violation"] <= 1e-6
+    rows, bounds = _full_rows(problem, st, m2, fast)
+    assert rows <= 2e-6 and bounds <= 1e-7
+    assert exact.tf < fast.tf < exact.tf * (1 + 1e-3)     # observed +2.1 ms of 10.016 s
 
 
 def test_a_zero_order_solve_that_does_not_converge_says_so(problem, flight):

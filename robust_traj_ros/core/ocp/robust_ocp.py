@@ -79,6 +79,13 @@ TIE = 1e-6
 #: take 2-4 IPOPT iterations each), and the violation of the (scaled) rows by which it ends
 ZERO_ORDER_ITERATIONS = 10
 ZERO_ORDER_TOL = 1e-6
+#: the default margin by which each zero-order solve tightens the worst-case back-offs
+#: beyond the frozen S (:meth:`RobustOCP.solve_zero_order`): none. Re-planning the flown
+#: case 3 at t = 3-5 s, the rows were violated by 1e-5 to 4.4e-5 after a first solve, and
+#: 7 of 9 re-plans needed a second one; with a margin of 5e-5 every one ended after one
+#: solve (IPOPT 79 -> 69 ms on average) with a remaining climb 5-8.5 ms longer, 2e-5 left
+#: 3 of 9 at two solves (+2.3-3.5 ms) (docs/performance.md, "The whole re-plan call")
+ZERO_ORDER_MARGIN = 0.0
 #: IPOPT's warm start between zero-order iterations: only the frozen numbers moved, so
 #: the previous primal-dual point is all but optimal and the barrier starts at 1e-8 (the
 #: second solve of a re-plan of the flown case 3: 6 iterations instead of 14 with
@@ -543,7 +550,8 @@ class RobustOCP:
     # -------------------------------------------------------------- zero order
     def solve_zero_order(self, guess: Plan | dict,
                          max_iterations: int = ZERO_ORDER_ITERATIONS,
-                         tol: float = ZERO_ORDER_TOL) -> Plan:
+                         tol: float = ZERO_ORDER_TOL,
+                         margin: float = ZERO_ORDER_MARGIN) -> Plan:
         """A zero-order robust solve (zoRO; Zanelli et al. 2021, Frey et al. 2023) of an
         OCP built with ``zero_order=True``: the gains K are those of ``guess`` (a Plan
         or a dict with ``K``, re-gridded and clipped into the gain bounds (11)) and are
@@ -558,7 +566,11 @@ class RobustOCP:
         lower bound on tf (tf >= N max |dK| / kdot_max). Then S is propagated along the
         new trajectory by the discretized closed-loop sensitivity ODE (9) with those gains
         (:func:`.guess.discrete_sensitivity`, the NLP's own trapezoidal recursion), and
-        the rows and bounds are evaluated again with it. Once none is violated by more
+        the rows and bounds are evaluated again with it. ``margin`` (of each control's
+        scale, default none) tightens the back-offs of each solve beyond those of its S,
+        so that they may still hold once S has moved with the trajectory and the loop ends
+        sooner, for a more conservative plan (:data:`ZERO_ORDER_MARGIN`); the check is
+        against the back-offs themselves. Once none is violated by more
         than ``tol`` (in the NLP's scaling) the result is a feasible point of the full
         robust NLP of this case with the gains held, with S consistent with x, u and K;
         it is not that NLP's optimum (the back-offs' dependence on the trajectory is left
@@ -576,6 +588,8 @@ class RobustOCP:
             raise ValueError(f"max_iterations: {max_iterations} is outside [1, 100]")
         if not 0.0 < tol < 1.0:
             raise ValueError(f"tol: {tol} is outside (0, 1)")
+        if not 0.0 <= margin <= 0.1:
+            raise ValueError(f"margin: {margin} is outside [0, 0.1]")
         pb, b = self.problem, self._built
         g = self.guess_from_plan(guess) if isinstance(guess, Plan) else dict(guess)
         if g.get("K") is None:
@@ -587,7 +601,7 @@ class RobustOCP:
         K = np.clip(K, lo, hi)
         g = self.complete_guess({k: v for k, v in g.items() if k != "S"} | {"K": K})
         S = g["S"]                      # (9) along the guess, with the held gains
-        params, lbz, ubz = self._zero_order_numbers(S, K)
+        params, lbz, ubz = self._zero_order_numbers(S, K, margin)
         z = np.clip(b.vars.pack(g, b.zscale), lbz, ubz)
         lam, wall, per_iteration, violation = None, 0.0, [], np.inf
         rows = b.shared.row_function()
@@ -610,14 +624,16 @@ class RobustOCP:
             vals = b.vars.unpack(z, b.zscale)
             t = np.linspace(0.0, float(vals["tf"][0]), self.N + 1)
             S = discrete_sensitivity(self.model, t, vals["x"], vals["u"], K)
-            params, lbz, ubz = self._zero_order_numbers(S, K)
-            b.params = params
-            gz = np.asarray(rows(z, params)).ravel()
+            exact, lbz, ubz = self._zero_order_numbers(S, K)       # the check: no margin
+            gz = np.asarray(rows(z, exact)).ravel()
             violation = float(max(np.max(b.lbg - gz, initial=0.0),
                                   np.max(gz - b.ubg, initial=0.0),
                                   np.max(lbz - z, initial=0.0), np.max(z - ubz, initial=0.0)))
+            b.params = exact
             if violation <= tol:
                 break
+            params, lbz, ubz = self._zero_order_numbers(S, K, margin)
+            b.params = params
         else:
             raise SolveError(
                 f"zero-order solve: the rows are violated by {violation:.3g} with the "
@@ -640,13 +656,15 @@ class RobustOCP:
             return 0.0
         return float(self.N * np.max(np.abs(np.diff(K_blocks, axis=0))) / kr)
 
-    def _zero_order_numbers(self, S: np.ndarray, K: np.ndarray):
+    def _zero_order_numbers(self, S: np.ndarray, K: np.ndarray, margin: float = 0.0):
         """(NLP parameters, lbz, ubz) of the zero-order NLP for the frozen S (N + 1, nx,
         np) and the held gains K (N + 1, nu, nx): the worst-case offsets G d of the update
         gain G = K S tighten the control bounds (14), (15) (variable bounds; a fixed
         control, such as a re-plan's initial one, must leave room for them) and, by their
         change over each interval, the rate rows (parameters, :func:`~.nlp.declare_frozen`);
-        the gain-rate limit bounds tf from below (:meth:`_gain_rate_final_time`)."""
+        the gain-rate limit bounds tf from below (:meth:`_gain_rate_final_time`).
+        ``margin`` (of each control's scale) tightens the back-offs further, except for a
+        fixed control (it is checked against the back-offs alone)."""
         pb, b, m = self.problem, self._built, self.model
         blocks = K[::self.settings.gain_hold]
         vals = {"S": S, "K": blocks}
@@ -657,15 +675,18 @@ class RobustOCP:
             off = np.einsum("kij,kjl,dl->kdi", K, S, pb.worst_case_deltas())  # G_k d
             ridx = pb.rate_limited()
             change = np.diff(off, axis=0)[:, :, ridx]
-            vals["rate_backoff_hi"] = np.maximum(change.max(axis=1), 0.0)
-            vals["rate_backoff_lo"] = np.maximum(-change.min(axis=1), 0.0)
+            extra = margin * pb.scales().u                         # (nu,) physical
+            vals["rate_backoff_hi"] = np.maximum(change.max(axis=1), 0.0) + extra[ridx]
+            vals["rate_backoff_lo"] = np.maximum(-change.min(axis=1), 0.0) + extra[ridx]
             sl = b.vars.slices["u"][0]
             sc = b.zscale[sl]
             lo = (m.u_lb + np.maximum(-off.min(axis=1), 0.0)).ravel() / sc
             hi = (m.u_ub - np.maximum(off.max(axis=1), 0.0)).ravel() / sc
             fixed = b.lbz[sl] == b.ubz[sl]
-            lbz[sl] = np.where(fixed, b.lbz[sl], np.maximum(b.lbz[sl], lo))
-            ubz[sl] = np.where(fixed, b.ubz[sl], np.minimum(b.ubz[sl], hi))
+            room = lo + margin <= hi - margin                      # (no margin where it
+            lo_m, hi_m = np.where(room, lo + margin, lo), np.where(room, hi - margin, hi)
+            lbz[sl] = np.where(fixed, b.lbz[sl], np.maximum(b.lbz[sl], lo_m))  # leaves none)
+            ubz[sl] = np.where(fixed, b.ubz[sl], np.minimum(b.ubz[sl], hi_m))
             bad = np.flatnonzero((lbz[sl] > ubz[sl] + 1e-12)
                                  | (fixed & ((b.lbz[sl] < lo - 1e-9) | (b.lbz[sl] > hi + 1e-9))))
             if bad.size:
