@@ -4,7 +4,7 @@
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/run_all.py [--repeats 3]
         [--nodes 50 100 200 400]
         [--sections solves flight np weights levers gain_hold replan replan_flight
-                    replan_fixed_gains control e2e rockit]
+                    replan_fixed_gains kernels zero_order_margin control e2e rockit]
         [--json benchmarks/results/run_all.json]
 
 Sections:
@@ -30,6 +30,11 @@ Sections:
   stress loop flown with each and without a re-plan (worst deviations, re-plan solve times);
 * ``replan_fixed_gains`` (not in the default list): the flown case 3's warm re-plan with its
   gains held at the previous plan's, against the full warm re-plan (a lever not kept);
+* ``kernels`` (not in the default list): the certificate's integration and the
+  validation's simulation of the flown case 3, compiled (``core/codegen.py``) and in
+  CasADi's virtual machine, and whether they agree bit for bit;
+* ``zero_order_margin`` (not in the default list): nine zero-order re-plans of the flown
+  case 3 per margin on the back-offs: solves, IPOPT time, the climb the margin costs;
 * ``control``: the control law (:func:`~robust_traj_ros.core.control.law.command`) and
   TrackingController.step per call (median; per law with the ideal and the shipped
   flight settings; benchmarks/bench_control.py);
@@ -420,6 +425,88 @@ def section_replan_flight(problem, repeats, out):
     out["replan_flight"] = {"N": plan.N, "t_now": t_now, "rows": rows, "flights": flights}
 
 
+def section_kernels(problem, repeats, out):
+    """The numeric kernels of every plan, compiled (``core/codegen.py``) against CasADi's
+    virtual machine: the certificate's integration of the flown case 3 (N = 100, 2000 RK4
+    steps, ``certificate.integrate``) and the validation's simulation of 20 runs of it
+    (10 000 steps each, ``simulate``), medians of ``repeats`` after a first call; and
+    whether both give the same numbers."""
+    from robust_traj_ros.core.model import model as model_module  # noqa: PLC0415
+    from robust_traj_ros.core.ocp.certificate import integrate  # noqa: PLC0415
+    from robust_traj_ros.core.sim.simulate import simulate  # noqa: PLC0415
+
+    m = problem.model
+    plan = RobustOCP(m, problem.flight_ocp, 3).solve()
+    P = np.linspace(m.p_lb[0], m.p_ub[0], 20)[:, None]
+    kernels = {"certificate": lambda: integrate(plan, m, 20).S_true,
+               "validation": lambda: simulate(plan, m, P).x}
+    saved = os.environ.get("ROBUST_TRAJ_CODEGEN")
+    rows, results = [], {}
+    try:
+        for mode in ("1", "0"):
+            os.environ["ROBUST_TRAJ_CODEGEN"] = mode
+            model_module._FUNCTIONS.clear()             # made (and compiled) anew
+            for name, run in kernels.items():
+                _, first, _ = timed(run)
+                runs = [timed(run) for _ in range(repeats)]
+                results[name, mode] = runs[-1][0]
+                r = {"kernel": name, "compiled": mode == "1", "first_s": first,
+                     "median_s": med([w for _, w, _ in runs]), "load": load()}
+                rows.append(r)
+                print(f"kernels {name:12s} {'compiled' if mode == '1' else 'VM':8s} "
+                      f"{1e3 * r['median_s']:8.2f} ms (first call {first:.3f} s) "
+                      f"load {r['load']}", flush=True)
+    finally:
+        if saved is None:
+            os.environ.pop("ROBUST_TRAJ_CODEGEN", None)
+        else:
+            os.environ["ROBUST_TRAJ_CODEGEN"] = saved
+        model_module._FUNCTIONS.clear()
+    same = {name: bool(np.array_equal(results[name, "1"], results[name, "0"]))
+            for name in kernels}
+    print(f"kernels the same numbers compiled and in the VM: {same}", flush=True)
+    out["kernels"] = {"rows": rows, "bit_for_bit": same}
+
+
+def section_zero_order_margin(problem, repeats, out):
+    """The zero-order re-plan's margin on the worst-case back-offs
+    (``solve_zero_order(margin=m)``): nine re-plans of the flown case 3 (t = 3, 4, 5 s from
+    the plan's state and control; CD0 estimates 0.0105, 0.0165, 0.0195 +- 0.0005) per
+    margin: solves per re-plan, IPOPT time and the remaining climb against no margin."""
+    from robust_traj_ros.core.ocp.replan import replan_remaining  # noqa: PLC0415
+
+    m, st = problem.model, problem.flight_ocp
+    plan = RobustOCP(m, st, 3).solve()
+    cases = [(est, t) for est in (0.0105, 0.0165, 0.0195) for t in (3.0, 4.0, 5.0)]
+    rows, base = [], None
+    for margin in (0.0, 2e-5, 5e-5, 1e-4):
+        per = []
+        for est, t_now in cases:
+            def once():
+                return replan_remaining(m, st, 3, plan, t_now, plan.state(t_now), [est],
+                                        [0.0005], u_now=plan.control(t_now),
+                                        zero_order_margin=margin)
+            once()
+            runs = [once() for _ in range(repeats)]
+            p = runs[-1]
+            per.append({"estimate": est, "t_now": t_now, "method": p.config["replan"]["method"],
+                        "solves": p.config.get("zero_order", {}).get("iterations", 0),
+                        "ipopt_s": med([q.stats.solve_time_s for q in runs]), "tf": p.tf})
+        if base is None:
+            base = [r["tf"] for r in per]
+        for r, b in zip(per, base):
+            r["tf_minus_no_margin_ms"] = 1e3 * (r["tf"] - b)
+        row = {"margin": margin, "replans": per, "load": load(),
+               "two_or_more_solves": sum(r["solves"] > 1 for r in per),
+               "ipopt_total_s": sum(r["ipopt_s"] for r in per)}
+        rows.append(row)
+        dtf = [r["tf_minus_no_margin_ms"] for r in per]
+        print(f"zero_order_margin {margin:7.0e}: {row['two_or_more_solves']} of {len(per)} "
+              f"with 2+ solves, IPOPT {1e3 * row['ipopt_total_s']:.0f} ms in all, climb "
+              f"{min(dtf):+.1f} to {max(dtf):+.1f} ms load {row['load']}", flush=True)
+    out["zero_order_margin"] = rows
+
+
 def section_replan_fixed_gains(problem, repeats, out):
     """A lever measured, not kept: the warm re-plan of the flown case 3 (flight
     formulation, the planner's N) with its gains K held at the previous plan's (their
@@ -605,6 +692,10 @@ def main(argv=None) -> int:
             section_replan_flight(problem, args.repeats, out)
         elif sec == "replan_fixed_gains":
             section_replan_fixed_gains(problem, args.repeats, out)
+        elif sec == "kernels":
+            section_kernels(problem, args.repeats, out)
+        elif sec == "zero_order_margin":
+            section_zero_order_margin(problem, args.repeats, out)
         elif sec == "control":
             section_control(problem, out)
         elif sec == "e2e":

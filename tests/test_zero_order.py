@@ -132,6 +132,18 @@ def test_a_margin_ends_the_loop_sooner_with_a_feasible_more_conservative_plan(pr
     assert exact.tf < fast.tf < exact.tf * (1 + 1e-3)     # observed +2.1 ms of 10.016 s
 
 
+def test_the_replan_passes_its_margin_to_the_zero_order_solve(problem, flight):
+    st, plan = flight
+    runs = {m: replan_remaining(problem.model, st, 3, plan, 5.0, plan.state(5.0), [0.0165],
+                                [5e-4], u_now=plan.control(5.0), zero_order_margin=m)
+            for m in (0.0, 5e-5)}
+    assert runs[0.0].config["zero_order"]["iterations"] >= 2
+    fast = runs[5e-5].config["zero_order"]
+    assert fast["iterations"] == 1 and fast["margin"] == 5e-5
+    assert fast["ipopt_iterations"] == [runs[5e-5].stats.iterations]
+    assert runs[0.0].tf < runs[5e-5].tf
+
+
 def test_a_zero_order_solve_that_does_not_converge_says_so(problem, flight):
     st, plan = flight
     m2 = problem.model.with_parameters(shrunk_parameters(problem.model,

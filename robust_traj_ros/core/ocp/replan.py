@@ -76,7 +76,7 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
                      nodes: Optional[int] = None, u_now=None,
                      widen_time: float = WIDEN_TIME,
                      widen_fraction: float = WIDEN_FRACTION,
-                     method: str = "zero_order") -> Plan:
+                     method: str = "zero_order", zero_order_margin: float = 0.0) -> Plan:
     """Re-solve the rest of the flight of ``plan`` from (t_now, x_now) with p_hat,
     continuing from the applied control ``u_now`` if given.
 
@@ -94,7 +94,9 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
 
     ``method``: ``zero_order`` (gains held, sensitivities frozen and propagated; the full
     re-solve if it fails; cases 2 and 3 with the trapezoidal transcription, the others
-    re-solve in full) or ``full`` (see the module docstring). The
+    re-solve in full) or ``full`` (see the module docstring). ``zero_order_margin``: the
+    zero-order solve's margin on the back-offs (:meth:`RobustOCP.solve_zero_order`;
+    fewer solves, a slower plan). The
     plan's ``config["replan"]`` says which one made it (``method``) and, after a failed
     zero-order solve, its status (``zero_order_status``).
 
@@ -130,7 +132,7 @@ def replan_remaining(model: Model, settings: OCPSettings, case: Case | int, plan
                 ocp.widen_state_bounds(widened, margin)
                 note["state_bounds_widened"] = {"until_s": widen_time, "nodes": widened,
                                                 "margin": margin.tolist()}
-        new = (ocp.solve_zero_order(guess) if zero_order
+        new = (ocp.solve_zero_order(guess, margin=zero_order_margin) if zero_order
                else ocp.solve(ocp.complete_guess(guess)))
         new.config = {**new.config, "replan": note}
         return new

@@ -645,7 +645,7 @@ class RobustOCP:
         plan = make_plan(pb, self.transcription, {**vals, "S": S}, cost, stats, K)
         plan.config = {**plan.config, "zero_order": {
             "iterations": len(per_iteration), "ipopt_iterations": per_iteration,
-            "violation": violation}}
+            "violation": violation, "margin": float(margin)}}
         return plan
 
     def _gain_rate_final_time(self, K_blocks: np.ndarray) -> float:
