@@ -42,7 +42,6 @@ never share a domain.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import json
 import os
 import signal
@@ -57,16 +56,25 @@ from typing import Any, Optional
 RESULT_MARK = 'RESULT:'
 TESTS_DIR = Path(__file__).resolve().parent
 REPO_DIR = TESTS_DIR.parent
-_counter = itertools.count()
+
+
+_next_start: Optional[int] = None
 
 
 def domain_lock():
     """A :class:`~robust_traj_ros.ros.isolation.DomainLock` for one child (the caller
-    releases it)."""
+    releases it). The search starts after the id the previous child got, so consecutive
+    children never share an id, even when the ids between are held by other runs (the
+    search from a position one further could otherwise land on the id just released)."""
+    global _next_start
     if str(REPO_DIR) not in sys.path:
         sys.path.insert(0, str(REPO_DIR))
-    from robust_traj_ros.ros.isolation import DomainLock  # noqa: PLC0415
-    return DomainLock(start=os.getpid() * 7 + next(_counter))
+    from robust_traj_ros.ros.isolation import DOMAIN_IDS, DomainLock  # noqa: PLC0415
+    if _next_start is None:
+        _next_start = os.getpid() * 7
+    lock = DomainLock(start=_next_start)
+    _next_start = DOMAIN_IDS.index(lock.domain) + 1
+    return lock
 
 
 def _fail(message: str):

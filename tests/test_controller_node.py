@@ -405,3 +405,38 @@ def test_harness_reports_child_failures_and_kills_hangs():
     assert a['range'] == 'LOCALHOST' and a['domain'] != b['domain']
     from robust_traj_ros.ros.isolation import DOMAIN_IDS
     assert int(a['domain']) in DOMAIN_IDS and int(b['domain']) in DOMAIN_IDS
+
+
+def test_consecutive_children_never_share_a_domain_when_ids_between_are_held(monkeypatch):
+    """Other runs hold the ids where the search starts: the first child gets the id after
+    them; the next child, started after the first released its id, must not get that id
+    again (a search that merely starts one further lands on it)."""
+    import ros_harness
+
+    from robust_traj_ros.ros.isolation import DOMAIN_IDS, DomainLock, NoFreeDomainError
+    others = []
+    for k in range(len(DOMAIN_IDS) - 4):    # two ids held here, three free after them
+        try:
+            for d in DOMAIN_IDS[k:k + 5]:
+                others.append(DomainLock(ids=[d]))
+        except NoFreeDomainError:
+            pass
+        for lock in others[2:]:
+            lock.release()
+        if len(others) == 5:
+            others = others[:2]
+            break
+        for lock in others[:2]:
+            lock.release()
+        others = []
+    assert others, 'no five free domain ids in a row'
+    try:
+        monkeypatch.setattr(ros_harness, '_next_start', k)
+        first = ros_harness.domain_lock()
+        first.release()
+        second = ros_harness.domain_lock()
+        second.release()
+        assert first.domain == DOMAIN_IDS[k + 2] and second.domain != first.domain
+    finally:
+        for lock in others:
+            lock.release()
