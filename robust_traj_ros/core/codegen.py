@@ -3,8 +3,9 @@
 :func:`compiled` takes a CasADi function and returns one that computes the same numbers:
 its C code (CasADi's code generator) compiled by the C compiler into a shared library
 and loaded with ``casadi.external``. The library is kept in the cache directory under
-a hash of its source and of the compiler command, so a machine compiles each function
-once (~0.25 s for the certificate's RK4 step) and every later process loads it (~1 ms).
+a hash of its source, the compiler command, CasADi's version and the machine type, so a
+machine compiles each function once (~0.25 s for the certificate's RK4 step) and every
+later process loads it (~1 ms).
 
 The same numbers: the generated code performs the operations of CasADi's virtual
 machine in its order, and the compiler is told not to contract a multiplication and
@@ -28,8 +29,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shlex
 import subprocess
+import sys
 import tempfile
 import threading
 import warnings
@@ -95,8 +98,10 @@ def compiled(fn: ca.Function) -> ca.Function:
     except RuntimeError as e:
         return _fall_back(fn, f"CasADi cannot generate its C code: {str(e).strip()[:300]}")
     cc = _compiler()
-    key = hashlib.sha256("\0".join([source, *cc, *FLAGS, ca.__version__]).encode()
-                         ).hexdigest()[:20]
+    # (the machine in the key: a home directory shared by an x86_64 and an aarch64 host
+    # keeps one library for each, instead of each host rebuilding over the other's)
+    key = hashlib.sha256("\0".join([source, *cc, *FLAGS, ca.__version__, sys.platform,
+                                    platform.machine()]).encode()).hexdigest()[:20]
     with _lock:
         hit = _loaded.get(key)
     if hit is not None:
