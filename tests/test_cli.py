@@ -136,6 +136,16 @@ def test_stress_replan_takes_an_optional_method():
                'cases': {}}
     assert 're-plan (zero_order) once the estimate converged' in stress.format_stress(
         summary, ['CD0'])
+    assert 're-plan (zero_order, margin 5e-05) once' in stress.format_stress(
+        {**summary, 'replan_margin': 5e-5}, ['CD0'])
+    assert parse(['stress', '--replan', '--replan-margin', '5e-5']).replan_margin == 5e-5
+    for argv, why in ((['stress', '--replan-margin', '1e-4'], 'only with --replan zero_order'),
+                      (['stress', '--replan', 'full', '--replan-margin', '1e-4'],
+                       'only with --replan zero_order'),
+                      (['stress', '--replan', '--replan-margin', '0.5'],
+                       r'0.5 is outside the allowed range \[0.0, 0.1\]')):
+        with pytest.raises(ConfigError, match='--replan-margin: ' + why):
+            stress.check_arguments(parse(argv))
 
 
 def test_every_app_with_register_is_in_the_table():

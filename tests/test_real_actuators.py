@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.control.tracking import TrackingController
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
 from robust_traj_ros.core.evaluation.metrics import run_metrics
@@ -182,6 +183,20 @@ def test_estimate_driven_replan_of_the_remaining_flight(problem, flown):
         assert abs(r.x[kf, 2] - 100.0) < 1.0 and abs(r.x[kf, 5] - 17.0) < 0.5
         # the re-plan is the minimum-time climb for the estimated drag: lower drag, sooner
         assert (r.t_end < plan.tf) == (p[0] < m.p0[0])
+
+
+def test_the_loop_gives_the_replan_its_margin(problem, flown):
+    """LoopSettings.replan_margin reaches the zero-order solve of the flown re-plan (its
+    event records the solve's margin), and is refused outside [0, 0.1]."""
+    m, plan = problem.model, flown[3]
+    settings = LoopSettings.from_flight(problem.flight, replan=True, replan_margin=5e-5)
+    r = fly_loop(plan, m, m.p_ub, settings, seed=0, ocp_settings=problem.flight_ocp)
+    (ev,) = r.replan_events
+    assert ev['method'] == 'zero_order' and ev['zero_order']['margin'] == 5e-5
+    assert ev['zero_order']['violation'] <= 1e-6
+    with pytest.raises(ConfigError, match=r'replan_margin: 0.2 is outside the allowed '
+                                          r'range \[0.0, 0.1\]'):
+        LoopSettings(replan=True, replan_margin=0.2)
 
 
 def test_replan_continues_from_the_applied_control_next_to_a_state_bound(problem, flown):

@@ -77,6 +77,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "converged; METHOD zero_order (default: the gains held, the "
                         "sensitivities propagated, the full re-solve if it fails) or full "
                         "(gains and sensitivities optimized)")
+    p.add_argument("--replan-margin", type=float, default=None, metavar="M",
+                   help="with --replan zero_order: tighten each zero-order solve's "
+                        "worst-case back-offs by M of each control's scale, in [0, 0.1] "
+                        "(default 0): fewer solves per re-plan, a slower plan")
     p.add_argument("--vehicle", choices=("point_mass", "jsbsim"), default="point_mass",
                    help="what flies: the point mass (default) or the 6-DOF JSBSim aircraft "
                         "(then at CD0 x 0.7, 1.0, 1.3, against the plan and the aircraft's "
@@ -99,6 +103,7 @@ def run(args) -> int:
                                     hold_compensation=not args.no_hold_compensation,
                                     replan=args.replan is not None,
                                     replan_method=args.replan or "zero_order",
+                                    replan_margin=args.replan_margin or 0.0,
                                     aircraft=args.aircraft)
         if args.json:
             print_json(summary)
@@ -111,7 +116,8 @@ def run(args) -> int:
                          estimator=not args.no_estimator,
                          hold_compensation=not args.no_hold_compensation,
                          replan=args.replan is not None,
-                         replan_method=args.replan or "zero_order")
+                         replan_method=args.replan or "zero_order",
+                         replan_margin=args.replan_margin or 0.0)
     if args.json:
         print_json({**summary, "cases": {k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
                                          for k, v in summary["cases"].items()}})
@@ -130,6 +136,11 @@ def check_arguments(args) -> None:
         check_seed("--seeds", s)
     if args.rate is not None:
         check_number("--rate", args.rate, MIN_RATE_HZ, MAX_RATE_HZ)
+    if args.replan_margin is not None:
+        if args.replan != "zero_order":
+            raise ConfigError("--replan-margin: only with --replan zero_order (the margin is "
+                              "the zero-order solve's)")
+        check_number("--replan-margin", args.replan_margin, 0.0, 0.1)
 
 
 def solve_flown_plans(problem: Problem, progress: Callable = stderr) -> dict[str, Plan]:
@@ -161,6 +172,7 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     out = {"problem": problem.name, "rate_hz": settings.rate_hz, "seeds": list(seeds),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
            "replan": settings.replan and settings.replan_method,
+           "replan_margin": settings.replan_margin if settings.replan else None,
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
@@ -225,6 +237,7 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
            "rate_hz": settings.rate_hz, "seeds": list(seeds), "scales": list(scales),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
            "replan": settings.replan and settings.replan_method,
+           "replan_margin": settings.replan_margin if settings.replan else None,
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
@@ -244,7 +257,9 @@ def format_stress_jsbsim(summary: dict) -> str:
     head = (f"{'case':>10} {'CD0':>5} | {'x dev':>6} {'h dev':>6} | {'x nom':>6} {'h nom':>6} | "
             f"{'x pred':>6} {'h pred':>6} | {'x(tf)':>7} {'h(tf)':>7} | {'V(tf)':>6} "
             f"{'gam(tf)':>7} | {'CD0 err%':>8}")
-    replan = (f", re-plan ({summary['replan']}) once the estimate converged"
+    margin = summary.get("replan_margin")
+    replan = (f", re-plan ({summary['replan']}"
+              + (f", margin {margin:g}" if margin else "") + ") once the estimate converged"
               if summary.get("replan") else "")
     lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {summary['rate_hz']:g} Hz "
              f"sample and hold{' (reference mid-hold)' if summary['hold_compensation'] else ''}"
@@ -282,7 +297,9 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     """The stress table (one row per plan); ``parameter_names``: the model's uncertain
     parameters (``Model.parameter_names``; the estimate error is that of the first)."""
     names = ", ".join(parameter_names)
-    replan = (f", re-plan ({summary['replan']}) once the estimate converged"
+    margin = summary.get("replan_margin")
+    replan = (f", re-plan ({summary['replan']}"
+              + (f", margin {margin:g}" if margin else "") + ") once the estimate converged"
               if summary.get("replan") else "")
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
             f"{'V(tf)':>7} {'sat [s]':>7} {parameter_names[0] + ' err%':>8} {'diverged':>8} "

@@ -31,7 +31,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.checks import ConfigError, check_number
 from robust_traj_ros.core.control.law import command
 from robust_traj_ros.core.control.tracking import ControlOutput, TrackingController
 from robust_traj_ros.core.estimation.drag_estimator import DragEstimator, estimator_config
@@ -59,11 +59,13 @@ class LoopSettings:
     replan_sigma: float = 0.1              # ... when sigma_est < this x P's half width
     replan_latency: float = 0.5            # s between the decision and the new plan flying
     replan_method: str = "zero_order"      # replan_remaining's: "zero_order" | "full"
+    replan_margin: float = 0.0             # the zero-order solve's margin on the back-offs
 
     def __post_init__(self):
         if self.replan_method not in REPLAN_METHODS:
             raise ConfigError(f"replan_method: {self.replan_method!r} is not one of "
                               f"{list(REPLAN_METHODS)}")
+        check_number("replan_margin", self.replan_margin, 0.0, 0.1)
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":
@@ -378,13 +380,16 @@ class _Replan(LoopHooks):
                 u_go = command(plan, "predicted", t_go, p_est=p, lead=lead)
                 new = replan_remaining(model, self.ocp_settings, plan.case, plan, t_go, x_go,
                                        p, np.sqrt(var), u_now=u_go,
-                                       method=st.replan_method)
+                                       method=st.replan_method,
+                                       zero_order_margin=st.replan_margin)
                 self.pending = (t_go, new)
                 self.events.append({"t": t, "t_start": t_go, "status": new.stats.status,
                                     "tf_remaining": new.tf, "p0": new.p0.tolist(),
                                     "iterations": new.stats.iterations,
                                     "solve_time_s": new.stats.solve_time_s,
-                                    **new.config.get("replan", {})})
+                                    **new.config.get("replan", {}),
+                                    **({"zero_order": new.config["zero_order"]}
+                                       if "zero_order" in new.config else {})})
             except SolveError as e:
                 self.events.append({"t": t, "status": e.status, "error": str(e)})
                 self.pending = (np.inf, None)
