@@ -21,6 +21,7 @@ LAYERS = {
     'robust_traj_ros.core.jsonio': 0,
     'robust_traj_ros.core.atomic': 0,
     'robust_traj_ros.core.codegen': 0,
+    'robust_traj_ros.core.symbolics': 0,
     'robust_traj_ros.core.model': 1,
     'robust_traj_ros.core.ocp': 2,
     'robust_traj_ros.core.control': 3,

@@ -23,6 +23,8 @@ from typing import Iterable, Optional
 import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core import symbolics
+
 
 @dataclass
 class SharedSolver:
@@ -49,8 +51,9 @@ class SharedSolver:
     def row_function(self) -> ca.Function:
         """(z, params) -> the NLP's (scaled) constraint rows g (built on first use, kept)."""
         if self.rows is None:
-            fn = ca.Function(f"{self.name}_rows", [self.nlp["x"], self.nlp["p"]],
-                             [self.nlp["g"]])
+            with symbolics.LOCK:
+                fn = ca.Function(f"{self.name}_rows", [self.nlp["x"], self.nlp["p"]],
+                                 [self.nlp["g"]])
             with CACHE.lock:
                 if self.rows is None:
                     self.rows = fn
@@ -63,8 +66,9 @@ class SharedSolver:
             opts = dict(self.opts)
             for key, val in warm_options.items():
                 opts[f"ipopt.{key}"] = val
-            solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp,
-                               dict(opts, **self.instance_options))
+            with symbolics.LOCK:
+                solver = ca.nlpsol(f"{self.name}_warm", "ipopt", self.nlp,
+                                   dict(opts, **self.instance_options))
             with CACHE.lock:
                 if self.warm_solver is None:
                     self.warm_solver = solver

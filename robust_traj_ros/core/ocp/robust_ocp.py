@@ -28,6 +28,7 @@ from typing import Any, Callable, Iterable, Iterator, Optional
 import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core import symbolics
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.cache import CACHE, SharedSolver, clear_build_cache, structure_key
 from robust_traj_ros.core.ocp.case import Case
@@ -286,10 +287,12 @@ class RobustOCP:
         if shared is None:
             graph = NLPBuilder(pb, tr, V, len(deltas), F).build()
             name = f"robust_ocp_case{int(pb.case)}" + ("_zero_order" if F else "")
-            shared_opts = instance_options(graph.nlp)     # once for the cold and warm
+            with symbolics.LOCK:          # the AD of one NLP at a time (core/symbolics.py)
+                shared_opts = instance_options(graph.nlp)     # once for the cold and warm
+                solver = ca.nlpsol(name, "ipopt", graph.nlp, dict(opts, **shared_opts))
             shared = CACHE.put(key, SharedSolver(
-                graph.nlp, ca.nlpsol(name, "ipopt", graph.nlp, dict(opts, **shared_opts)),
-                graph.lbg, graph.ubg, graph.gidx, graph.terms, opts, shared_opts, name))
+                graph.nlp, solver, graph.lbg, graph.ubg, graph.gidx, graph.terms, opts,
+                shared_opts, name))
         gscale = RowScales.table(pb.scales())[shared.gidx]
         params = np.concatenate([pb.model.p0, deltas.ravel(), zscale, gscale,
                                  np.zeros(F.size if F else 0)])
