@@ -207,8 +207,9 @@ class RobustOCP:
         self.solver_options.update(solver_options or {})
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
         # the NLP and its IPOPT instance are built in a thread of their own (CasADi's
-        # wheels release the GIL and their symbolics are thread-safe): the case-0 start of
-        # a robust case (solve) is built and solved meanwhile; first use waits for it
+        # wheels release the GIL; the automatic differentiation of whole NLPs runs one at
+        # a time, core/symbolics.py): the case-0 start of a robust case (solve) is built
+        # and solved meanwhile; first use waits for it
         self._build_job = _Background(self._build, f"ocp-build-case{int(self.problem.case)}")
 
     @staticmethod
