@@ -171,8 +171,7 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     m = problem.model
     out = {"problem": problem.name, "rate_hz": settings.rate_hz, "seeds": list(seeds),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           "replan": settings.replan and settings.replan_method,
-           "replan_margin": settings.replan_margin if settings.replan else None,
+           **_replan_fields(settings),
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
@@ -236,8 +235,7 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     out = {"problem": problem.name, "vehicle": "jsbsim", "aircraft": aircraft,
            "rate_hz": settings.rate_hz, "seeds": list(seeds), "scales": list(scales),
            "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           "replan": settings.replan and settings.replan_method,
-           "replan_margin": settings.replan_margin if settings.replan else None,
+           **_replan_fields(settings),
            "noise_std": settings.noise_std, "cases": {}}
     for key, plan in plans.items():
         t0 = time.perf_counter()
@@ -252,15 +250,27 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     return out
 
 
+def _replan_fields(settings: LoopSettings) -> dict:
+    """The re-plan of a stress summary: its method (False without one) and margin."""
+    return {"replan": settings.replan and settings.replan_method,
+            "replan_margin": settings.replan_margin if settings.replan else None}
+
+
+def _replan_note(summary: dict) -> str:
+    """The re-plan in a stress table's header line ('' without one)."""
+    if not summary.get("replan"):
+        return ""
+    margin = summary.get("replan_margin")
+    return (f", re-plan ({summary['replan']}" + (f", margin {margin:g}" if margin else "")
+            + ") once the estimate converged")
+
+
 def format_stress_jsbsim(summary: dict) -> str:
     """The JSBSim stress table: one row per case and CD0 scale."""
     head = (f"{'case':>10} {'CD0':>5} | {'x dev':>6} {'h dev':>6} | {'x nom':>6} {'h nom':>6} | "
             f"{'x pred':>6} {'h pred':>6} | {'x(tf)':>7} {'h(tf)':>7} | {'V(tf)':>6} "
             f"{'gam(tf)':>7} | {'CD0 err%':>8}")
-    margin = summary.get("replan_margin")
-    replan = (f", re-plan ({summary['replan']}"
-              + (f", margin {margin:g}" if margin else "") + ") once the estimate converged"
-              if summary.get("replan") else "")
+    replan = _replan_note(summary)
     lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {summary['rate_hz']:g} Hz "
              f"sample and hold{' (reference mid-hold)' if summary['hold_compensation'] else ''}"
              f", noise {summary['noise_std']}, EKF in the loop: {summary['estimator']}{replan}; "
@@ -297,10 +307,7 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     """The stress table (one row per plan); ``parameter_names``: the model's uncertain
     parameters (``Model.parameter_names``; the estimate error is that of the first)."""
     names = ", ".join(parameter_names)
-    margin = summary.get("replan_margin")
-    replan = (f", re-plan ({summary['replan']}"
-              + (f", margin {margin:g}" if margin else "") + ") once the estimate converged"
-              if summary.get("replan") else "")
+    replan = _replan_note(summary)
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
             f"{'V(tf)':>7} {'sat [s]':>7} {parameter_names[0] + ' err%':>8} {'diverged':>8} "
             f"{'certificate':>11}")

@@ -633,11 +633,12 @@ class RobustOCP:
             violation = float(max(np.max(b.lbg - gz, initial=0.0),
                                   np.max(gz - b.ubg, initial=0.0),
                                   np.max(lbz - z, initial=0.0), np.max(z - ubz, initial=0.0)))
-            b.params = exact
+            params = exact
+            if violation > tol and margin:
+                params, lbz, ubz = self._zero_order_numbers(S, K, margin)
+            b.params = params
             if violation <= tol:
                 break
-            params, lbz, ubz = self._zero_order_numbers(S, K, margin)
-            b.params = params
         else:
             raise SolveError(
                 f"zero-order solve: the rows are violated by {violation:.3g} with the "
