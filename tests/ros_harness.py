@@ -19,7 +19,9 @@ directory and the repository root are put on ``sys.path``. The function is
 called with the keyword arguments (JSON-serialisable) and must return a
 JSON-serialisable value; it runs *without* rclpy initialised (call
 ``rclpy.init()`` yourself, or use :func:`ros_context`). The child prints
-``RESULT:<json>`` on one line; the parent returns the decoded value.
+``RESULT:<json>`` on one line; the parent returns the decoded value (a JSON object as a
+:class:`ChildResult`: a dict whose ``repr``, what a failing ``assert ..., result``
+prints, adds the tail of the child's stderr).
 
 The test fails (``pytest.fail``) with the tail of the child's stderr if the
 child raises, exits without a result, or exceeds ``timeout`` seconds. Once the
@@ -75,6 +77,21 @@ def domain_lock():
     lock = DomainLock(start=_next_start)
     _next_start = DOMAIN_IDS.index(lock.domain) + 1
     return lock
+
+
+class ChildResult(dict):
+    """A child's JSON object, with the tail of its stderr: equal to the plain dict, and its
+    ``repr`` (what an ``assert r['rc'] == 0, r`` prints) shows what the child logged, so a
+    body that returns a failure (a node's exit status) says why."""
+
+    def __init__(self, result: dict, stderr_tail: str):
+        super().__init__(result)
+        self.stderr_tail = stderr_tail
+
+    def __repr__(self) -> str:
+        tail = self.stderr_tail.rstrip()
+        return super().__repr__() + (f"\n--- the child's stderr tail ---\n{tail}" if tail
+                                     else "\n(the child wrote nothing to stderr)")
 
 
 def _fail(message: str):
@@ -143,7 +160,8 @@ def _run(domain, target, kwargs, timeout, grace, env):
     tail = ''.join(err_lines[-40:])
     result_lines = [ln for ln in out_lines if ln.startswith(RESULT_MARK)]
     if result_lines:
-        return json.loads(result_lines[-1][len(RESULT_MARK):])
+        result = json.loads(result_lines[-1][len(RESULT_MARK):])
+        return ChildResult(result, tail) if isinstance(result, dict) else result
     why = (f'timed out after {timeout:g} s (process group killed)' if timed_out
            else f'exited with status {proc.returncode} without a result')
     _fail(f'ROS subprocess {target} (ROS_DOMAIN_ID={domain}) {why}.\n'

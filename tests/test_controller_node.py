@@ -380,6 +380,24 @@ def body_process():
             'sid': os.getsid(0), 'pgid': os.getpgid(0)}
 
 
+def body_fail_quietly():
+    import sys
+    print('the node could not bind its port', file=sys.stderr, flush=True)
+    return {'rc': 1}
+
+
+def test_harness_results_carry_the_childs_stderr():
+    """A body that returns a failure instead of raising (a node's exit status): the result
+    equals the plain dict, and its repr, what a failing assert prints, shows the child's
+    stderr."""
+    r = run_ros('test_controller_node:body_fail_quietly', timeout=20.0)
+    assert r == {'rc': 1}
+    assert 'the node could not bind its port' in repr(r)
+    assert 'the node could not bind its port' in r.stderr_tail
+    quiet = run_ros('test_controller_node:body_env', timeout=20.0)
+    assert 'wrote nothing to stderr' in repr(quiet) or quiet.stderr_tail
+
+
 def test_harness_children_are_processes_of_their_own_on_their_own_domain():
     """Forked from the zygote or a new interpreter (a child with an env of its own): each
     child has its own pid, session and process group, and rclpy, initialized in the child,
