@@ -5,6 +5,8 @@ rclpy private members. Every body runs in its own subprocess (tests/ros_harness.
   rclpy removes or renames one, the first test fails and names it.
 * An rclpy without one of them is refused at construction, naming it (no silent fallback).
 * The lean pass runs the same callbacks in the same order as rclpy's own wait.
+* A flight of the whole loop is the same bit for bit whatever the order of the executor's
+  nodes (rclpy keeps them in a set, whose order differs from process to process).
 """
 
 import pytest
@@ -158,3 +160,59 @@ def test_lean_and_full_drains_run_the_same_callbacks_in_the_same_order():
         assert sorted(r['msgs']) == ['a.pong10', 'a.pong20', 'a.pong30', 'b.ping1', 'b.ping2',
                                      'b.ping3'], r
         assert r['runs'] == [len(r['log']) + len(r['msgs']), 0], r
+
+
+def body_flight_in_node_orders(orders):
+    """The same short flight of the whole loop, once per order of the executor's nodes
+    (rclpy keeps them in a set: its order follows the nodes' addresses and differs from
+    process to process); the logs' hashes per order."""
+    import hashlib
+
+    import numpy as np
+
+    from robust_traj_ros.apps.bringup import Bringup
+    from robust_traj_ros.ros import lockstep
+
+    insertion: list = []
+    real_add, real_get = lockstep.LockstepExecutor.add_node, lockstep.LockstepExecutor.get_nodes
+    out = {}
+    for order in orders:
+        def add_node(self, node, _ins=insertion):
+            if node not in _ins:        # (rclpy's node.executor setter adds it again)
+                _ins.append(node)
+            return real_add(self, node)
+
+        def get_nodes(self, _ins=insertion, _order=order):
+            present = set(real_get(self))
+            nodes = [n for n in _ins if n in present]
+            return nodes[::-1] if _order == 'reversed' else nodes
+        lockstep.LockstepExecutor.add_node, lockstep.LockstepExecutor.get_nodes = \
+            add_node, get_nodes
+        try:
+            with Bringup(case=3, true_parameters={'CD0': 0.0195},
+                         planner_params={'nodes': 12}) as b:
+                b.wait_for_plan()
+                b.fly(until=1.5)
+                log = b.log
+                data = (np.asarray(log.x_true).tobytes() + np.asarray(log.u_applied).tobytes()
+                        + repr(log.controls).encode() + repr(log.estimates).encode())
+                out[order] = {'hash': hashlib.sha256(data).hexdigest(),
+                              'periods': len(log.t), 'controls': len(log.controls),
+                              'nodes': [n.get_name() for n in b.executor.get_nodes()]}
+        finally:
+            lockstep.LockstepExecutor.add_node, lockstep.LockstepExecutor.get_nodes = \
+                real_add, real_get
+            insertion.clear()
+    return out
+
+
+def test_a_flight_does_not_depend_on_the_order_of_the_executors_nodes():
+    """Each period's chain (clock, state, timer, controls, estimate) is one pass after
+    another, and no callback reads what another of its pass writes: so the flight is the
+    same, bit for bit, with the nodes in their order of creation and in the reverse."""
+    r = run_ros('test_lockstep:body_flight_in_node_orders',
+                {'orders': ['created', 'reversed']}, timeout=120)
+    a, b = r['created'], r['reversed']
+    assert a['nodes'] == b['nodes'][::-1] and len(a['nodes']) == 5, r
+    assert a['periods'] > 50 and a['controls'] > 50, r
+    assert a['hash'] == b['hash'], r

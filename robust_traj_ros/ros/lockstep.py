@@ -18,6 +18,13 @@ events are served too. The lean pass uses rclpy private members (:data:`REQUIRED
 rclpy without them is refused at construction with :class:`LockstepUnsupportedError`
 naming what is missing (``lean=False`` runs on rclpy's public wait alone, several times
 slower per drain), and ``tests/test_lockstep.py`` fails with the same message.
+
+Order. rclpy keeps an executor's nodes in a set, so "the executor's order" of nodes
+follows their addresses and differs from one process to the next. A lockstep flight does
+not depend on it: each period's chain is a sequence of passes, and no callback reads what
+another callback of its own pass writes (``tests/test_lockstep.py`` flies the whole loop
+with the nodes in their order of creation and in the reverse, and gets the same flight bit
+for bit).
 """
 
 from __future__ import annotations
