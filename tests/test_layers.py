@@ -126,3 +126,20 @@ def test_the_library_imports_no_ros(path):
     ros = [f'{module_name(path)}:{line} imports {mod}' for line, mod in imports(path)
            if mod.split('.')[0] in ROS_MODULES]
     assert not ros, '\n'.join(ros)
+
+
+def test_the_simulator_node_does_not_import_the_estimator_or_the_flown_loop():
+    """The simulated UAV selects its vehicle by name (core/sim/vehicles.py) and imports
+    neither the flown loop nor the EKF (filterpy, and with it scipy.stats: ~0.45 s of every
+    start of the simulator node); checked in a fresh interpreter."""
+    import subprocess
+    import sys
+    code = ('import sys, robust_traj_ros.nodes.sim_uav; '
+            'print(sorted(m for m in ("filterpy", "scipy.stats", '
+            '"robust_traj_ros.core.estimation.drag_estimator", '
+            '"robust_traj_ros.core.evaluation.flight")'
+            ' if m in sys.modules))')
+    pytest.importorskip('rclpy')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, cwd=str(PKG.parent), check=True).stdout
+    assert out.strip().splitlines()[-1] == '[]', out

@@ -228,7 +228,7 @@ def _vehicle_params(vehicle: str, aircraft: Optional[str]) -> dict:
     """The simulator node's ``vehicle`` and ``aircraft`` parameters (checked here, so a bad
     choice fails before any node starts)."""
     import robust_traj_ros.jsbsim  # noqa: F401, PLC0415 (registers the jsbsim vehicle)
-    from robust_traj_ros.core.evaluation.flight import vehicle_options  # noqa: PLC0415
+    from robust_traj_ros.core.sim.vehicles import vehicle_options  # noqa: PLC0415
 
     if vehicle not in VEHICLE_CHOICES:
         raise ValueError(f"vehicle: {vehicle!r} is not one of {list(VEHICLE_CHOICES)}")

@@ -217,7 +217,7 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     0.7, 1.0, 1.3) for each seed; per case and scale the worst over the seeds of
     :func:`robust_traj_ros.jsbsim.flight.deviation_table` (see the module docstring)."""
     import robust_traj_ros.jsbsim  # noqa: F401, PLC0415 (the jsbsim vehicle, only here)
-    from robust_traj_ros.core.evaluation.flight import vehicle_options  # noqa: PLC0415
+    from robust_traj_ros.core.sim.vehicles import vehicle_options  # noqa: PLC0415
     from robust_traj_ros.jsbsim.flight import (  # noqa: PLC0415 (jsbsim, only here)
         STRESS_SCALES,
         stress_rows,

@@ -45,10 +45,11 @@ from robust_traj_ros.core.checks import (
     check_number,
     load_yaml_file,
 )
-from robust_traj_ros.core.evaluation.flight import LoopSettings, vehicle_factory, vehicle_options
+from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
 from robust_traj_ros.core.problem import Problem, find_config, problem_from_dict
 from robust_traj_ros.core.sim.simulate import Actuators
+from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options
 from robust_traj_ros.version import __version__
 
 SPEC_FORMAT = "robust_traj_ros/campaign/1"
@@ -316,7 +317,7 @@ class LoopSpec:
     rate limits on or off, optional sample and hold, no noise, the law fed the truth).
 
     ``vehicle`` (flown only): the registered vehicle flown
-    (:func:`~robust_traj_ros.core.evaluation.flight.vehicle_factory`), ``point_mass`` or
+    (:func:`~robust_traj_ros.core.sim.vehicles.vehicle_factory`), ``point_mass`` or
     ``jsbsim`` (the 6-DOF JSBSim aircraft ``aircraft``, default the package's own).
     """
 

@@ -16,13 +16,13 @@
   writes a problem file.
 
 Importing this package registers the vehicle ``jsbsim`` (option ``aircraft``, default
-``rtr_uav``) with :func:`robust_traj_ros.core.evaluation.flight.register_vehicle`, so the
+``rtr_uav``) with :func:`robust_traj_ros.core.sim.vehicles.register_vehicle`, so the
 flown loop, the simulator node, ``robust-traj fly/stress/sitl`` and campaigns select it
 by name. The ``jsbsim`` package is imported when an aircraft is opened, not at import.
 See docs/jsbsim.md.
 """
 
-from robust_traj_ros.core.evaluation.flight import VehicleKind, register_vehicle
+from robust_traj_ros.core.sim.vehicles import VehicleKind, register_vehicle
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, aircraft_dir
 from robust_traj_ros.jsbsim.vehicle import CD0_BASE, JSBSimVehicle
 

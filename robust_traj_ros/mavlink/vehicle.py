@@ -66,12 +66,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from robust_traj_ros.core.atomic import write_text
-from robust_traj_ros.core.evaluation.flight import (
-    vehicle_factory,
-    vehicle_options as resolve_options,
-)
 from robust_traj_ros.core.model.trim import trim_control
 from robust_traj_ros.core.problem import load_problem
+from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options as resolve_options
 from robust_traj_ros.mavlink.link import MavlinkLink, mavlink
 from robust_traj_ros.mavlink.mapping import (
     FrameConfig,
@@ -175,7 +172,7 @@ class SimVehicle:
     reach a bridge/MAVSDK listening there, ``udpin:127.0.0.1:PORT`` to wait for a
     GCS). Use :meth:`run` (blocking) or :meth:`start` / :meth:`stop` (thread).
     ``vehicle`` / ``vehicle_options``: what flies, a registered vehicle
-    (:func:`~robust_traj_ros.core.evaluation.flight.vehicle_factory`; default the point
+    (:func:`~robust_traj_ros.core.sim.vehicles.vehicle_factory`; default the point
     mass; ``'jsbsim'`` with ``{'aircraft': NAME}``).
     """
 

@@ -94,9 +94,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 import robust_traj_ros.jsbsim  # noqa: F401  (registers the jsbsim vehicle)
 from robust_traj_ros.core.checks import ConfigError
-from robust_traj_ros.core.evaluation.flight import vehicle_factory
 from robust_traj_ros.core.model.trim import trim_control
 from robust_traj_ros.core.problem import Problem, load_problem
+from robust_traj_ros.core.sim.vehicles import vehicle_factory
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT
 from robust_traj_ros.nodes.runner import run_node
 from robust_traj_ros.ros import conversions, topics

@@ -17,17 +17,15 @@ of :func:`fly_loop` and the fault injection of
 
 The vehicle is injected (``vehicle``: a factory with VehicleSim's constructor, or an
 instance with its interface). Vehicles are also registered by name
-(:func:`register_vehicle`, :func:`vehicle_factory`), so that a name in a node parameter,
-a command-line option or a campaign spec selects one: ``point_mass`` is VehicleSim; a
-package above the core registers its own (``robust_traj_ros.jsbsim`` registers
-``jsbsim`` when it is imported), the core imports none of them.
+(:mod:`robust_traj_ros.core.sim.vehicles`: :func:`register_vehicle`,
+:func:`vehicle_factory`, importable from here too), so that a name in a node parameter,
+a command-line option or a campaign spec selects one.
 """
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -40,6 +38,15 @@ from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
 from robust_traj_ros.core.ocp.solve import SolveError
 from robust_traj_ros.core.sim.vehicle import VehicleSim
+from robust_traj_ros.core.sim.vehicles import (  # noqa: F401 (the registry's names, here too)
+    VehicleFactory,
+    VehicleKind,
+    register_vehicle,
+    vehicle_factory,
+    vehicle_kind,
+    vehicle_names,
+    vehicle_options,
+)
 
 
 @dataclass(frozen=True)
@@ -135,87 +142,6 @@ def predict_state(model: Model, plan: Plan, t: float, x, t_go: float, p, lead: f
         k4 = f(ti + h, x + h * k3)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
-
-
-# ------------------------------------------------------------------ vehicles
-#: what a vehicle factory is called with: ``factory(model, p_true, x0, dt,
-#: noise_std=..., seed=..., t0=..., **options)``; the vehicle it returns has VehicleSim's
-#: interface (``x``, ``t``, ``steps``, ``dt``, ``p_true``, ``u_applied``, ``failure``,
-#: ``ok``, ``step(u, duration)``, ``hold(u, duration)``, ``measure()``, ``reset(x0)``,
-#: ``steps_for(duration)``, ``saturate(u)``)
-VehicleFactory = Callable[..., Any]
-
-
-@dataclass(frozen=True)
-class VehicleKind:
-    """A registered vehicle: its factory, the options it takes ((name, default), ...) and
-    an optional check of their values (raises ``ValueError`` whose message starts with the
-    option's name, e.g. ``"aircraft: 'x' not found"``)."""
-
-    name: str
-    factory: VehicleFactory
-    options: tuple = ()
-    check: Optional[Callable[[dict], None]] = None
-    description: str = ""
-
-
-_VEHICLES: dict[str, VehicleKind] = {
-    "point_mass": VehicleKind("point_mass", VehicleSim,
-                              description="the planner's point mass (RK4 at the true "
-                                          "parameter)")}
-
-
-def register_vehicle(kind: VehicleKind) -> None:
-    """Make ``kind`` selectable by its name (a second registration replaces the first)."""
-    if not kind.name or not kind.name.replace("_", "").isalnum():
-        raise ValueError(f"vehicle name: expected a plain identifier, got {kind.name!r}")
-    _VEHICLES[kind.name] = kind
-
-
-def vehicle_names() -> tuple[str, ...]:
-    """The registered vehicles (``point_mass`` first)."""
-    return tuple(_VEHICLES)
-
-
-def vehicle_kind(name: str, prefix: str = "") -> VehicleKind:
-    """The registered vehicle ``name``; else a :class:`ConfigError` naming the field
-    ``<prefix>vehicle`` and the registered names."""
-    kind = _VEHICLES.get(name)
-    if kind is None:
-        hint = (" (robust_traj_ros.jsbsim registers 'jsbsim' when it is imported)"
-                if name == "jsbsim" else "")
-        raise ConfigError(f"{prefix}vehicle: {name!r} is not a registered vehicle; "
-                          f"registered {list(_VEHICLES)}{hint}")
-    return kind
-
-
-def vehicle_options(name: str, options: Optional[dict] = None, prefix: str = "") -> dict:
-    """``options`` (None values: the default) completed with the vehicle's defaults and
-    checked; errors are :class:`ConfigError` naming the field ``<prefix><option>``."""
-    kind = vehicle_kind(name, prefix)
-    allowed = dict(kind.options)
-    given = {k: v for k, v in (options or {}).items() if v is not None}
-    unknown = sorted(set(given) - set(allowed))
-    if unknown:
-        raise ConfigError(f"{prefix}{unknown[0]}: the {name} vehicle takes no such option"
-                          + (f" (it takes {sorted(allowed)})" if allowed else " (it takes "
-                             "none)"))
-    values = {**allowed, **given}
-    if kind.check is not None:
-        try:
-            kind.check(values)
-        except ValueError as e:
-            raise ConfigError(f"{prefix}{e}") from e
-    return values
-
-
-def vehicle_factory(name: str = "point_mass", options: Optional[dict] = None,
-                    prefix: str = "") -> VehicleFactory:
-    """The factory of the registered vehicle ``name`` with its checked ``options`` bound
-    (:func:`vehicle_options`): ``factory(model, p_true, x0, dt, noise_std=, seed=)``."""
-    kind = vehicle_kind(name, prefix)
-    values = vehicle_options(name, options, prefix)
-    return functools.partial(kind.factory, **values) if values else kind.factory
 
 
 def _is_instance(vehicle) -> bool:
