@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -169,10 +169,7 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     plans = plans or solve_flown_plans(problem, progress)
     settings = _loop_settings(problem, rate_hz, estimator, **loop_changes)
     m = problem.model
-    out = {"problem": problem.name, "rate_hz": settings.rate_hz, "seeds": list(seeds),
-           "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           **_replan_fields(settings),
-           "noise_std": settings.noise_std, "cases": {}}
+    out = _summary_head(problem, settings, seeds, estimator)
     for key, plan in plans.items():
         t0 = time.perf_counter()
         runs = []
@@ -232,11 +229,8 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     scales = tuple(STRESS_SCALES if scales is None else scales)
     plans = plans or solve_flown_plans(problem, progress)
     settings = _loop_settings(problem, rate_hz, estimator, **loop_changes)
-    out = {"problem": problem.name, "vehicle": "jsbsim", "aircraft": aircraft,
-           "rate_hz": settings.rate_hz, "seeds": list(seeds), "scales": list(scales),
-           "estimator": estimator, "hold_compensation": settings.hold_compensation,
-           **_replan_fields(settings),
-           "noise_std": settings.noise_std, "cases": {}}
+    out = _summary_head(problem, settings, seeds, estimator,
+                        vehicle={"vehicle": "jsbsim", "aircraft": aircraft}, scales=scales)
     for key, plan in plans.items():
         t0 = time.perf_counter()
         ocp = problem.flight_ocp if key in ("2", "3") else problem.ocp
@@ -250,10 +244,29 @@ def run_stress_jsbsim(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, est
     return out
 
 
+def _summary_head(problem: Problem, settings: LoopSettings, seeds, estimator,
+                  vehicle: Optional[dict] = None, scales=None) -> dict:
+    """What a stress summary (point mass or JSBSim) says of its loop before its cases:
+    the problem, the vehicle (JSBSim), the rate, the seeds, the CD0 scales (JSBSim), the
+    estimator, the hold compensation, the re-plan, the noise."""
+    head = {"problem": problem.name, **(vehicle or {}), "rate_hz": settings.rate_hz,
+            "seeds": list(seeds)}
+    if scales is not None:
+        head["scales"] = list(scales)
+    return {**head, "estimator": estimator, "hold_compensation": settings.hold_compensation,
+            **_replan_fields(settings), "noise_std": settings.noise_std, "cases": {}}
+
+
 def _replan_fields(settings: LoopSettings) -> dict:
     """The re-plan of a stress summary: its method (False without one) and margin."""
     return {"replan": settings.replan and settings.replan_method,
             "replan_margin": settings.replan_margin if settings.replan else None}
+
+
+def _loop_note(summary: dict) -> str:
+    """The sampled loop in a stress table's header line."""
+    return (f"{summary['rate_hz']:g} Hz sample and hold"
+            f"{' (reference mid-hold)' if summary['hold_compensation'] else ''}")
 
 
 def _replan_note(summary: dict) -> str:
@@ -271,8 +284,7 @@ def format_stress_jsbsim(summary: dict) -> str:
             f"{'x pred':>6} {'h pred':>6} | {'x(tf)':>7} {'h(tf)':>7} | {'V(tf)':>6} "
             f"{'gam(tf)':>7} | {'CD0 err%':>8}")
     replan = _replan_note(summary)
-    lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {summary['rate_hz']:g} Hz "
-             f"sample and hold{' (reference mid-hold)' if summary['hold_compensation'] else ''}"
+    lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {_loop_note(summary)}"
              f", noise {summary['noise_std']}, EKF in the loop: {summary['estimator']}{replan}; "
              f"worst of seeds {summary['seeds']}",
              "x/h dev: max |x - x_plan|, |h - h_plan| over [0, tf]; nom: against the same plan "
@@ -311,8 +323,7 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
             f"{'V(tf)':>7} {'sat [s]':>7} {parameter_names[0] + ' err%':>8} {'diverged':>8} "
             f"{'certificate':>11}")
-    lines = [f"{summary['problem']}: {summary['rate_hz']:g} Hz sample and hold"
-             f"{' (reference mid-hold)' if summary['hold_compensation'] else ''}, saturation + "
+    lines = [f"{summary['problem']}: {_loop_note(summary)}, saturation + "
              f"rate limits, noise {summary['noise_std']}, EKF in the loop: "
              f"{summary['estimator']}{replan}"
              f"; worst of {names} = p_lb, p_ub x seeds {summary['seeds']}",
