@@ -193,6 +193,49 @@ def test_a_prestart_command_does_not_start_the_flight_early():
     assert b['x'] == a['x'] and b['x_dev'] == a['x_dev'] and b['final'] == a['final']
 
 
+def body_loaded_plan_start(tmp):
+    """Three short flights of one plan file (published at once by the planner): the
+    controller's modes, its commands and the applied controls of each."""
+    import os
+
+    import numpy as np
+
+    from robust_traj_ros.apps.bringup import Bringup
+    from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+    from robust_traj_ros.core.problem import load_problem
+    pb = load_problem()
+    plan = RobustOCP(pb.model, pb.flight_ocp.with_(nodes=12), 3).solve()
+    plan.config = pb.raw
+    path = os.path.join(tmp, 'plan.npz')
+    plan.save(path)
+    out = []
+    for _ in range(3):
+        with Bringup(case=3, true_parameters={'CD0': 0.0195},
+                     planner_params={'plan_file': path}) as b:
+            b.wait_for_plan()
+            b.fly(until=0.3)
+            log = b.log
+            out.append({'modes': [[round(t - b.start_time, 6), m] for t, m in log.modes],
+                        'controls': [[t, list(map(float, u))] for t, u in log.controls],
+                        'u_applied': np.asarray(log.u_applied).tolist()})
+    return out
+
+
+def test_a_loaded_plan_starts_the_same_flight_every_time(tmp_path):
+    """A plan file reaches the controller at once. The controller's first tick, at the
+    clock's start, comes before it every time (the bringup starts the planner after that
+    tick): each flight begins with waiting_for_reference one period before the plan's
+    start, and the three flights' modes, commands and applied controls are the same.
+    (With the planner started first, the plan came before or after that tick, as DDS
+    discovery ordered them: the mode history and the first command differed from run to
+    run.)"""
+    runs = run_ros('test_bringup:body_loaded_plan_start', {'tmp': str(tmp_path)}, timeout=180)
+    for r in runs:
+        assert r['modes'][0][1].startswith('waiting_for_reference'), r['modes']
+        assert r['modes'][0][0] == -0.02, r['modes']
+    assert runs[1] == runs[0] and runs[2] == runs[0]
+
+
 def body_two_namespaced_loops():
     """Two loops (CD0 at both ends of P) in /uav1 and /uav2 of one context and one executor,
     stepped alternately, against each flown alone."""

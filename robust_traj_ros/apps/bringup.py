@@ -27,7 +27,10 @@ the controller's first tick, one period before the start, already had the refere
 sent its pre-start hold u(0): that depended on how fast the plan arrived, and the flight
 then ran 20 ms ahead of its plan, 0.78 m instead of 0.11 m of x deviation.) The managed controller
 is configured and activated as soon as it is created (the bringup drives its lifecycle),
-and deactivated at :meth:`Bringup.close`.
+and deactivated at :meth:`Bringup.close`. The planner is created last, once the controller
+has made its tick at the clock's start (``waiting_for_reference``): a plan loaded from a
+file, published at once, then reaches the controller after that tick every time, as a
+solved plan does, and the flight's record (modes, commands) is the same from run to run.
 
 Isolation (:mod:`robust_traj_ros.ros.isolation`). A bringup initializes its own rclpy
 context on a ROS domain id that no other run of this package holds (a lock file per id)
@@ -194,20 +197,40 @@ class Bringup:
             self.monitor = self._create(FlightMonitor, {}, log=self.log,
                                         control_names=m.control_names,
                                         parameter_names=m.parameter_names, problem_arg=False)
-            self.planner = self._create(PlannerNode, dict(case=self.case,
-                                                          start_time=self.start_time,
-                                                          **(planner_params or {})))
             if use_estimator:
                 self.estimator = self._create(DragEstimatorNode, dict(estimator_params or {}))
             self.controller = self._create(ControllerNode, dict(
                 mode=self.mode, rate_hz=int(control_rate_hz), **(controller_params or {})),
                 lockstep=True)
             self._activate(self.controller)
+            self._first_tick()
+            # the planner last: its first plan (solved, or loaded from a plan file at once)
+            # reaches a controller that has made its tick at the clock's start
+            self.planner = self._create(PlannerNode, dict(case=self.case,
+                                                          start_time=self.start_time,
+                                                          **(planner_params or {})))
         except Exception:
             self.close()
             raise
         self.true_parameters = dict(zip(m.parameter_names,
                                         (float(v) for v in self.sim.vehicle.p_true)))
+
+    #: how long the bringup waits for the controller's tick at the clock's start [s]
+    FIRST_TICK_TIMEOUT_S = 30.0
+
+    def _first_tick(self) -> None:
+        """Spin on wall time until the controller has made its tick at the clock's start
+        (the clock reaches it through discovery, republished every 20 ms meanwhile).
+
+        That tick comes before any plan: so the controller's state before the plan's start
+        (``waiting_for_reference`` at t = -period) is the same whether the plan is solved
+        or loaded from a file. With the planner created first, a loaded plan reached the
+        controller before or after its first /clock, as discovery happened to order them,
+        and ``fly --plan`` printed one of two mode histories."""
+        if not self.spin_wall(self.FIRST_TICK_TIMEOUT_S, lambda: self.controller.ticks > 0,
+                              clock_every=0.02):
+            raise BringupError(f"controller: no control tick within "
+                               f"{self.FIRST_TICK_TIMEOUT_S:g} s of the clock's start")
 
     def _create(self, make, params: dict, sim_time: bool = True, problem_arg: bool = True,
                 **kw) -> Node:
@@ -254,19 +277,20 @@ class Bringup:
                                      time_offset_ns=offset)
 
     # ------------------------------------------------------------------ run
-    def spin_wall(self, seconds: float, until=None) -> bool:
+    def spin_wall(self, seconds: float, until=None, clock_every: float = 0.25) -> bool:
         """Spin on wall time (the clock does not move) until ``until()`` or the timeout.
 
         The executor blocks until something happens (a message, the planner's guard
         condition when a solve is done) or until the next re-publication of the clock,
-        4 times a second: no polling while the planner's thread solves."""
+        every ``clock_every`` seconds (4 times a second by default: no polling while the
+        planner's thread solves)."""
         end = time.monotonic() + seconds
         next_clock = 0.0
         while (now := time.monotonic()) < end:
             if now >= next_clock:
                 # late joiners get the (unchanged) clock; rarely, not to starve the solver
                 self.sim._publish_clock()
-                next_clock = now + 0.25
+                next_clock = now + clock_every
             self.executor.wait_and_drain(max(0.0, min(next_clock, end) - now))
             if until is not None and until():
                 return True
