@@ -236,6 +236,41 @@ def test_a_loaded_plan_starts_the_same_flight_every_time(tmp_path):
     assert runs[1] == runs[0] and runs[2] == runs[0]
 
 
+def body_controller_never_ticks():
+    """A controller whose timer never runs (its tick replaced by a no-op): the bringup
+    gives up after FIRST_TICK_TIMEOUT_S with a BringupError, before any planner exists,
+    and closes what it had created."""
+    import time
+
+    from robust_traj_ros.apps.bringup import Bringup, BringupError
+    from robust_traj_ros.nodes.controller import ControllerNode
+    ControllerNode._tick = lambda self: None
+    Bringup.FIRST_TICK_TIMEOUT_S = 1.0
+    made = []
+    real_init = Bringup.__init__
+
+    def init(self, *a, **kw):
+        made.append(self)
+        real_init(self, *a, **kw)
+    Bringup.__init__ = init
+    t0 = time.monotonic()
+    try:
+        Bringup(case=3, planner_params={'nodes': 10})
+        return {'raised': None}
+    except BringupError as e:
+        b = made[0]
+        return {'raised': str(e), 'after_s': time.monotonic() - t0,
+                'planner': hasattr(b, 'planner'), 'nodes_left': len(b.nodes),
+                'context_ok': b.context.ok()}
+
+
+def test_a_controller_that_never_ticks_ends_the_bringup_with_a_clear_error():
+    r = run_ros('test_bringup:body_controller_never_ticks', timeout=120)
+    assert r['raised'] == "controller: no control tick within 1 s of the clock's start", r
+    assert 1.0 <= r['after_s'] < 30.0, r
+    assert not r['planner'] and r['nodes_left'] == 0 and not r['context_ok'], r
+
+
 def body_two_namespaced_loops():
     """Two loops (CD0 at both ends of P) in /uav1 and /uav2 of one context and one executor,
     stepped alternately, against each flown alone."""
