@@ -148,12 +148,9 @@ class HermiteSimpson(Transcription):
         m, N = problem.model, problem.N
         U, Xm = vals["u"], vals["x_mid"]
         Um = 0.5 * (U[:-1] + U[1:])
-        # f and its Jacobians at the midpoints in one mapped call (f alone without S)
-        d = m.derivatives_along(Xm, Um, m.p0) if "S_mid" in vals else None
-        out = {"x_mid": Xm,
-               "xdot_mid": d[0] if d is not None else np.array(
-                   [np.array(m.f(Xm[k], Um[k], m.p0)).ravel() for k in range(N)])}
-        if d is not None:
+        d = m.derivatives_along(Xm, Um, m.p0)     # f and its Jacobians, one mapped call
+        out = {"x_mid": Xm, "xdot_mid": d[0]}
+        if "S_mid" in vals:
             Sm = vals["S_mid"]
             Km = 0.5 * (K[:-1] + K[1:]) if K is not None else None
             Gm = None
