@@ -394,8 +394,9 @@ def test_harness_results_carry_the_childs_stderr():
     assert r == {'rc': 1}
     assert 'the node could not bind its port' in repr(r)
     assert 'the node could not bind its port' in r.stderr_tail
-    quiet = run_ros('test_controller_node:body_env', timeout=20.0)
-    assert 'wrote nothing to stderr' in repr(quiet) or quiet.stderr_tail
+    other = run_ros('test_controller_node:body_env', timeout=20.0)
+    tail = other.stderr_tail.rstrip()
+    assert repr(other).endswith(tail if tail else '(the child wrote nothing to stderr)')
 
 
 def test_harness_children_are_processes_of_their_own_on_their_own_domain():
