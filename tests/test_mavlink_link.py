@@ -161,6 +161,35 @@ def test_signing_refuses_unsigned_and_wrong_key():
         raw.close()
 
 
+def test_a_forged_packet_does_not_lock_the_signed_vehicle_out():
+    """A packet with the vehicle's ids, a wrong signature and a timestamp near 2^48 (no key
+    needed, from any address) is refused and leaves the stream's replay clock where it was:
+    the vehicle's next signed packets are still accepted. (pymavlink's own check records
+    the timestamp before it verifies the signature: after such a packet every genuine one
+    was refused as old.)"""
+    port = free_port()
+    rx = MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)], signing_key=KEY)
+    vehicle = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1, signing_key=KEY, signing_link_id=0)
+    forger = MavlinkLink(f'udpout:127.0.0.1:{port}', 1, 1, signing_key=bytes(32),
+                         signing_link_id=0)
+    try:
+        vehicle.send(heartbeat(vehicle))
+        assert [m.get_type() for m in drain(rx, lambda m: len(m) >= 1)] == ['HEARTBEAT']
+        forger.mav.signing.timestamp = (1 << 48) - 2
+        forger.send(heartbeat(forger))
+        assert drain(rx, timeout=0.4) == [] and rx.counters['bad_signature'] == 1
+        streams = rx.mav.signing.stream_timestamps
+        assert max(streams.values()) < (1 << 47)        # the forged timestamp was not kept
+        for _ in range(3):
+            vehicle.send(heartbeat(vehicle))
+        got = drain(rx, lambda m: len(m) >= 3)
+        assert [m.get_type() for m in got] == ['HEARTBEAT'] * 3
+        assert rx.counters['bad_signature'] == 1
+    finally:
+        for ln in (rx, vehicle, forger):
+            ln.close()
+
+
 def test_load_signing_key(tmp_path):
     raw = tmp_path / 'key.bin'
     raw.write_bytes(KEY)

@@ -8,7 +8,10 @@ or companion). Incoming traffic goes through, in order:
 1. the parser (pymavlink, ``robust_parsing``): bad CRC, bad prefix, bad length,
    unknown incompatibility flags become ``BAD_DATA`` -> counter ``bad_data``;
    a failed or missing signature while signing is on -> ``bad_signature``
-   (unsigned traffic is then refused: pymavlink gets no ``allow_unsigned_callback``);
+   (unsigned traffic is then refused: pymavlink gets no ``allow_unsigned_callback``;
+   a packet's signature is verified before its timestamp is recorded, so a forged packet
+   cannot move a stream's replay clock ahead and lock the real sender out, see
+   :func:`_check_signature`);
 2. UDP datagram framing: bytes of an incomplete packet left at the end of a
    datagram are discarded (a MAVLink packet never spans datagrams) ->
    ``truncated``;
@@ -47,12 +50,15 @@ an exception text.
 from __future__ import annotations
 
 import collections
+import hashlib
+import hmac
 import ipaddress
 import math
 import os
 import socket
 import stat
 import time
+import types
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -200,6 +206,38 @@ def non_finite_fields(msg) -> list[str]:
     return bad
 
 
+def _check_signature(mav, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """MAVLink2 signature check of one incoming packet, installed on the link's parser in
+    place of pymavlink's ``MAVLink.check_signature``.
+
+    The same acceptance as pymavlink's: the 48-bit SHA-256 signature of the packet under
+    the key; a timestamp newer than the last accepted one of its stream (link id, system,
+    component), or, for a new stream, at most one minute behind our own. pymavlink records
+    a packet's timestamp as the stream's before it verifies the signature, so one forged
+    packet with the vehicle's ids and a timestamp near 2^48 -- which needs neither the key
+    nor the vehicle's address -- makes every genuine packet after it "old" and cuts the
+    link. Here the timestamp is recorded only for a packet whose signature is right.
+    """
+    signing = mav.signing
+    if signing.secret_key is None:
+        return False
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    tlow, thigh = mav.mav_sign_unpacker.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None:
+        if timestamp <= last:
+            return False                      # a replay, or older than the stream
+    elif timestamp + 6000 * 1000 < signing.timestamp:
+        return False                          # a new stream more than a minute behind
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
 class MavlinkLink:
     """One validated MAVLink connection (see the module docstring).
 
@@ -268,6 +306,7 @@ class MavlinkLink:
                 raise LinkError('signing key: expected exactly 32 bytes')
             self.conn.setup_signing(bytes(signing_key), sign_outgoing=True,
                                     allow_unsigned_callback=None, link_id=int(signing_link_id))
+            self.mav.check_signature = types.MethodType(_check_signature, self.mav)
 
     # ------------------------------------------------------------ receiving
     def fileno(self) -> Optional[int]:
