@@ -164,6 +164,28 @@ def test_set_reference_validates(model, plan3):
     assert c.plan is None
 
 
+
+def test_preparing_a_reference_changes_nothing_until_it_is_installed(model, plan3):
+    """prepare_reference runs in the controller node's converter thread while ticks go on:
+    neither a plan it accepts nor one it rejects may become current before
+    install_reference. A plan that passes the message checks but has no hold law about its
+    final state (V(tf) = 0) is rejected, naming the hold, and the current plan flies on."""
+    c = make(model, plan3, MODE_PREDICTED)
+    before = c.step(T0 + 1.0).u.copy()
+    other = get_plan(3)
+    prepared = c.prepare_reference(other, T0 + 50.0)
+    assert c.plan is plan3 and c.t0 == T0
+    bad = get_plan(3)
+    bad.x[-1, model.state_names.index('V')] = 0.0
+    with pytest.raises(PlanMismatchError, match="no hold law about the plan's final state"):
+        c.prepare_reference(bad, T0 + 60.0)
+    assert c.plan is plan3 and c.t0 == T0
+    out = c.step(T0 + 1.02)
+    assert out.mode == MODE_PREDICTED and out.tau == pytest.approx(1.02)
+    assert np.all(np.abs(out.u - before) <= np.abs(model.rate_ub) * 0.02 + 1e-12)
+    c.install_reference(prepared)
+    assert c.plan is other and c.t0 == T0 + 50.0
+
 def test_settings_validate(model):
     with pytest.raises(ValueError, match='mode'):
         TrackingController(model, mode='pid')

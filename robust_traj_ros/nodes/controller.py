@@ -533,8 +533,9 @@ class ControllerNode(LifecycleNode):
         }
         if plan is not None:
             values.update({'plan_case': plan.case, 'plan_method': plan.method,
-                           'plan_tf': f'{plan.tf:.6g}', 't0': f'{self.core.t0:.9g}',
-                           'tau': f'{out.tau:.6g}'})
+                           'plan_tf': f'{plan.tf:.6g}', 't0': f'{self.core.t0:.9g}'})
+            if out.tau is not None:             # (None on an output without a plan time)
+                values['tau'] = f'{out.tau:.6g}'
         if out.valid:
             values['u'] = str(np.round(out.u, 6).tolist())
             values['saturated'] = str(out.saturated.tolist())

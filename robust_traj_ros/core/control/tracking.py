@@ -267,10 +267,6 @@ class TrackingController:
                 raise PlanMismatchError(f'reference: plan field {key!r} must have {m.np} value(s)')
         if not (isinstance(t0, (int, float)) and math.isfinite(t0)):
             raise PlanMismatchError(f'reference: start time t0 must be finite, got {t0!r}')
-        self._plan = plan
-        self._t0 = float(t0)
-        # confidence weighting: the variance of the uniform distribution on P
-        self._prior = ((plan.p_ub - plan.p_lb) / 2) ** 2 / 3
         # end-of-plan hold about the trim of the plan's final state (for the UAV: wings
         # level, lift = weight, thrust = drag). Holding the final nominal control instead
         # would keep a minimum-time manoeuvre's last, pitching-down command and dive.
@@ -283,7 +279,11 @@ class TrackingController:
             plan.node_update_gains()             # the O(N) products K_k S_k of (13), now
         # confidence weighting: the variance of the uniform distribution on P
         prior = ((plan.p_ub - plan.p_lb) / 2) ** 2 / 3
-        hold = HoldLaw(m, plan.x[-1], u_end, plan.p0)
+        try:
+            hold = HoldLaw(m, plan.x[-1], u_end, plan.p0)
+        except Exception as e:  # noqa: BLE001 - no hold about this final state: rejected
+            raise PlanMismatchError(f'reference: no hold law about the plan\'s final state '
+                                    f'({type(e).__name__}: {e})') from e
         hold_text = f'plan finished (tf = {plan.tf:.6g} s): {hold.describe()}'
         return PreparedReference(plan, float(t0), prior, hold, hold_text, m)
 
