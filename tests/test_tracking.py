@@ -527,7 +527,11 @@ def test_confidence_weighting(model, plan3):
     var = prior                                        # lambda = 1/2
     out = c.step(t, None, None, [0.018], t, [var])
     assert out.p_used[0] == pytest.approx(plan3.p0[0] + 0.5 * (0.018 - plan3.p0[0]), rel=1e-12)
-    assert out.reasons == ('estimate weighted by its confidence (lambda = [0.5])',)
+    assert out.reasons == ('estimate weighted by its confidence (lambda < 0.99)',)
+    for k in range(1, 4):                # a shrinking variance: lambda moves, the mode not
+        out = c.step(t + k * DT / 4, None, None, [0.018], t + k * DT / 4, [var / (k + 1)])
+        assert out.p_used[0] > plan3.p0[0] + 0.5 * (0.018 - plan3.p0[0])
+        assert not out.mode_changed
     out = c.step(t + DT, None, None, [0.018], t + DT, [1e-12 * prior])   # converged
     assert out.p_used[0] == pytest.approx(0.018, rel=1e-9)
     assert out.reasons == ('update (13) with the parameter estimate',)

@@ -385,7 +385,9 @@ class TrackingController:
                 lam = self._prior / (self._prior + self._est_var)
                 p = plan.p0 + lam * (p - plan.p0)
                 if (lam < 0.99).any():
-                    reasons.append(f'estimate weighted by its confidence (lambda = {_fmt(lam)})')
+                    # a text that stays while the condition lasts: lambda itself changes
+                    # with every estimate (the weighted value is the output's p_used)
+                    reasons.append('estimate weighted by its confidence (lambda < 0.99)')
             if invalid:
                 reasons.append('estimate invalid (non-finite or wrong size): keeping the last '
                                'valid one')
