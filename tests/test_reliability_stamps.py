@@ -125,7 +125,9 @@ def test_estimator_drops_a_time_base_in_the_future():
 def body_estimator(poison: str):
     """The drag estimator node on sim time, fed the nominal climb at 50 Hz (state and
     control of each instant), with one message of kind ``poison`` ('state', 'controls' or
-    '') stamped now + 1e6 s at t = 2 s. Returns what it published and its counters."""
+    '') stamped now + 1e6 s at t = 2 s; 'zero_stamps': every message stamped 0 (unset);
+    'state_loss': no states from t = 1 s to 8 s, the controls go on. Returns what it
+    published, its counters and the most controls it kept at once."""
     import time
 
     import rclpy
@@ -161,6 +163,7 @@ def body_estimator(poison: str):
                                            drv.count_publishers(tp.ESTIMATE_TOPIC)):
         ex.spin_once(timeout_sec=0.01)
     names = plan.control_names
+    kept = 0
     for k in range(int(round(plan.tf / 0.02))):
         t = T0 + 0.02 * k
         pub_clock.publish(Clock(clock=to_time_msg(t)))
@@ -171,15 +174,22 @@ def body_estimator(poison: str):
             pub_state.publish(state_to_odometry(t + FAR, plan.state(0.02 * k)))
         if k == 50 and poison == 'controls':
             pub_ctl.publish(controls_to_joint_state(t + FAR, plan.control(0.02 * k), names))
-        pub_ctl.publish(controls_to_joint_state(t, plan.control(0.02 * k), names))
-        pub_state.publish(state_to_odometry(t, plan.state(0.02 * k)))
+        stamp = 0.0 if poison == 'zero_stamps' else t      # 0: unset, the receipt time
+        pub_ctl.publish(controls_to_joint_state(stamp, plan.control(0.02 * k), names))
+        lost = poison == 'state_loss' and 50 <= k < 400
+        if not lost:
+            pub_state.publish(state_to_odometry(stamp, plan.state(0.02 * k)))
         w = time.monotonic() + 2.0
-        while k > 0 and len(got) <= n and time.monotonic() < w:
+        while k > 0 and len(got) <= n and time.monotonic() < w and not lost:
             ex.spin_once(timeout_sec=0.01)
+        if lost:
+            for _ in range(3):
+                ex.spin_once(timeout_sec=0.002)
+        kept = max(kept, len(node._controls))
     for _ in range(10):
         ex.spin_once(timeout_sec=0.01)
     out = {'estimates': got, 'counters': dict(node.counters),
-           'stats': dict(node.estimator.stats)}
+           'stats': dict(node.estimator.stats), 'controls_kept': kept}
     node.destroy_node()
     drv.destroy_node()
     rclpy.try_shutdown()
@@ -274,3 +284,36 @@ def test_controller_node_refuses_a_future_estimate():
     assert 'keeping the last valid one' in r['modes'][1]
     assert 'future' not in r['modes'][2]
     assert not math.isnan(r['used'][2])
+
+
+@pytest.mark.ros
+def test_estimator_node_takes_unset_stamps_as_the_receipt_time(estimator_clean):
+    """Messages stamped 0 are taken at the node's clock when they arrive, as the controller
+    takes them, and the filter learns from them as from stamped ones. (Taken raw, every
+    message after the first was refused as out of order and the filter never learned.)
+    Two messages received at one clock reading get one stamp, and the second is refused:
+    at most the first instant's, whose messages may arrive after the next clock."""
+    r = run_ros('test_reliability_stamps:body_estimator', {'poison': 'zero_stamps'}, timeout=90)
+    clean = estimator_clean
+    refused = sum(v for k, v in r['counters'].items() if k.startswith('rejected'))
+    assert refused <= 2, r['counters']
+    assert r['stats']['updates'] == clean['stats']['updates'] > 0
+    assert len(r['estimates']) >= len(clean['estimates']) - 1
+    lo, hi = problem().model.p_lb[0], problem().model.p_ub[0]
+    assert all(lo <= e <= hi for _, e in r['estimates'])
+    assert abs(r['estimates'][-1][1] - clean['estimates'][-1][1]) < 0.1 * (hi - lo)
+
+
+@pytest.mark.ros
+def test_estimator_node_keeps_a_bounded_control_history_during_a_state_loss(estimator_clean):
+    """7 s of controls without a state at 50 Hz: the node keeps the controls of the last
+    CONTROL_HISTORY_S (5 s) and the one in effect at its start, not all 350, and learns
+    again when the states come back."""
+    from robust_traj_ros.nodes.drag_estimator import CONTROL_HISTORY_S
+    r = run_ros('test_reliability_stamps:body_estimator', {'poison': 'state_loss'}, timeout=90)
+    assert estimator_clean['controls_kept'] <= 3
+    assert r['controls_kept'] <= CONTROL_HISTORY_S / 0.02 + 2 < 350
+    assert r['stats']['updates'] > 0 and not any(k.startswith('rejected') for k in r['counters'])
+    before = [t for t, _ in r['estimates'] if t < T0 + 1.0]
+    after = [t for t, _ in r['estimates'] if t > T0 + 8.0]
+    assert before and after

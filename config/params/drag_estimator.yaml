@@ -10,19 +10,19 @@
     config_file: ''
     # prior mean of CD0 (double; read-only; [0, 1e+06]; default: p0)
     cd0_initial: 0.015
-    # prior standard deviation of CD0 (double; read-only; [0, 1e+06]; default: half width of P)
+    # prior standard deviation of CD0 (double; read-only; (0, 1e+06]; default: half width of P)
     cd0_sigma0: 0.0045
     # clamp range lower end (double; read-only; [0, 1e+06]; default: P widened by its width, >=
     #   0)
     cd0_min: 0.0015000000000000013
     # clamp range upper end (double; read-only; [0, 1e+06]; default: P widened by its width)
     cd0_max: 0.028499999999999998
-    # no learning below this airspeed [m/s] (double; read-only; [0, 1e+06])
+    # no learning below this airspeed [m/s] (double; read-only; (0, 1e+06])
     v_floor: 8.0
-    # a longer gap between samples restarts the energy differencing [s] (double; read-only; [0,
+    # a longer gap between samples restarts the energy differencing [s] (double; read-only; (0,
     #   1e+06])
     max_dt: 0.1
-    # energy averaging block length [s] (DEFAULT_WINDOW_S) (double; read-only; [0, 1e+06])
+    # energy averaging block length [s] (DEFAULT_WINDOW_S) (double; read-only; (0, 1e+06])
     window: 0.5
     # altitude measurement noise std [m] (double; read-only; [0, 1e+06])
     sigma_h: 0.05

@@ -15,6 +15,9 @@ the next state sample or a control stamped later than t_s has arrived. It is pai
 the latest control stamped at or before t_s (+1 us). This costs one sample of latency (20
 ms at 50 Hz) and removes a one-period control lag that would bias CD0 by several percent
 whenever the thrust lever ramps (0.002 of delta_T per 20 ms is ~0.14 N, 7 % of the drag).
+Unset (zero) stamps are taken as the receipt time on the node's clock, as the controller
+takes them. While no state arrives, the controls of the last ``CONTROL_HISTORY_S`` (5 s)
+are kept, no more.
 
 Input checks: messages that fail conversion (NaN, missing names, wrong frame) and state
 samples or controls not newer than the previous one are rejected and counted; so are
@@ -36,17 +39,17 @@ data bounded (the controller clamps what it uses to P anyway):
 * ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
   uav_climb.yaml)
 * ``cd0_initial`` (double, read-only; default p0; [0, 1e+06]): prior mean of CD0
-* ``cd0_sigma0`` (double, read-only; default half width of P; [0, 1e+06]): prior
+* ``cd0_sigma0`` (double, read-only; default half width of P; (0, 1e+06]): prior
   standard deviation of CD0
 * ``cd0_min`` (double, read-only; default P widened by its width, >= 0; [0, 1e+06]):
   clamp range lower end
 * ``cd0_max`` (double, read-only; default P widened by its width; [0, 1e+06]): clamp
   range upper end
-* ``v_floor`` (double, read-only; default 8; [0, 1e+06]): no learning below this
+* ``v_floor`` (double, read-only; default 8; (0, 1e+06]): no learning below this
   airspeed [m/s]
-* ``max_dt`` (double, read-only; default 0.1; [0, 1e+06]): a longer gap between samples
+* ``max_dt`` (double, read-only; default 0.1; (0, 1e+06]): a longer gap between samples
   restarts the energy differencing [s]
-* ``window`` (double, read-only; default 0.5; [0, 1e+06]): energy averaging block length
+* ``window`` (double, read-only; default 0.5; (0, 1e+06]): energy averaging block length
   [s] (DEFAULT_WINDOW_S)
 * ``sigma_h`` (double, read-only; default 0.05; [0, 1e+06]): altitude measurement noise
   std [m]
@@ -102,6 +105,10 @@ PARAMETER = "CD0"
 #: :func:`robust_traj_ros.core.estimation.drag_estimator.estimator_config` (the plans of the
 #: ``flight`` formulation keep the gains zero for the first ``update_delay`` = 1.5 s).
 DEFAULT_WINDOW_S = 0.5
+#: the controls kept while no state arrives (a state loss) [s]: those of this long before
+#: the newest, and the one in effect at its start; a state stamped before them is counted
+#: ``waiting_for_controls`` and not learned from
+CONTROL_HISTORY_S = 5.0
 _TIME_TOL = 1e-6
 _LOG_THROTTLE_S = 5.0
 
@@ -119,7 +126,8 @@ def default_estimator_config(problem, **overrides) -> EstimatorConfig:
     return estimator_config(m, **dict({"window": DEFAULT_WINDOW_S}, **overrides))
 
 
-#: name -> (description, what the default is); every one a read-only double in [0, 1e6]
+#: name -> (description, what the default is); every one a read-only double in [0, 1e6],
+#: those of _POSITIVE in (0, 1e6] (the filter's own checks: EstimatorConfig)
 _FILTER_PARAMETERS = {
     "cd0_initial": ("prior mean of CD0", "p0"),
     "cd0_sigma0": ("prior standard deviation of CD0", "half width of P"),
@@ -135,13 +143,16 @@ _FILTER_PARAMETERS = {
 }
 
 
+_POSITIVE = frozenset({"cd0_sigma0", "v_floor", "max_dt", "window"})
+
+
 def parameters(problem: Problem) -> tuple[Param, ...]:
     """The estimator's parameter table (see :mod:`robust_traj_ros.ros.params`): the filter
     settings of :class:`EstimatorConfig`, defaults from the problem."""
     base = default_estimator_config(problem)
     return (CONFIG_FILE,) + tuple(
         Param(name, float(getattr(base, name)), text, range=(0.0, 1e6), read_only=True,
-              doc_default=what)
+              open_low=name in _POSITIVE, doc_default=what)
         for name, (text, what) in _FILTER_PARAMETERS.items()) + (
         state_qos_param("subscribed"),)
 
@@ -217,13 +228,20 @@ class DragEstimatorNode(Node):
             self._last_control_t = self._controls[-1][0] if self._controls else None
         return t > limit
 
+    def _stamp(self, t: float, now: Optional[float]) -> float:
+        """A message's stamp, or the receipt time if the stamp is unset (0), as the
+        controller takes it (ros_interfaces.md, "The state message")."""
+        return now if t <= 0.0 and now is not None else t
+
     def _on_controls(self, msg: JointState) -> None:
         try:
             t, u = conversions.joint_state_to_controls(msg, self.control_names)
         except MessageError as e:
             self._reject("rejected_invalid_controls", f"controls rejected: {e}")
             return
-        if self._future(t, self._now()):
+        now = self._now()
+        t = self._stamp(t, now)
+        if self._future(t, now):
             self._reject("rejected_future_controls",
                          f"controls rejected: stamp {t:.6f} s is more than "
                          f"{self.config.future_tolerance:g} s ahead of the clock")
@@ -237,6 +255,11 @@ class DragEstimatorNode(Node):
         self._controls.append((t, u))
         self.counters["controls"] += 1
         self._process(decided_before=t - _TIME_TOL)
+        # bounded while the states are missing (they drop the controls they no longer
+        # need in _process): every pending state is now at or after t - _TIME_TOL
+        horizon = t - CONTROL_HISTORY_S
+        while len(self._controls) > 1 and self._controls[1][0] <= horizon:
+            self._controls.popleft()
 
     def _on_state(self, msg: Odometry) -> None:
         try:
@@ -245,6 +268,7 @@ class DragEstimatorNode(Node):
             self._reject("rejected_invalid_state", f"state rejected: {e}")
             return
         now = self._now()
+        t = self._stamp(t, now)
         if self._future(t, now):
             self._reject("rejected_future_state",
                          f"state rejected: stamp {t:.6f} s is more than "
