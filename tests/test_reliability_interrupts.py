@@ -47,8 +47,8 @@ def _children_of(pid: int) -> list[int]:
 class Run:
     """``robust-traj ARGS`` with stderr read line by line on a thread."""
 
-    def __init__(self, args, cwd):
-        self.proc = subprocess.Popen([sys.executable, '-m', 'robust_traj_ros.apps.cli',
+    def __init__(self, args, cwd, module='robust_traj_ros.apps.cli'):
+        self.proc = subprocess.Popen([sys.executable, '-m', module,
                                       *map(str, args)], cwd=str(cwd), env=ENV,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
@@ -168,6 +168,28 @@ CASES = [   # (id, arguments, the stderr line to wait for, delay after it [s], s
     ('fly-figures', ['fly', '--case', '0', '--hold-time', '0', '--out-dir', '{o}/fly'],
      'figures to', 0.3, 'TERM'),
 ]
+
+
+@pytest.mark.parametrize('sig, delays', [('INT', (0.3, 0.7, 1.1)), ('TERM', (0.5, 0.9))])
+def test_a_planner_node_stopped_while_its_nlp_builds_ends_with_the_signal(tmp_path, sig,
+                                                                          delays):
+    """The planner node (``planner_node``, not a ``robust-traj`` command: it ends through
+    the interpreter's own exit) signalled while case 3's NLP builds in its thread beside
+    the case-0 start: the solve stops, the build finishes, the node ends with 130 / 143.
+    With the build on a daemon thread the process aborted in CasADi during the
+    interpreter's finalization (status 134, "pure virtual method called") at some of
+    these delays."""
+    for delay in delays:
+        run = Run([], tmp_path, module='robust_traj_ros.nodes.planner')
+        try:
+            run.wait_for('solving case 3')
+            time.sleep(delay)
+            run.signal(sig)
+        finally:
+            run.kill()
+        err = ''.join(run.err)
+        assert run.proc.returncode == CODES[sig], (delay, run.proc.returncode, err[-3000:])
+        assert 'terminate called' not in err and 'Traceback' not in err, err[-3000:]
 
 
 @pytest.mark.parametrize('name, args, marker, delay, sig', CASES, ids=[c[0] for c in CASES])

@@ -127,13 +127,18 @@ class _Built:
 
 class _Background:
     """``fn()`` run in a thread of its own; :meth:`result` waits for it and returns its value
-    or raises its error."""
+    or raises its error.
+
+    Not a daemon thread: a process that ends while an NLP is being built (a node stopped by
+    a signal while its case-0 start solves) waits for the build at exit. A daemon thread
+    would still be inside CasADi while the interpreter finalizes, and the process would
+    abort ("pure virtual method called", status 134) instead of ending with its status."""
 
     def __init__(self, fn: Callable[[], Any], name: str):
         self._value: Any = None
         self._error: Optional[BaseException] = None
         self.elapsed = 0.0                          #: wall seconds fn() took
-        self._thread = threading.Thread(target=self._run, args=(fn,), name=name, daemon=True)
+        self._thread = threading.Thread(target=self._run, args=(fn,), name=name, daemon=False)
         self._thread.start()
 
     def _run(self, fn: Callable[[], Any]) -> None:
