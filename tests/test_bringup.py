@@ -440,3 +440,34 @@ def test_a_flight_that_sees_a_foreign_node_says_so():
         lock.release()
     assert '/stranger' in r['localhost'], r
     assert r['off'] == []                      # discovery off: nothing outside can be seen
+
+
+def test_loop_rates_make_every_control_period_whole_physics_steps():
+    from robust_traj_ros.apps.bringup import loop_rates
+    assert loop_rates(50) == (50, 500.0)                  # the shipped loop: 10 RK4 steps
+    assert loop_rates(300) == (300, 600.0)
+    assert loop_rates(1000) == (1000, 1000.0)
+    assert loop_rates(7.0) == (7, 504.0)
+    assert loop_rates(50, 1000.0) == (50, 1000.0)
+    for bad in (33.3, 0.5, 2000, math.nan):
+        with pytest.raises(ValueError, match=r'flight.rate_hz: the lockstep loop flies a '
+                                             r'whole number of Hz in \[1, 1000\]'):
+            loop_rates(bad, None, 'flight.rate_hz')
+    with pytest.raises(ValueError, match=r'physics_rate_hz: must be a whole multiple of the '
+                                         r'control rate \(control_rate_hz = 300 Hz\)'):
+        loop_rates(300, 500.0)
+
+
+def body_rates():
+    from robust_traj_ros.apps.bringup import Bringup
+    with Bringup(case=0, planner_params={'nodes': 10}, control_rate_hz=300) as b:
+        return {'period': b.period, 'steps': b.sim.publish_every, 'dt': b.sim.dt}
+
+
+def test_a_control_rate_that_does_not_divide_500_hz_keeps_the_simulator_on_the_clock():
+    """300 Hz: the physics runs at 600 Hz, two steps per control period. (At 500 Hz a
+    period was rounded to two steps of 2 ms, and the simulated aircraft ran 20 % ahead
+    of the clock.)"""
+    r = run_ros('test_bringup:body_rates', timeout=120)
+    assert r['steps'] * r['dt'] == pytest.approx(r['period'], rel=1e-12)
+    assert r['steps'] == 2

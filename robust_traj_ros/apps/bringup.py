@@ -94,6 +94,34 @@ def _params(d: Optional[dict]) -> list:
     return [Parameter(k, value=v) for k, v in (d or {}).items()]
 
 
+#: the simulator's physics rate is the smallest whole multiple of the control rate at or
+#: above this [Hz] (500 Hz for the shipped 50 Hz: 10 RK4 steps per control period)
+PHYSICS_RATE_HZ = 500.0
+
+
+def loop_rates(control_rate_hz, physics_rate_hz: Optional[float] = None,
+               field: str = "control_rate_hz") -> tuple[int, float]:
+    """The lockstep loop's control and physics rates [Hz], checked. Every control period
+    is a whole number of physics steps (the simulator advances whole steps; a period of
+    1.67 steps would run its time 20 % ahead of the clock): the control rate is whole Hz
+    (the controller's ``rate_hz``), and the physics rate a whole multiple of it, by default
+    the smallest at or above :data:`PHYSICS_RATE_HZ`. ``field`` names the control rate in
+    the errors."""
+    rate = float(control_rate_hz)
+    if not (math.isfinite(rate) and rate >= 1.0 and rate == round(rate) and rate <= 1000.0):
+        raise ValueError(f"{field}: the lockstep loop flies a whole number of Hz in "
+                         f"[1, 1000], got {control_rate_hz!r}")
+    rate = int(rate)
+    if physics_rate_hz is None:
+        return rate, float(rate * max(1, math.ceil(PHYSICS_RATE_HZ / rate - 1e-9)))
+    physics = float(physics_rate_hz)
+    steps = physics / rate if math.isfinite(physics) and physics > 0 else math.nan
+    if not (steps >= 1.0 and abs(steps - round(steps)) <= 1e-9 * steps):
+        raise ValueError(f"physics_rate_hz: must be a whole multiple of the control rate "
+                         f"({field} = {rate} Hz), got {physics_rate_hz!r}")
+    return rate, physics
+
+
 class Bringup:
     """Planner, estimator, controller and simulated UAV in one process, in lockstep.
 
@@ -119,7 +147,8 @@ class Bringup:
                  true_parameters: Optional[Mapping[str, float]] = None,
                  config: Optional[str] = None,
                  record_dir: Optional[str] = None, control_rate_hz: Optional[int] = None,
-                 physics_rate_hz: float = 500.0, noise_std: Optional[Sequence[float]] = None,
+                 physics_rate_hz: Optional[float] = None,
+                 noise_std: Optional[Sequence[float]] = None,
                  seed: int = 0, planner_params: Optional[dict] = None,
                  estimator_params: Optional[dict] = None,
                  controller_params: Optional[dict] = None, sim_params: Optional[dict] = None,
@@ -134,8 +163,9 @@ class Bringup:
         if unknown:
             raise ValueError(f"true_parameters: {unknown} are not uncertain parameters of the "
                              f"model (those are {m.parameter_names})")
-        if control_rate_hz is None:            # the flown system's rate (config flight:)
-            control_rate_hz = int(round(self.problem.flight.rate_hz))
+        control_rate_hz, physics_rate_hz = loop_rates(
+            self.problem.flight.rate_hz if control_rate_hz is None else control_rate_hz,
+            physics_rate_hz, "flight.rate_hz" if control_rate_hz is None else "control_rate_hz")
         self.case = int(Case(case))
         self.mode = mode or Case(case).control_law
         if self.mode not in topics.LAW_MODES:
