@@ -223,6 +223,25 @@ def test_feedback_falls_back_to_predicted(model, plan2, state, stamp, reason):
     np.testing.assert_array_equal(out.u_law, plan2.control(out.tau))     # p0: nominal
 
 
+def test_a_future_state_is_refused_beyond_the_future_tolerance_whatever_the_timeout(
+        model, plan2):
+    """With a long state_timeout (5 s) a state stamped 1 s ahead of the clock is still
+    refused: the future tolerance (0.25 s) bounds how far ahead a stamp may be, the timeout
+    only how old. (It was accepted up to the timeout ahead, and stayed fresh that much
+    longer after the stream stopped.)"""
+    c = make(model, plan2, MODE_FEEDBACK, state_timeout=5.0)
+    t = T0 + 3.0
+    x = plan2.state(3.0)
+    out = c.step(t, x, t + 1.0)
+    assert out.mode == MODE_PREDICTED
+    assert out.reasons[0] == ('state stamped in the future (more than 0.25 s ahead): '
+                              'falling back to predicted feedback (13)')
+    out = c.step(t + DT, x, t + DT + 0.2)                 # within the tolerance: used
+    assert out.mode == MODE_FEEDBACK
+    out = c.step(t + 4.0, x, t - 0.5)                     # 4.5 s old: within the timeout
+    assert out.mode == MODE_FEEDBACK
+
+
 def test_gps_loss_uses_last_valid_estimate(model, plan2):
     """Spec section 3.2: measurements drop out -> continue on the last estimate."""
     c = make(model, plan2, MODE_FEEDBACK, state_timeout=0.1, estimate_timeout=5.0)

@@ -329,6 +329,9 @@ class TrackingController:
         return a
 
     def _age_problem(self, t: float, stamp, timeout: float, what: str) -> Optional[str]:
+        """Why a stamp cannot be used at ``t``: invalid, older than ``timeout``, or ahead
+        of the clock by more than the future tolerance (whatever the timeout: a state
+        stamped ahead would also stay fresh that much longer after its stream stops)."""
         if stamp is None:
             return None
         try:
@@ -340,8 +343,8 @@ class TrackingController:
         age = t - stamp
         if age > timeout:
             return f'{what} stale (older than {timeout:g} s)'
-        if age < -timeout:
-            return f'{what} stamped in the future (more than {timeout:g} s ahead)'
+        if age < -self._future_tolerance:
+            return f'{what} stamped in the future (more than {self._future_tolerance:g} s ahead)'
         return None
 
     def _parameter(self, t, estimate, estimate_stamp, reasons: list,
