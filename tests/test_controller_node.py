@@ -459,3 +459,41 @@ def test_consecutive_children_never_share_a_domain_when_ids_between_are_held(mon
     finally:
         for lock in others:
             lock.release()
+
+
+def body_partial_estimate(plan_file):
+    """The controller on config/uav_climb_np3.yaml (m, Tmax, CD0) with a plan of three
+    parameters, fed the drag estimator's estimates, which carry CD0 alone."""
+    from pathlib import Path
+
+    import numpy as np
+    from test_tracking import _plan_np3
+
+    from robust_traj_ros.core.ocp.plan import Plan
+    from robust_traj_ros.ros.conversions import estimate_to_joint_state, plan_to_trajectory
+    config = Path(__file__).resolve().parents[1] / 'config' / 'uav_climb_np3.yaml'
+    _, plan = _plan_np3(Plan.load(plan_file), np.random.default_rng(0))
+    rig = Rig()
+    node = rig.start_controller(rate_hz=50, mode='predicted', config_file=str(config),
+                                estimate_timeout_s=30.0)
+    rig.pub_ref.publish(plan_to_trajectory(plan, T0))
+    rig.wait_for(lambda: node.references > 0, 5.0)
+    rig.t = T0
+    rig.pub_est.publish(estimate_to_joint_state(T0, [0.018], [1e-8], ['CD0']))
+    rig.wait_for(lambda: node._estimate is not None, 3.0)
+    rig.advance(0.2)
+    out = {'p_used': node._last_output.p_used.tolist(), 'p0': plan.p0.tolist(),
+           'mode': node._last_output.mode_string, 'invalid': node.invalid['estimate']}
+    rig.close()
+    return out
+
+
+def test_an_estimate_of_some_parameters_holds_the_others_at_p0(plan_file):
+    """np = 3 and an estimate of CD0 alone (what the drag estimator publishes): CD0 from the
+    estimate, m and Tmax at p0, in (13); the message is not refused. (It was refused as
+    invalid at every tick, and the controller flew on p0 for all three.)"""
+    r = run_ros('test_controller_node:body_partial_estimate', {'plan_file': plan_file},
+                timeout=TIMEOUT)
+    assert r['invalid'] == 0
+    assert r['p_used'] == r['p0'][:2] + [0.018]
+    assert r['mode'] == 'predicted: update (13) with the parameter estimate'

@@ -465,6 +465,22 @@ def test_estimate_round_trip_and_rejections():
         estimate_to_joint_state(0.0, [math.nan], [1.0], ['CD0'])
 
 
+def test_a_partial_estimate_leaves_the_missing_parameters_nan():
+    names = ['m', 'Tmax', 'CD0']
+    msg = estimate_to_joint_state(4.0, [0.016], [1e-6], ['CD0'])
+    with pytest.raises(MessageError, match="missing name"):
+        joint_state_to_estimate(msg, names)                       # strict by default
+    t, p, var = joint_state_to_estimate(msg, names, partial=True)
+    assert t == 4.0 and p[2] == 0.016 and var[2] == 1e-6
+    assert np.isnan(p[:2]).all() and np.isnan(var[:2]).all()
+    msg.name, msg.position = ['CD0', 'CD0.variance', 'm'], [0.016, 1e-6, 6.1]
+    with pytest.raises(MessageError, match='m.variance'):       # a value without its variance
+        joint_state_to_estimate(msg, names, partial=True)
+    msg.name, msg.position = ['x'], [1.0]
+    with pytest.raises(MessageError, match='none of the parameters'):
+        joint_state_to_estimate(msg, names, partial=True)
+
+
 # ----------------------------------------------- serialized stamps, size limits, frames
 def test_stamp_of_serialized_reads_the_header_of_any_header_first_message():
     from rclpy.serialization import serialize_message

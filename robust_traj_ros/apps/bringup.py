@@ -473,15 +473,18 @@ def summarize(b: Bringup) -> dict[str, Any]:
         rate_excess = float(np.max(np.maximum(r - m.rate_ub, 0) + np.maximum(m.rate_lb - r, 0),
                                    initial=0.0))
     # per uncertain parameter p: <p>_true, <p>_estimate, <p>_estimate_sigma (the last
-    # estimate and its standard deviation; None without an estimator)
+    # estimate and its standard deviation; None without an estimator, or for a parameter
+    # the estimator does not estimate)
     est = log.estimates
     truth = {}
     for i, name in enumerate(m.parameter_names):
         key = name.lower()
-        var = float(est[-1][2][i]) if est else None
+        value = float(est[-1][1][i]) if est else math.nan
+        var = float(est[-1][2][i]) if est else math.nan
         truth[f"{key}_true"] = b.true_parameters[name]
-        truth[f"{key}_estimate"] = float(est[-1][1][i]) if est else None
-        truth[f"{key}_estimate_sigma"] = None if var is None else math.sqrt(max(var, 0.0))
+        truth[f"{key}_estimate"] = value if math.isfinite(value) else None
+        truth[f"{key}_estimate_sigma"] = math.sqrt(max(var, 0.0)) if math.isfinite(var) \
+            else None
     events = [{"t": round(float(tt - b.start_time), 6), "mode": s} for tt, s in log.modes]
     planner_name = b.planner.get_fully_qualified_name()
     planner_diag = [d for d in log.diagnostics if d[1].startswith(planner_name + ":")]

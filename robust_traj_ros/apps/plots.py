@@ -653,7 +653,10 @@ def _fly_estimate(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
         ax.axhspan(q.lower, q.upper, color="C2", alpha=0.08, lw=0)
         ax.axhline(q.nominal, color="0.5", lw=0.9, ls="-.")
         ax.axhline(d.p_true[i], color="k", lw=1.5)
-        if len(d.est_t):
+        if len(d.est_t) and not np.isfinite(d.est_p[:, i]).any():
+            ax.text(0.5, 0.5, "not estimated: p0 used", transform=ax.transAxes,
+                    ha="center")
+        elif len(d.est_t):
             ep, es = d.est_p[:, i], np.sqrt(np.maximum(d.est_var[:, i], 0.0))
             ax.fill_between(d.est_t, ep - 2 * es, ep + 2 * es, color="C0", alpha=0.2, lw=0)
             ax.plot(d.est_t, ep, color="C0", lw=1.4)

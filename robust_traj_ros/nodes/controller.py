@@ -299,6 +299,7 @@ class ControllerNode(LifecycleNode):
         self._estimate: Optional[np.ndarray] = None
         self._estimate_var: Optional[np.ndarray] = None
         self._estimate_stamp: Optional[float] = None
+        self._not_estimated: list[str] = []       # parameters the estimates leave out
         self._last_output = None
         self._last_diag = -math.inf
 
@@ -484,8 +485,17 @@ class ControllerNode(LifecycleNode):
 
     def _on_estimate(self, msg: JointState) -> None:
         try:
-            _, p, var = joint_state_to_estimate(msg, self.model.parameter_names)
+            _, p, var = joint_state_to_estimate(msg, self.model.parameter_names, partial=True)
             stamp = self._stamp(msg.header)
+            absent = np.isnan(p)
+            if absent.any():        # not estimated (an estimator of a subset): held at p0
+                p0 = self.core.plan.p0 if self.core.plan is not None else self.model.p0
+                p, var = np.where(absent, p0, p), np.where(absent, 0.0, var)
+                names = [n for n, a in zip(self.model.parameter_names, absent) if a]
+                if names != self._not_estimated:
+                    self._not_estimated = names
+                    self.get_logger().info(f"the estimate carries no {', '.join(names)}: "
+                                           f"held at p0 in (13)")
         except Exception as e:  # noqa: BLE001 - MessageError, or anything a bad message causes
             self._rejected('estimate', e)
             p, var, stamp = np.full(self.model.np, np.nan), None, self._now()

@@ -74,8 +74,8 @@ class FlightMonitor(Node):
 
     def _on_estimate(self, msg):
         with self._guard("estimate"):
-            self.log.estimates.append(
-                conversions.joint_state_to_estimate(msg, self.parameter_names))
+            self.log.estimates.append(       # (NaN: a parameter the estimator leaves out)
+                conversions.joint_state_to_estimate(msg, self.parameter_names, partial=True))
 
     def _on_mode(self, msg):
         with self._guard("mode"):
