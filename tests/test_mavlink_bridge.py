@@ -462,6 +462,81 @@ def test_watchdogs_handshake_and_yield():
     assert r['g_lost_after_s'] <= 1.0 and r['g_sent_while_lost'] == 0
 
 
+# ======================================================================= closed TCP link
+def body_tcp_closed():
+    import contextlib
+    import io
+
+    import rclpy
+
+    from robust_traj_ros.mavlink.link import mavlink
+    from robust_traj_ros.mavlink.offboard import custom_mode_for
+
+    ml = mavlink()
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)     # the vehicle (TCP server)
+    srv.bind(('127.0.0.1', 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    rclpy.init()
+    bridge = make_bridge(port, connection=f'tcp:127.0.0.1:{port}')
+    obs = rclpy.create_node('observer')
+    ls = LinkStates(obs)
+    sp = Spinner(bridge, obs)
+    conn, _ = srv.accept()
+    mav = ml.MAVLink(None, srcSystem=1, srcComponent=1)
+    for k in range(25):                                          # 0.5 s of telemetry
+        msgs = [mav.local_position_ned_encode(20 * k, 0.34 * k, 0.0, -30.0, 17.0, 0.0, 0.0)]
+        if k % 10 == 0:
+            msgs.append(mav.heartbeat_encode(ml.MAV_TYPE_FIXED_WING, ml.MAV_AUTOPILOT_PX4, 129,
+                                             custom_mode_for('px4', 'POSCTL'), 4))
+        conn.sendall(b''.join(m.pack(mav) for m in msgs))
+        sp.spin(0.02)
+    out = {'states_before': bridge.session.state_count}
+    session = bridge.session
+    calls = [0]
+    receive = session.receive
+
+    def counting_receive():
+        calls[0] += 1
+        return receive()
+
+    session.receive = counting_receive                  # (the receive thread's loop body)
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        conn.close()                                     # the vehicle goes away
+        out['reported'] = sp.spin(2.0, ls.says('connection closed'))
+        n0, t0 = calls[0], time.monotonic()
+        sp.spin(1.0)
+        out['receives_per_s'] = (calls[0] - n0) / (time.monotonic() - t0)
+    out['printed_lines'] = len(printed.getvalue().splitlines())
+    out['link_state'] = ls.last()
+    out['states'] = [text for _, text in ls.log]
+    diag = bridge.diagnostics_values()
+    out['diag'] = {k: diag.get(k) for k in ('connection_closed', 'link_closed',
+                                            'link_read_errors', 'link_last_bad')}
+    out['rx_alive'] = bridge._rx_thread is not None and bridge._rx_thread.is_alive()
+    for n in (bridge, obs):
+        n.destroy_node()
+    rclpy.try_shutdown()
+    srv.close()
+    return out
+
+
+def test_a_tcp_vehicle_closing_the_connection_is_reported_without_a_busy_loop():
+    r = run_ros('test_mavlink_bridge:body_tcp_closed', timeout=60)
+    assert r['states_before'] > 10                       # telemetry flowed over TCP
+    # the receive thread backs off (it waited 50 ms per loop before; ~1e5/s spinning)
+    assert r['receives_per_s'] < 50, r['receives_per_s']
+    assert r['printed_lines'] == 0                       # no 'EOF on TCP socket' flood
+    assert r['reported'], r['states']
+    # (the vehicle left our heartbeats unread: its close is a reset, else an end of stream)
+    closed = r['diag']['connection_closed']
+    assert closed in ('connection closed by the peer (end of stream)',
+                      'connection closed: Connection reset by peer'), r['diag']
+    assert r['link_state'].endswith(f'; {closed}'), r['link_state']
+    assert r['diag']['link_closed'] == 1 and r['rx_alive']
+
+
 # ================================================================================ signing
 def body_signing(key_dir):
     import rclpy

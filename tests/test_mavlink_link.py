@@ -133,6 +133,66 @@ def test_udp_server_replies_only_to_trusted_peers(pair):
     assert [p[1] for p in rx.peers] == [vehicle.conn.port.getsockname()[1]]
 
 
+def _vehicle_bytes(*msgs) -> bytes:
+    """``msgs`` (encoders of a MAVLink object) packed as vehicle 1/1 sends them."""
+    mav = mavlink().MAVLink(None, srcSystem=1, srcComponent=1)
+    return b''.join(m(mav).pack(mav) for m in msgs)
+
+
+def _hb(mav):
+    ml = mavlink()
+    return mav.heartbeat_encode(ml.MAV_TYPE_FIXED_WING, ml.MAV_AUTOPILOT_PX4, 1, 0, 4)
+
+
+def test_a_tcp_peer_closing_the_connection_is_reported_and_not_busy_polled(capfd):
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(('127.0.0.1', 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    link = MavlinkLink(f'tcp:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)])
+    try:
+        conn, _ = srv.accept()
+        conn.sendall(_vehicle_bytes(_hb))
+        assert [m.get_type() for m in drain(link, lambda m: m)] == ['HEARTBEAT']
+        conn.close()                                   # the vehicle goes away
+        polls, t0, cpu0 = 0, time.monotonic(), time.process_time()
+        while time.monotonic() - t0 < 0.5:             # the bridge's receive loop
+            link.poll(0.05)
+            polls += 1
+        cpu = time.process_time() - cpu0
+        assert polls <= 15 and cpu < 0.2, (polls, cpu)               # ~10 x 50 ms, no spin
+        assert 'EOF' not in capfd.readouterr().out    # pymavlink printed nothing
+        assert link.counters['closed'] == 1 and link.closed           # counted once
+        assert 'connection closed by the peer' in link.last_bad_reason
+        assert link.fileno() is None                  # nothing to wait on any more
+        assert not link.send(_hb(link.mav)) and link.counters['send_errors'] == 1
+        assert capfd.readouterr().out == ''
+    finally:
+        link.close()
+        srv.close()
+
+
+def test_a_tcpin_link_accepts_the_next_peer_after_one_closed():
+    port = free_port()
+    link = MavlinkLink(f'tcpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)])
+    try:
+        for k in range(2):
+            peer = socket.create_connection(('127.0.0.1', port), timeout=1.0)
+            peer.sendall(_vehicle_bytes(_hb))
+            assert [m.get_type() for m in drain(link, lambda m: m)] == ['HEARTBEAT']
+            assert not getattr(link, 'closed', False)
+            peer.close()
+            polls, t0 = 0, time.monotonic()
+            while time.monotonic() - t0 < 0.3:
+                link.poll(0.05)
+                polls += 1
+            assert polls <= 10, polls                  # waits for the next connection
+            assert link.counters['closed'] == k + 1 and link.closed
+        assert link.counters['accepted'] == 2
+    finally:
+        link.close()
+
+
 def test_signing_refuses_unsigned_and_wrong_key():
     port = free_port()
     rx = MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=[(1, 1)], signing_key=KEY)

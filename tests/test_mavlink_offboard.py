@@ -147,6 +147,41 @@ def test_ack_timeout_counts_as_failure():
     assert d.state is State.MODE_DENIED and 'no COMMAND_ACK' in d.reason
 
 
+def _inactive(r, seconds):
+    """The bridge deactivated for ``seconds``: inputs keep arriving, nothing ticks."""
+    r.t = round(r.t + seconds, 9)
+    r.sup.heartbeat(r.t, r.base, r.mode)
+    r.last_hb = r.t
+    r.sup.telemetry(r.t)
+    r.sup.control(r.t)
+
+
+def test_engage_forgets_requests_left_unanswered():
+    # a DO_SET_MODE without COMMAND_ACK at deactivation is not a failed attempt of the next
+    # engagement: with a single attempt allowed, the handshake still starts afresh
+    r = Rig(allow_mode_change=True, offboard_lead=0.2, command_timeout=1.0,
+            max_mode_attempts=1)
+    r.run(0.3)
+    assert len(r.actions('set_mode')) == 1 and r.log[-1][1].state is State.MODE_REQUESTED
+    _inactive(r, 3.0)                                    # (the ACK was lost)
+    r.sup.engage(r.t)
+    d = r.run(0.02)
+    assert d.state is State.STREAMING and 'before requesting OFFBOARD' in d.reason, d.text
+    r.run(0.3)
+    assert len(r.actions('set_mode')) == 2
+    assert r.log[-1][1].state is State.MODE_REQUESTED
+    # the same for an arming request: sent again at once on re-engagement
+    r = Rig(allow_arming=True, command_timeout=1.0, retry_interval=2.0)
+    r.base, r.mode = DISARMED, OFFBOARD
+    r.run(0.1)
+    assert len(r.actions('arm')) == 1                    # no ACK
+    _inactive(r, 0.3)
+    r.sup.engage(r.t)
+    r.run(0.02)
+    assert len(r.actions('arm')) == 2
+    assert not any('no COMMAND_ACK' in text for _, text in r.sup.events)
+
+
 def test_arming_only_when_allowed_and_only_once_per_engagement():
     r = Rig(allow_arming=True)
     r.base, r.mode = DISARMED, OFFBOARD

@@ -135,14 +135,51 @@ def test_vehicle_clock_published_monotone_and_extrapolated():
     assert r.s.vehicle_time(0.55 + 0.02) == pytest.approx(2.1 + 2 * 0.02)
     stamp = r.out.states[-1][0]
     assert stamp == pytest.approx(1.0 + 2.1)       # state stamps are vehicle time + offset
-    # a reboot (time_boot_ms back to 0.2 s): ROS time stays monotone
+    # a reboot (time_boot_ms back to 0.2 s): ROS time stays monotone, continuing from the
+    # old clock extrapolated to the first message after the reboot (2.1 + 2 x 0.05 s)
     r.t = 0.6
     r.position(200)
     r.t = 0.65
     r.position(300)
     assert r.s.counters['vehicle_time_jumps'] == 1
     assert all(b > a for a, b in zip(r.out.clocks, r.out.clocks[1:]))
-    assert r.out.clocks[-1] == pytest.approx(1.0 + 2.1 + 0.1)
+    assert r.out.clocks[-1] == pytest.approx(1.0 + 2.2 + 0.1)
+    assert r.s.vehicle_time_rate() == pytest.approx(2.0)
+
+
+def test_a_vehicle_reboot_keeps_state_and_applied_stamps_on_the_clock():
+    # the vehicle has been up 600 s; 50 Hz telemetry at 1x, controls streaming
+    r = Rig(publish_clock=True, clock_offset_s=1.0)
+
+    def fly(t0, t1, boot0):
+        for k in range(int(round((t1 - t0) / 0.02))):
+            r.t = t0 + 0.02 * k
+            if k % 50 == 0:
+                r.heartbeat()
+            r.position(boot0 + 20 * k)
+            r.s.controls(r.out.ros_t, [0.5, 0.0, 0.5])
+
+    fly(0.0, 1.0, 600_000)                       # vehicle time 600 + wall
+    n_applied = len(r.out.applied)
+    assert n_applied > 40
+    # 1 s without telemetry, then the vehicle is back with time_boot_ms = 0.1 s
+    fly(2.0, 4.0, 100)
+    assert r.s.counters['vehicle_time_jumps'] == 1
+    after = r.out.applied[n_applied:]
+    assert len(after) > 50
+    # every applied-controls stamp is the vehicle time of sending, right after the state
+    # just received (not the pre-reboot uptime ahead of it), and they advance with the clock
+    state_stamps = np.array([st[0] for st in r.out.states])
+    applied = np.array([stamp for stamp, _ in after])
+    latest = state_stamps[np.searchsorted(state_stamps, applied, side='right') - 1]
+    assert np.all(applied - latest >= 0.0) and np.all(applied - latest < 1e-3)
+    steps = np.diff(applied)
+    assert np.all(steps > 0) and np.all(steps < 0.05)
+    assert r.s.vehicle_time_rate() == pytest.approx(1.0, abs=1e-6)
+    # the clock continues where the old one, extrapolated, had got to: vehicle time
+    # 600 + wall, as if it had kept running
+    assert r.out.clocks[-1] == pytest.approx(1.0 + 600.0 + 3.98, abs=1e-6)
+    assert r.out.states[-1][0] == pytest.approx(1.0 + 600.0 + 3.98, abs=1e-6)
 
 
 def _streaming(r, u):
@@ -243,3 +280,38 @@ def test_messages_from_another_system_are_ignored():
         VEHICLE.local_position_ned_encode(10, 0, 0, -30, 17, 0, 0).pack(other)))
     r.s.receive()
     assert r.out.states == [] and r.s.counters['ignored_other_source'] == 1
+
+
+def test_a_stale_attitude_gives_no_bank_angle():
+    r = Rig()                                    # telemetry timeout 0.5 s
+    r.deliver(VEHICLE.attitude_encode(10, 0.4, 0.05, 1.0, 0, 0, 0))
+    r.t = 0.4
+    r.position(410)
+    assert r.out.states[-1][2] == pytest.approx(-0.4, abs=1e-6)
+    r.t = 1.0                                    # the ATTITUDE stream stopped 1 s ago
+    r.position(1010)
+    assert r.out.states[-1][2] is None           # no bank angle (nor yaw) from it
+
+
+def test_impossible_attitude_and_airspeed_are_refused():
+    r = Rig()
+    # finite but impossible values are refused, counted, and change nothing
+    r.deliver(VEHICLE.attitude_encode(1020, 0.2, 0.05, 1.0, 0, 0, 0),
+              VEHICLE.vfr_hud_encode(18.0, 17.0, 0, 40, 518.0, 0.0))
+    r.deliver(VEHICLE.attitude_encode(1030, 100.0, 0.05, 1.0, 0, 0, 0),     # roll 100 rad
+              VEHICLE.attitude_encode(1030, 0.1, 2.0, 1.0, 0, 0, 0),       # pitch > pi / 2
+              VEHICLE.vfr_hud_encode(3e38, 17.0, 0, 40, 518.0, 0.0),
+              VEHICLE.vfr_hud_encode(-5.0, 17.0, 0, 40, 518.0, 0.0))
+    r.position(1040)
+    _, x, mu = r.out.states[-1]
+    assert mu == pytest.approx(-0.2, abs=1e-6) and x[5] == pytest.approx(18.0, abs=1e-5)
+    c = r.s.counters
+    assert c['attitude_out_of_range'] == 2 and c['airspeed_out_of_range'] == 2
+    assert 'airspeed = -5 outside [0, 1000]' in \
+        r.s.diagnostics_values()['last_telemetry_refusal']
+    # the limits themselves (float32 pi, pi / 2, airspeed 0) are accepted
+    r.deliver(VEHICLE.attitude_encode(1050, math.pi, -math.pi / 2, -math.pi, 0, 0, 0),
+              VEHICLE.vfr_hud_encode(0.0, 17.0, 0, 40, 518.0, 0.0))
+    r.position(1060)
+    assert r.out.states[-1][2] == pytest.approx(-math.pi, abs=1e-6)
+    assert c['attitude_out_of_range'] == 2 and c['airspeed_out_of_range'] == 2

@@ -29,6 +29,15 @@ or companion). Incoming traffic goes through, in order:
    last);
 
 what survives is counted as ``accepted`` and returned by :meth:`MavlinkLink.poll`.
+
+Stream links (``tcp:``, ``tcpin:``, ``uds:``) are read from their socket directly, not
+through pymavlink's ``recv`` (which prints a line on every read after the peer has gone).
+The end of the stream (the peer closed the connection: the socket is readable and gives no
+bytes) or a reset is counted once as ``closed`` (``last_bad_reason`` says which) and puts
+the link in the :attr:`MavlinkLink.closed` state: a ``tcp:`` / ``uds:`` link is not read
+or written again (:meth:`MavlinkLink.wait` sleeps instead of waiting on a socket that
+stays readable, :meth:`MavlinkLink.send` refuses, ``send_errors``); a ``tcpin:`` link
+drops the connection and accepts the next one, which ends the closed state.
 Reading is bounded (at most ``max_datagrams`` per poll); memory is bounded
 (no per-message history is kept: pymavlink's ``recv_msg``/``post_message``
 bookkeeping -- a dict of every PARAM_VALUE name ever seen, for example -- is
@@ -78,7 +87,7 @@ FINITE_FIELDS = {
 
 COUNTER_KEYS = ('datagrams', 'bytes', 'parsed', 'accepted', 'bad_data', 'bad_signature',
                 'truncated', 'unknown_message', 'unexpected_source', 'conflicting_sender',
-                'non_finite', 'read_errors', 'sent', 'send_errors')
+                'non_finite', 'read_errors', 'closed', 'sent', 'send_errors')
 
 _MAX_TRUSTED_PEERS = 4
 _MAX_CONFLICTING = 16
@@ -276,6 +285,14 @@ class MavlinkLink:
         self._udp = isinstance(getattr(self.conn, 'port', None), socket.socket) and \
             getattr(self.conn.port, 'type', None) == socket.SOCK_DGRAM
         self._udp_server = self._udp and bool(getattr(self.conn, 'udp_server', False))
+        port = getattr(self.conn, 'port', None)
+        self._listen = getattr(self.conn, 'listen', None)     # tcpin: the listening socket
+        if not isinstance(self._listen, socket.socket):
+            self._listen = None
+        #: a stream socket link (tcp, tcpin, uds): read directly, end of stream detected
+        self._stream = not self._udp and (self._listen is not None or (
+            isinstance(port, socket.socket) and port.type == socket.SOCK_STREAM))
+        self._closed = False
         if self._udp_server:
             self.conn.clients.clear()
         self._trusted: collections.OrderedDict = collections.OrderedDict()
@@ -310,8 +327,31 @@ class MavlinkLink:
 
     # ------------------------------------------------------------ receiving
     def fileno(self) -> Optional[int]:
+        """The descriptor to wait on for input; None if there is none (also for a closed
+        ``tcp:`` / ``uds:`` link, whose socket stays readable for ever)."""
+        if self._closed and self._listen is None:
+            return None
         fd = getattr(self.conn, 'fd', None)
         return fd if isinstance(fd, int) and fd >= 0 else None
+
+    @property
+    def closed(self) -> bool:
+        """A stream link whose peer closed (or reset) the connection (see the module
+        docstring); a ``tcpin:`` link leaves this state when the next peer connects."""
+        return self._closed
+
+    def wait(self, timeout: float) -> None:
+        """Wait up to ``timeout`` s for input; sleep ``timeout`` s if there is nothing to
+        wait on (a closed link)."""
+        if timeout <= 0:
+            return
+        if self.fileno() is None:
+            time.sleep(timeout)
+            return
+        try:
+            self.conn.select(timeout)
+        except (OSError, ValueError):
+            time.sleep(timeout)
 
     def _source_ok(self, msg) -> bool:
         if self.allowed_sources is None:
@@ -321,6 +361,8 @@ class MavlinkLink:
 
     def _read(self):
         """One chunk of input: (bytes, peer address or None); (b'', None) if nothing."""
+        if self._stream:
+            return self._read_stream(), None
         if self._udp:
             try:
                 data, addr = self.conn.port.recvfrom(65535)
@@ -339,6 +381,55 @@ class MavlinkLink:
             data = data.encode('latin-1')
         return bytes(data or b''), None
 
+    def _read_stream(self) -> bytes:
+        """One chunk from a stream socket (accepting a connection first on ``tcpin:``);
+        b'' if nothing now, or at the end of the stream (:meth:`_stream_closed`)."""
+        conn = self.conn
+        sock = getattr(conn, 'port', None)
+        if sock is None:
+            if self._listen is None:
+                return b''
+            try:
+                sock, _ = self._listen.accept()
+            except (BlockingIOError, InterruptedError):
+                return b''                           # nobody connecting
+            except OSError:
+                self.counters['read_errors'] += 1
+                return b''
+            sock.setblocking(False)
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            except OSError:
+                pass
+            conn.port, conn.fd = sock, sock.fileno()
+            self._closed = False
+            self._reset_parser()
+        try:
+            data = sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return b''
+        except OSError as e:                         # reset, broken pipe, ...
+            self._stream_closed(f'connection closed: {e.strerror or type(e).__name__}')
+            return b''
+        if not data:
+            self._stream_closed('connection closed by the peer (end of stream)')
+        return data
+
+    def _stream_closed(self, reason: str) -> None:
+        """The peer of a stream link has gone: counted once, the link is closed (``tcpin:``:
+        the connection is dropped and the next one accepted)."""
+        self.counters['closed'] += 1
+        self.last_bad_reason = reason
+        self._closed = True
+        self._reset_parser()
+        if self._listen is not None:
+            conn = self.conn
+            try:
+                conn.port.close()
+            except OSError:
+                pass
+            conn.port, conn.fd = None, self._listen.fileno()
+
     def _reset_parser(self) -> None:
         mav = self.mav
         mav.buf = bytearray()
@@ -349,9 +440,9 @@ class MavlinkLink:
         """Read what is available (waiting up to ``timeout`` s for the first data);
         return the accepted messages in arrival order."""
         out = []
-        fd = self.fileno()
-        if timeout > 0 and fd is not None:
-            self.conn.select(timeout)
+        self.wait(timeout)
+        if self._closed and self._listen is None:
+            return out                              # nothing more will come
         for _ in range(self.max_datagrams):
             data, addr = self._read()
             if data is None:
@@ -455,7 +546,11 @@ class MavlinkLink:
 
     # --------------------------------------------------------------- sending
     def send(self, msg) -> bool:
-        """Pack (and sign) ``msg`` and send it; False if the transport failed."""
+        """Pack (and sign) ``msg`` and send it; False if the transport failed (or the
+        link is :attr:`closed`)."""
+        if self._closed:
+            self.counters['send_errors'] += 1
+            return False
         try:
             self.mav.send(msg)
         except Exception:  # noqa: BLE001 - socket errors, closed ports

@@ -281,14 +281,20 @@ class OffboardSupervisor:
                 self._event(t, f'arming refused by the vehicle: {mav_result_name(result)}')
 
     def engage(self, t: float) -> None:
-        """Operator re-engagement: clear a yield and a mode denial, allow new requests."""
+        """Operator re-engagement: the handshake starts afresh. A yield and a mode denial are
+        cleared, and so are requests still unanswered from before (a DO_SET_MODE or arming
+        request left without COMMAND_ACK at deactivation is forgotten, not counted as a
+        failed attempt of this engagement): new requests are allowed at once."""
         self._yield_reason = None
         self._was_active = False
         self._denied_reason = None
+        self._pending = None
         self._attempts = 0
         self._last_request_t = -math.inf
         self._armed_this_engagement = False
+        self._arm_pending = None
         self._arm_attempts = 0
+        self._last_arm_t = -math.inf
         self._event(t, 'engage requested')
 
     # ------------------------------------------------------------ internals

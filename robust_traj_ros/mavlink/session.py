@@ -5,13 +5,17 @@
 * reads the vehicle's messages (:meth:`BridgeSession.receive`, from the link): vehicle
   time, telemetry fusion into the model state (:func:`~.mapping.vehicle_state`: x, y, h,
   chi, gamma from position and velocity, V from VFR_HUD if fresh else |v|, bank mu =
-  -roll of the last ATTITUDE), heartbeats, acknowledgements and status texts for the
-  :class:`~.offboard.OffboardSupervisor`;
-* maps the vehicle's ``time_boot_ms`` to ROS time (``+ clock_offset_s``, re-anchored when
-  the vehicle reboots, so the published clock is monotone) and extrapolates the vehicle
-  clock between messages (:meth:`BridgeSession.vehicle_time`: every sample is a lower
-  bound, the tightest of the last 64 counts; the vehicle's time rate is measured, 1 for
-  a real vehicle, the speed factor of a simulated one);
+  -roll of the last ATTITUDE if fresh, else none), heartbeats, acknowledgements and status
+  texts for the :class:`~.offboard.OffboardSupervisor`; ATTITUDE and VFR_HUD with
+  impossible values (:func:`telemetry_problem`) are refused and counted;
+* maps the vehicle's ``time_boot_ms`` to ROS time (``+ clock_offset_s``) and extrapolates
+  the vehicle clock between messages (:meth:`BridgeSession.vehicle_time`: every sample is
+  a lower bound, the tightest of the last 64 counts; the vehicle's time rate is measured,
+  1 for a real vehicle, the speed factor of a simulated one); a reboot re-anchors
+  ``time_boot_ms`` where the extrapolated clock had got to, so vehicle time, the published
+  clock and every stamp stay continuous and monotone;
+* reports a stream link closed by the vehicle (:attr:`~.link.MavlinkLink.closed`) in the
+  link state;
 * turns controller controls into SET_ATTITUDE_TARGET setpoints (roll = -mu, pitch =
   gamma + alpha(C_L), thrust = delta_T; gamma predicted to the send time from the last
   LOCAL_POSITION_NED and its rate), sends them at once and re-sends the last one at
@@ -70,7 +74,8 @@ from robust_traj_ros.mavlink.offboard import (
 )
 
 __all__ = ["SessionConfig", "SessionOutputs", "BridgeSession", "control_problem",
-           "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES"]
+           "telemetry_problem", "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES",
+           "MAX_AIRSPEED"]
 
 #: The controls a setpoint encodes, by model name.
 BRIDGE_CONTROLS = ("C_L", "mu", "delta_T")
@@ -78,6 +83,25 @@ ALTITUDE_SOURCES = ("local", "relative")
 AIRSPEED_SOURCES = ("vfr_hud", "ground_velocity")
 _TYPE_MASK_RATES_IGNORED = 0b0000_0111      # body roll/pitch/yaw rates ignored
 _LOG_THROTTLE_S = 2.0
+#: The largest VFR_HUD airspeed taken as a measurement [m/s].
+MAX_AIRSPEED = 1000.0
+_ANGLE_TOL = 1e-6                             # float32 rounding of +-pi, +-pi/2
+
+
+def telemetry_problem(msg) -> Optional[tuple]:
+    """(counter, reason) if the finite values ``msg`` carries are physically impossible:
+    ATTITUDE |roll| > pi, |pitch| > pi/2, |yaw| > 2 pi; VFR_HUD airspeed outside
+    [0, :data:`MAX_AIRSPEED`]. None if ``msg`` is fine (or of another type)."""
+    t = msg.get_type()
+    if t == 'ATTITUDE':
+        bad = [f'{n} = {v:.6g} outside [-{lim:.6g}, {lim:.6g}]' for n, v, lim in
+               (('roll', msg.roll, math.pi), ('pitch', msg.pitch, math.pi / 2),
+                ('yaw', msg.yaw, 2 * math.pi)) if not abs(v) <= lim + _ANGLE_TOL]
+        return ('attitude_out_of_range', f'ATTITUDE: {"; ".join(bad)}') if bad else None
+    if t == 'VFR_HUD' and not 0.0 <= msg.airspeed <= MAX_AIRSPEED:
+        return ('airspeed_out_of_range', f'VFR_HUD: airspeed = {msg.airspeed:.6g} outside '
+                f'[0, {MAX_AIRSPEED:g}] m/s')
+    return None
 
 
 def control_problem(u, names: Sequence[str], lower, upper, tol: float = 1e-9) -> Optional[str]:
@@ -229,13 +253,16 @@ class BridgeSession:
         self._vfr = None                               # (airspeed, wall t)
         self._gpi = None                               # (relative alt m, wall t)
         self._gamma = None               # (gamma, yaw, wall t, vehicle t, gamma rate)
-        self._vt_hist: collections.deque = collections.deque(maxlen=64)   # (wall, vehicle t)
+        #: (wall, vehicle t) samples; vehicle t is continuous across reboots (_boot_base)
+        self._vt_hist: collections.deque = collections.deque(maxlen=64)
         self._clock_t = -math.inf
         self._clock_offset = float(config.clock_offset_s)
+        self._boot_base = 0.0            # s added to time_boot_ms (re-anchored on a reboot)
         self._last_boot_ms: Optional[int] = None
         self._last_boot_wall = 0.0
         self._applied_stamp = -math.inf
         self._last_text: Optional[str] = None
+        self._last_refusal: Optional[str] = None       # the last telemetry refused
         self._vehicle_seen = False
         self._intervals_requested = False
         self._autopilot_warned = False
@@ -251,6 +278,7 @@ class BridgeSession:
         self._conflicts_seen = 0                      # the link's conflicting_sender count
         self._conflict_t: Optional[float] = None      # (wall) when the last was seen
         self._link_text: Optional[str] = None         # the link state as published
+        self._closed_reason: Optional[str] = None     # why the (stream) link closed, if it did
         self._active = bool(active)
 
     # ------------------------------------------------------------ settings
@@ -262,9 +290,13 @@ class BridgeSession:
             self.supervisor.config = cfg
 
     # ------------------------------------------------------------- helpers
+    def _continuous(self, boot_ms: int) -> float:
+        """The vehicle time [s] of a ``time_boot_ms``, continuous across reboots."""
+        return boot_ms / 1000.0 + self._boot_base
+
     def _stamp(self, boot_ms: Optional[int]) -> float:
         if self.config.publish_clock and boot_ms is not None:
-            return boot_ms / 1000.0 + self._clock_offset
+            return self._continuous(boot_ms) + self._clock_offset
         return self.out.ros_time()
 
     def _log(self, level: str, text: str, key: Optional[str] = None,
@@ -283,19 +315,47 @@ class BridgeSession:
                 self._conflict_t = now
             for msg in msgs:
                 self._handle(msg, now)
+            self._check_closed(now)
         return len(msgs)
 
+    def _check_closed(self, now: float) -> None:
+        """Report a stream link whose peer closed the connection (:attr:`.link.MavlinkLink.
+        closed`) in the link state at once, and its return (a ``tcpin:`` link's next peer)."""
+        closed = bool(getattr(self.link, 'closed', False))
+        if closed == (self._closed_reason is not None):
+            return
+        if closed:
+            self._closed_reason = self.link.last_bad_reason or 'connection closed'
+            self._log('error', f'MAVLink {self._closed_reason}: no telemetry, nothing sent')
+        else:
+            self._closed_reason = None
+            self._log('info', 'MAVLink connection open again')
+        if not self._active:
+            self._link_text = self.INACTIVE_TEXT + self._closed_note()
+            self.out.publish_link_state(self._link_text)
+        elif self._decision is not None:
+            self._publish_link_text(self._decision, now)
+
+    def _closed_note(self) -> str:
+        return '' if self._closed_reason is None else f'; {self._closed_reason}'
+
     def _vehicle_time(self, boot_ms: int) -> None:
+        now = self._clock()
         if self._last_boot_ms is not None and boot_ms + 1000 < self._last_boot_ms:
-            # the vehicle rebooted (or its clock jumped back): keep ROS time monotone
-            self._clock_offset += (self._last_boot_ms - boot_ms) / 1000.0
+            # the vehicle rebooted (or its clock jumped back): the new time_boot_ms continues
+            # from the old clock as extrapolated to now, so vehicle time (and ROS time) stays
+            # monotone and keeps its rate; the samples already in _vt_hist and _gamma are
+            # continuous vehicle times and stay valid
+            anchor = self.vehicle_time(now)
+            self._boot_base = anchor - boot_ms / 1000.0
             self.counters['vehicle_time_jumps'] += 1
-            self._log('warning', 'vehicle time_boot_ms jumped back: clock re-anchored')
+            self._log('warning', f'vehicle time_boot_ms jumped back to {boot_ms} ms: vehicle '
+                      f'clock re-anchored at {anchor:.3f} s')
         self._last_boot_ms = boot_ms
-        self._last_boot_wall = self._clock()
+        self._last_boot_wall = now
         if not self.config.publish_clock:
             return
-        t = boot_ms / 1000.0 + self._clock_offset
+        t = self._continuous(boot_ms) + self._clock_offset
         if t > self._clock_t:
             self._clock_t = t
             self.out.publish_clock(t)
@@ -306,6 +366,14 @@ class BridgeSession:
         if (msg.get_srcSystem(), msg.get_srcComponent()) != target:
             # only with filter_source false: never take vehicle data from anyone else
             self.counters['ignored_other_source'] += 1
+            return
+        problem = telemetry_problem(msg)
+        if problem is not None:
+            # finite but impossible (the link drops non-finite ones): not used at all
+            self.counters[problem[0]] += 1
+            self._last_refusal = problem[1]
+            self._log('warning', f'telemetry refused: {problem[1]}', 'telemetry_refused',
+                      _LOG_THROTTLE_S)
             return
         boot_ms = getattr(msg, 'time_boot_ms', None)
         if boot_ms is not None and t in ('ATTITUDE', 'LOCAL_POSITION_NED',
@@ -361,11 +429,11 @@ class BridgeSession:
         except ValueError:
             self.counters['state_invalid'] += 1
             return
-        yaw = self._att[2] if self._att is not None and now - self._att[3] <= timeout else None
-        if yaw is None:
-            yaw = math.atan2(msg.vy, msg.vx)
-        mu = -self._att[0] if self._att is not None else None
-        tv = msg.time_boot_ms / 1000.0
+        att = self._att if self._att is not None and now - self._att[3] <= timeout else None
+        # a stale ATTITUDE (older than the telemetry timeout) gives neither yaw nor bank
+        yaw = att[2] if att is not None else math.atan2(msg.vy, msg.vx)
+        mu = -att[0] if att is not None else None
+        tv = self._continuous(msg.time_boot_ms)
         rate = 0.0
         if self._gamma is not None:
             dtv = tv - self._gamma[3]
@@ -500,9 +568,10 @@ class BridgeSession:
     def vehicle_time(self, now: float) -> float:
         """The vehicle's clock [s] at wall time ``now``, extrapolated from its telemetry: every
         sample is a lower bound (it was sent before it arrived); the tightest of the last 64
-        is used."""
+        is used. Continuous across reboots: ``time_boot_ms`` after a reboot is re-anchored
+        where the clock before it, extrapolated, had got to."""
         rate = self.vehicle_time_rate()
-        best = self._last_boot_ms / 1000.0 + (now - self._last_boot_wall) * rate
+        best = self._continuous(self._last_boot_ms) + (now - self._last_boot_wall) * rate
         for w, tv in self._vt_hist:
             best = max(best, tv + (now - w) * rate)
         return best
@@ -524,7 +593,12 @@ class BridgeSession:
             if new_control or self._last_send_t is None or now - self._last_send_t >= 0.9 * period:
                 self._send_setpoint(now)
         self._was_streaming = d.stream
-        text = d.text + self._conflict_note(now)
+        self._publish_link_text(d, now)
+
+    def _publish_link_text(self, d: Decision, now: float) -> None:
+        """Publish the link state (the decision's text, the notes on conflicting senders
+        and on a closed connection) if it changed."""
+        text = d.text + self._conflict_note(now) + self._closed_note()
         if text != self._link_text:
             self._link_text = text
             self.out.publish_link_state(text)
@@ -642,8 +716,8 @@ class BridgeSession:
             self.supervisor.engage(self._clock())
             d = self.supervisor.tick(self._clock())
             self._decision = d
-            self._link_text = d.text
-            self.out.publish_link_state(d.text)
+            self._link_text = d.text + self._closed_note()
+            self.out.publish_link_state(self._link_text)
         return d
 
     def deactivate(self) -> None:
@@ -654,8 +728,8 @@ class BridgeSession:
             self._active = False
             self._decision = None
             self._was_streaming = False         # the rate limiter restarts on activation
-            self._link_text = self.INACTIVE_TEXT
-            self.out.publish_link_state(self.INACTIVE_TEXT)
+            self._link_text = self.INACTIVE_TEXT + self._closed_note()
+            self.out.publish_link_state(self._link_text)
 
     # ----------------------------------------------------------- reporting
     @property
@@ -664,9 +738,10 @@ class BridgeSession:
 
     @property
     def link_state(self) -> Optional[str]:
-        """``state: reason`` as last published (with the note on conflicting senders)."""
+        """``state: reason`` as last published (with the notes on conflicting senders and
+        on a closed connection)."""
         if not self._active:
-            return self.INACTIVE_TEXT
+            return self.INACTIVE_TEXT + self._closed_note()
         if self._decision is None:
             return None
         return self._link_text or self._decision.text
@@ -692,9 +767,11 @@ class BridgeSession:
                 'states_published': self.state_count,
                 'last_setpoint_rejection': self._last_reject or '',
                 'last_vehicle_text': self._last_text or '',
+                'last_telemetry_refusal': self._last_refusal or '',
                 'last_ack': '' if sup.last_ack is None
                 else f'{sup.last_ack[1]}: {sup.last_ack[2]}',
                 'link_last_bad': self.link.last_bad_reason or '',
+                'connection_closed': self._closed_reason or '',
                 'vehicle_address': _address_text(getattr(self.link, 'peer', None)),
                 'conflicting_senders': ', '.join(
                     f'{_address_text(a)} ({n})' for a, n in

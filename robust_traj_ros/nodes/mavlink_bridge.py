@@ -59,7 +59,10 @@ Also: own HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, 1 Hz); MAV_CMD_SET_MESSAGE_INT
 for LOCAL_POSITION_NED, ATTITUDE, VFR_HUD (``telemetry_rate_hz``) and
 GLOBAL_POSITION_INT when the vehicle appears; ``diagnostics`` (1 Hz: link state, vehicle
 mode, armed, all counters); ``~/link_state`` (String, latched, on every change:
-``state: reason``).
+``state: reason``). A stream connection (``tcp:``) that the vehicle closes is reported at
+once: ``~/link_state`` ends in ``; connection closed by the peer (end of stream)``,
+diagnostics ``connection_closed`` and level ERROR, counter ``link_closed``; the receive
+thread then sleeps instead of polling the dead socket (configure again to reconnect).
 
 The node is the ROS shell of a :class:`~robust_traj_ros.mavlink.session.BridgeSession`
 (everything above that is not ROS). Parameters (the table :func:`parameters`; invalid
@@ -582,7 +585,9 @@ class MavlinkBridgeNode(LifecycleNode):
         link, session = self.link, self.session
         while not self._rx_stop.is_set():
             try:
-                link.conn.select(0.05)
+                # (waits on the socket; sleeps on a stream link whose peer closed it, which
+                # stays readable: no busy loop)
+                link.wait(0.05)
                 session.receive()
             except Exception as e:  # noqa: BLE001 - the receive loop must survive anything
                 if not self.context.ok():
@@ -626,7 +631,9 @@ class MavlinkBridgeNode(LifecycleNode):
         st = DiagnosticStatus()
         st.name = f'{self.get_fully_qualified_name()}: link'
         st.hardware_id = self.params['connection']
-        if not self.session.active:
+        if vals.get('connection_closed'):
+            st.level = DiagnosticStatus.ERROR        # the vehicle closed the stream link
+        elif not self.session.active:
             st.level = DiagnosticStatus.WARN
         elif d is None or d.state in (State.LINK_LOST,):
             st.level = DiagnosticStatus.ERROR
