@@ -290,3 +290,21 @@ def test_deviation_figure_shows_the_validation_runs(problem, plans):
     finally:
         import matplotlib.pyplot as plt
         plt.close(fig)
+
+
+def test_the_fly_seed_limit_is_the_sim_nodes():
+    """``fly --seed`` is checked at the command line against the one seed limit, which is
+    the range of the sim_uav node's ``seed`` (a seed the command line accepts does not fail
+    in the node)."""
+    pytest.importorskip('rclpy')
+    from robust_traj_ros.apps import fly
+    from robust_traj_ros.core.problem import load_problem
+    from robust_traj_ros.nodes import sim_uav
+    seed = {p.name: p for p in sim_uav.parameters(load_problem())}['seed']
+    assert seed.range == (0, common.MAX_SEED)
+    parse = cli.build_parser(['fly']).parse_args
+    for ok in (0, 3000000000, common.MAX_SEED):
+        fly.check_arguments(parse(['fly', '--seed', str(ok), '--out-dir', '']))
+    for bad in (-1, common.MAX_SEED + 1):
+        with pytest.raises(ConfigError, match=r'^--seed: '):
+            fly.check_arguments(parse(['fly', '--seed', str(bad), '--out-dir', '']))

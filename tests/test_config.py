@@ -150,3 +150,15 @@ def test_uncertain_mass_and_thrust(raw):
     pb = problem_from_dict(d)
     assert pb.model.parameter_names == ['CD0', 'm', 'Tmax']
     assert pb.ocp.weights.shape == (6, 3) and pb.ocp.weights[0, 1] == 1e-3
+
+
+def test_a_file_that_is_not_text_is_a_config_error(tmp_path):
+    """A binary file (an executable given as the config file) or a path that the OS cannot
+    take is a ConfigError naming the file, not a decoding error."""
+    binary = tmp_path / 'a.out'
+    binary.write_bytes(b'\x7fELF\x02\x01\x01\x00' + bytes(range(128, 256)))
+    with pytest.raises(ConfigError, match=r'cannot read config file .*a\.out: not a UTF-8 '
+                                          r'text file'):
+        load_problem(binary)
+    with pytest.raises(ConfigError, match='cannot read config file'):
+        load_problem(str(tmp_path / 'a\0b.yaml'))

@@ -640,3 +640,57 @@ def test_a_solve_parameter_changed_during_a_solve_stops_it_and_solves_anew():
     assert r['stopped'] == [[3, 'User_Requested_Stop']], r
     assert r['N'] == 40 and r['solves'] == 1 and r['failures'] == 0, r
     assert r['published'] == 1 and not r['busy'], r
+
+
+def body_planner_solve_raises():
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    node = PlannerNode(parameter_overrides=[Parameter('case', value=0),
+                                            Parameter('nodes', value=10)])
+    diags = []
+    real = node._publish_diag
+
+    def publish_diag(level, message, req, values):
+        diags.append([int.from_bytes(level, 'little') if isinstance(level, bytes) else
+                      int(level), message, {str(k): str(v) for k, v in values}])
+        return real(level, message, req, values)
+
+    node._publish_diag = publish_diag
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    end = time.monotonic() + 60
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+
+    def broken(req):
+        raise ConfigError('ocp.gain_hold: 20 is outside the allowed range [1, 10]')
+
+    node._ocp = broken                    # a failure outside IPOPT (building the OCP)
+    assert node.request_solve('test')
+    while (node.busy or node.solves < 2) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    out = {'solves': node.solves, 'failures': node.failures, 'status': node.last_status,
+           'error': getattr(node.last_error, 'error', None),
+           'diag': [d for d in diags if d[0] == 2]}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_planner_solve_that_raises_is_not_reported_as_an_ipopt_status():
+    """A solve that fails outside IPOPT (an exception while building the OCP) is reported
+    with its error, not as an IPOPT status; the last good plan stays."""
+    r = run_ros('test_lifecycle:body_planner_solve_raises', timeout=TIMEOUT)
+    assert (r['solves'], r['failures'], r['status']) == (2, 1, 'exception'), r
+    err = 'ConfigError: ocp.gain_hold: 20 is outside the allowed range [1, 10]'
+    assert r['error'] == err, r
+    (level, message, values), = r['diag']
+    assert message == f'solve failed: {err}' and 'IPOPT' not in message, r
+    assert values['error'] == err and values['status'] == 'exception', r
+    assert values['reference'] == 'last good plan kept' and 'iterations' not in values, r

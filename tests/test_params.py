@@ -266,3 +266,215 @@ def test_each_node_starts_with_its_params_file(name):
     assert r['n_parameters'] >= 3
     if name in ('controller', 'mavlink_bridge'):
         assert r['lifecycle'] == 'active'
+
+
+# ------------------------------------------- the planner's and the simulator's checks
+def _problem_with(changes):
+    """The shipped problem with ``changes`` ({section: {key: value}}) applied to its file."""
+    import yaml
+
+    from robust_traj_ros.core.problem import find_config, problem_from_dict
+    raw = yaml.safe_load(find_config('uav_climb.yaml').read_text())
+    for section, values in changes.items():
+        raw.setdefault(section, {}).update(values)
+    return problem_from_dict(raw)
+
+
+def _defaults(mod, problem):
+    return yaml_defaults('n', mod.parameters(problem))['n']['ros__parameters']
+
+
+def test_the_planner_cross_check_builds_the_ocp_settings():
+    """A parameter set whose OCP settings the solve would refuse is refused by the planner's
+    check (at start and live), naming the parameter: nodes below ocp.gain_hold,
+    final_time_upper below the formulation's update_delay (article: ocp.update_delay)."""
+    from robust_traj_ros.nodes import planner
+    pb = _problem_with({'ocp': {'gain_hold': 20, 'update_delay': 5.0}})
+    vals = _defaults(planner, pb)
+    assert planner.check_values(pb, vals) is None
+    why = planner.check_values(pb, dict(vals, nodes=10))
+    assert why.startswith('nodes: 10 ') and 'ocp.gain_hold 20' in why, why
+    assert planner.check_values(pb, dict(vals, nodes=20)) is None
+    why = planner.check_values(pb, dict(vals, formulation='article', final_time_upper=3.0))
+    assert why.startswith('final_time_upper: 3.0 ') and 'ocp.update_delay' in why, why
+    assert planner.check_values(pb, dict(vals, formulation='article',
+                                         final_time_upper=6.0)) is None
+    why = planner.check_values(pb, dict(vals, final_time_upper=1.2))       # flight: 1.5 s
+    assert why.startswith('final_time_upper: 1.2 ') and 'flight.update_delay' in why, why
+    # whatever the request, what the check accepts the worker's settings accept
+    for v in (vals, dict(vals, nodes=20, formulation='article', final_time_upper=6.0)):
+        st = planner.solve_settings(pb, planner.request_of(v), v['sensitivity_state'])
+        assert (st.nodes, st.tf_upper) == (v['nodes'], v['final_time_upper'])
+
+
+def test_the_planner_takes_nodes_and_max_iter_of_the_config_as_they_are():
+    """``nodes`` and ``max_iter`` default to the config's ocp.nodes and solver.max_iter as
+    they are (no clamping); a config value outside the parameter's range is refused naming
+    the config's field, unless the parameter is given."""
+    from robust_traj_ros.nodes import planner
+    for nodes, max_iter in ((10, 200000), (2000, 2**31 - 1), (100, 1)):
+        pb = _problem_with({'ocp': {'nodes': nodes}, 'solver': {'max_iter': max_iter}})
+        table = {p.name: p for p in planner.parameters(pb)}
+        d = _defaults(planner, pb)
+        assert (d['nodes'], d['max_iter']) == (nodes, max_iter)
+        for name in ('nodes', 'max_iter'):
+            lo, hi = table[name].range
+            assert lo <= d[name] <= hi, (name, d[name], table[name].range)
+        assert planner.check_problem_defaults(pb) is None
+    for section, key, value in (('ocp', 'nodes', 5), ('ocp', 'nodes', 5000),
+                                ('solver', 'max_iter', 0), ('solver', 'max_iter', 2**40)):
+        pb = _problem_with({section: {key: value}})
+        name = 'nodes' if key == 'nodes' else 'max_iter'
+        assert _defaults(planner, pb)[name] == value              # not clamped
+        why = planner.check_problem_defaults(pb)
+        assert why is not None and why.startswith(f'{section}.{key}: {value} of the problem '
+                                                  f'is outside the planner'), why
+        assert f'of {name}' in why and f'set the parameter {name}' in why, why
+        assert planner.check_problem_defaults(pb, {name}) is None
+
+
+def test_the_sim_checks_the_initial_state_against_the_state_bounds(problem):
+    from robust_traj_ros.nodes import sim_uav
+    p = {q.name: q for q in sim_uav.parameters(problem)}['initial_state']
+    x0 = _defaults(sim_uav, problem)['initial_state']
+    assert p.problem(x0) is None
+    assert p.problem([0.0, 0.0, 30.0, 0.0, 0.0, 25.0]) == (
+        "initial_state: V = 25 m/s is outside the state's bounds [0, 20] m/s of the problem")
+    why = p.problem([0.0, 0.0, -1.0, 0.0, 0.0, 17.0])
+    assert why.startswith('initial_state: h = -1 m ') and '[0, inf]' in why, why
+    why = p.problem([0.0, 0.0, 30.0, 2.0, 0.0, 17.0])
+    assert why.startswith('initial_state: chi = 2 rad ') and '[-1.0472, 1.0472]' in why, why
+
+
+def test_the_sim_seed_range_is_the_command_lines(problem):
+    from robust_traj_ros.apps import common
+    from robust_traj_ros.nodes import sim_uav
+    seed = {q.name: q for q in sim_uav.parameters(problem)}['seed']
+    assert seed.range == (0, common.MAX_SEED) == (0, 2**32 - 1)
+
+
+def body_planner_refusals():
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    out = {'start': {}, 'live': {}}
+    pb = _problem_with({'ocp': {'gain_hold': 20, 'update_delay': 5.0}})
+    for key, over in (('nodes=10', {'nodes': 10}),
+                      ('article,3', {'formulation': 'article', 'final_time_upper': 3.0})):
+        try:
+            PlannerNode(problem=pb, parameter_overrides=[
+                Parameter(k, value=v) for k, v in dict(over, case=0).items()]).destroy_node()
+            out['start'][key] = None
+        except ConfigError as e:
+            out['start'][key] = str(e)
+    node = PlannerNode(problem=pb, parameter_overrides=[Parameter('case', value=0),
+                                                        Parameter('nodes', value=20)])
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    end = time.monotonic() + 60
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    for key, params in (('nodes=10', {'nodes': 10}),
+                        ('article,3', {'formulation': 'article', 'final_time_upper': 3.0})):
+        r = node.set_parameters_atomically([Parameter(k, value=v) for k, v in params.items()])
+        out['live'][key] = [r.successful, r.reason]
+    out['after'] = {'solves': node.solves, 'failures': node.failures, 'busy': node.busy,
+                    'nodes': node.get_parameter('nodes').value}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_planner_refuses_invalid_ocp_settings_at_start_and_live():
+    """At start the planner refuses to start (naming the parameter), live the change is
+    refused: before, both were accepted and the solve failed in the worker."""
+    r = run_ros('test_params:body_planner_refusals', timeout=120)
+    s = r['start']
+    assert s['nodes=10'] is not None and 'nodes: 10 is below ocp.gain_hold 20' in s['nodes=10']
+    assert s['article,3'] is not None and 'final_time_upper: 3.0 is below the article' in \
+        s['article,3'] and 'ocp.update_delay' in s['article,3']
+    live = r['live']
+    assert live['nodes=10'][0] is False and live['nodes=10'][1].startswith('nodes: 10 '), r
+    assert live['article,3'][0] is False and \
+        live['article,3'][1].startswith('final_time_upper: 3.0 '), r
+    assert r['after'] == {'solves': 1, 'failures': 0, 'busy': False, 'nodes': 20}, r
+
+
+def body_planner_config_defaults():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    out = {}
+    for key, changes, over in (
+            ('max_iter=200000', {'solver': {'max_iter': 200000}}, {'nodes': 10}),
+            ('nodes=5', {'ocp': {'nodes': 5}}, {}),
+            ('nodes=5,given', {'ocp': {'nodes': 5}}, {'nodes': 10})):
+        try:
+            node = PlannerNode(problem=_problem_with(changes), parameter_overrides=[
+                Parameter(k, value=v) for k, v in dict(over, case=0).items()])
+            out[key] = [node.get_parameter('nodes').value, node.get_parameter('max_iter').value]
+            node.destroy_node()
+        except ConfigError as e:
+            out[key] = str(e)
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_planner_starts_with_the_config_values_or_names_the_config_field():
+    """solver.max_iter 200000 is a valid problem file: the planner starts with it (before, it
+    refused to start, naming its own max_iter parameter). ocp.nodes 5, below the range of
+    ``nodes``, is refused naming ocp.nodes (before, silently raised to 10), unless
+    ``nodes`` is given."""
+    r = run_ros('test_params:body_planner_config_defaults', timeout=60)
+    assert r['max_iter=200000'] == [10, 200000], r
+    assert r['nodes=5'] == ('planner: invalid configuration: ocp.nodes: 5 of the problem is '
+                            "outside the planner's range [10, 2000] of nodes (the parameter it "
+                            'is the default of); set the parameter nodes within it or change '
+                            'ocp.nodes'), r
+    assert r['nodes=5,given'] == [10, 3000], r
+
+
+def body_sim_start(overrides):
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+
+    rclpy.init()
+    out = {}
+    for key, over in overrides.items():
+        try:
+            node = SimUavNode(lockstep=True, parameter_overrides=[
+                Parameter(k, value=v) for k, v in over.items()])
+            out[key] = {'seed': node.get_parameter('seed').value,
+                        'trim': [float(u) for u in node.trim]}
+            node.destroy_node()
+        except ConfigError as e:
+            out[key] = str(e)
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_sim_refuses_an_initial_state_without_trim_and_takes_every_seed():
+    x0 = [0.0, 0.0, 30.0, 0.0, 0.0]
+    r = run_ros('test_params:body_sim_start', {'overrides': {
+        'seed': {'seed': 3000000000}, 'seed_max': {'seed': 2**32 - 1},
+        'V=0': {'initial_state': x0 + [0.0]}, 'V=25': {'initial_state': x0 + [25.0]},
+        'h=-1': {'initial_state': [0.0, 0.0, -1.0, 0.0, 0.0, 17.0]}}}, timeout=60)
+    assert isinstance(r['seed'], dict) and r['seed']['seed'] == 3000000000, r
+    assert isinstance(r['seed_max'], dict) and r['seed_max']['seed'] == 2**32 - 1, r
+    assert r['V=0'].startswith('sim_uav: invalid configuration: initial_state: no trim '), r
+    assert 'initial_state: V = 25 m/s is outside' in r['V=25'] and '[0, 20]' in r['V=25'], r
+    assert 'initial_state: h = -1 m is outside' in r['h=-1'], r

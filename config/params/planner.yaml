@@ -17,8 +17,8 @@
     # OCP case of spec Table 3: 0 min tf, 1 open-loop sensitivity, 2 closed-loop (feedback), 3
     #   predicted feedback (integer; [0, 3])
     case: 3
-    # number N of collocation intervals (integer; [10, 2000]; default: ocp.nodes of the
-    #   problem)
+    # number N of collocation intervals (>= ocp.gain_hold of the problem) (integer; [10, 2000];
+    #   default: ocp.nodes of the problem)
     nodes: 100
     # transcription (string; trapezoidal | hermite-simpson; default: ocp.method of the problem)
     method: trapezoidal
@@ -35,7 +35,7 @@
     #   formulation's: flight.final_time_upper (flight) or final_time.upper (article) of the
     #   problem (range from its lower bound))
     final_time_upper: 12.0
-    # IPOPT iteration limit (integer; [1, 100000]; default: ocp.solver.max_iter of the problem
+    # IPOPT iteration limit (integer; [1, 2147483647]; default: solver.max_iter of the problem
     #   or 3000)
     max_iter: 3000
     # time [s, ROS clock] of t = 0 of the plan; < 0: the time of the first publication +

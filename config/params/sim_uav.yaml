@@ -21,7 +21,7 @@
     # measurement noise std per state ['x', 'y', 'h', 'chi', 'gamma', 'V'] (SI units), or one
     #   value for all; [0.0] = noise-free (double[]; read-only; 1 or 6 finite values >= 0)
     noise_std: [0.0]
-    # seed of the measurement noise (integer; read-only; [0, 2147483647])
+    # seed of the measurement noise (integer; read-only; [0, 4294967295])
     seed: 0
     # simulated time at start [s] (> 0) (double; read-only; [1e-09, 1e+09])
     initial_time: 1.0
@@ -29,7 +29,8 @@
     #   reference_start)
     hold_until: none
     # initial state ['x', 'y', 'h', 'chi', 'gamma', 'V'] (SI units, radians) (double[];
-    #   read-only; 6 finite values; default: the problem's initial values)
+    #   read-only; 6 finite values within the states' bounds; default: the problem's initial
+    #   values)
     initial_state: [0.0, 0.0, 30.0, 0.0, 0.0, 17.0]
     # what flies: the point mass or a 6-DOF JSBSim aircraft (string; read-only; point_mass |
     #   jsbsim)

@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 from robust_traj_ros.core import atomic
-from robust_traj_ros.core.checks import ConfigError, check_int, check_number
+from robust_traj_ros.core.checks import MAX_SEED, ConfigError, check_int, check_number
 from robust_traj_ros.core.jsonio import json_safe
 from robust_traj_ros.core.ocp.settings import METHODS
 from robust_traj_ros.core.ocp.solve import SolveError, flush_c_stdio
@@ -51,8 +51,8 @@ EXIT_ON_SIGNAL = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINAT
 #: the largest N the command line accepts (--nodes): the shipped problem has 100; the
 #: NLP's size and IPOPT's memory grow linearly, its time faster
 MAX_NODES = 2000
-#: the largest seed (numpy's SeedSequence takes any integer >= 0; this is 2**32 - 1)
-MAX_SEED = 2**32 - 1
+# the largest seed: MAX_SEED (robust_traj_ros.core.checks, 2**32 - 1), the range of the
+# sim_uav node's seed as well
 #: the exit codes every command has (the --help epilogue), and its own before them
 EXIT_CODES_TEXT = ("exit codes: 0 success, 2 configuration error (names the field and its "
                    "range), {own}130 / 143 interrupted by SIGINT / SIGTERM")

@@ -19,6 +19,11 @@ import yaml
 class ConfigError(ValueError):
     """A configuration value is missing, mistyped or out of range."""
 
+
+#: the largest noise seed anywhere (command line, campaign spec, problem file, the sim_uav
+#: node): 2**32 - 1 (numpy's default_rng takes any integer >= 0)
+MAX_SEED = 2**32 - 1
+
 # ----------------------------------------------------------------- checkers
 def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
@@ -71,9 +76,14 @@ def load_yaml_file(path: os.PathLike | str, parse, what: str = "config file"):
     :class:`ConfigError` that names the file (and, from ``parse``, the field)."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"cannot read {what} {path}: {e.strerror}") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"cannot read {what} {path}: not a UTF-8 text file (byte "
+                          f"{e.start}: {e.reason})") from e
+    except ValueError as e:         # e.g. an embedded NUL in the path
+        raise ConfigError(f"cannot read {what} {path!r}: {e}") from e
     try:
         raw = yaml.safe_load(text)
     except yaml.YAMLError as e:

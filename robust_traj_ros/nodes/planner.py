@@ -24,7 +24,9 @@ Publications
   ``certificate_worst``, ``certificate_tolerance``) after a successful solve, WARN with
   the same values when the certificate failed (the plan's sensitivities are not those of
   the flown system, core/ocp/certificate.py), ERROR with IPOPT's status and iteration
-  count after a failed solve, and OK "solving" while a solve runs.
+  count after a failed solve (after a solve that raised outside IPOPT, e.g. while
+  building the NLP: status ``exception`` and the error), and OK "solving" while a solve
+  runs.
 
 A change of a solve parameter (``case``, ``nodes``, ``method``, ``sensitivity_weight``,
 ``gain_lower``, ``gain_upper``, ``final_time_upper``, ``max_iter``, ``formulation``)
@@ -47,7 +49,7 @@ Parameters (the table :func:`parameters`):
 * ``case`` (integer; default 3; [0, 3]): OCP case of spec Table 3: 0 min tf, 1 open-loop
   sensitivity, 2 closed-loop (feedback), 3 predicted feedback
 * ``nodes`` (integer; default ocp.nodes of the problem; [10, 2000]): number N of
-  collocation intervals
+  collocation intervals (>= ocp.gain_hold of the problem)
 * ``method`` (string; default ocp.method of the problem; trapezoidal | hermite-simpson):
   transcription
 * ``sensitivity_weight`` (double; default the config's weight of that pair; [0, 1e+12]):
@@ -60,8 +62,8 @@ Parameters (the table :func:`parameters`):
 * ``final_time_upper`` (double; default the formulation's: flight.final_time_upper
   (flight) or final_time.upper (article) of the problem (range from its lower bound);
   [1, 1e+09]): upper bound of the free final time tf [s]
-* ``max_iter`` (integer; default ocp.solver.max_iter of the problem or 3000; [1,
-  100000]): IPOPT iteration limit
+* ``max_iter`` (integer; default solver.max_iter of the problem or 3000; [1,
+  2147483647]): IPOPT iteration limit
 * ``start_time`` (double, read-only; default -1): time [s, ROS clock] of t = 0 of the
   plan; < 0: the time of the first publication + start_delay. Re-plans keep it.
 * ``min_subscribers`` (integer, read-only; default 0; [0, 1000]): the first publication
@@ -78,8 +80,13 @@ Parameters (the table :func:`parameters`):
 
 A failed solve publishes nothing on the reference: the last good plan stays latched
 (transient local) and in use. Parameters are checked by the table (ranges, choices) and
-by ``_validate`` (cross checks) both at start (the node refuses to start) and live (the
-``SetParametersResult`` carries the reason).
+by :func:`check_values` (cross checks: gain_lower <= gain_upper, final_time_upper >= the
+formulation's update_delay, nodes >= ocp.gain_hold, and the OCP settings of the request
+built as a solve builds them) both at start (the node refuses to start) and live (the
+``SetParametersResult`` carries the reason, naming the parameter). The defaults of
+``nodes`` and ``max_iter`` are the problem's ocp.nodes and solver.max_iter as they are,
+never clamped: a problem value outside the parameter's range is refused at start naming
+the problem's field (:func:`check_problem_defaults`), unless the parameter is given.
 """
 
 from __future__ import annotations
@@ -127,12 +134,37 @@ SOLVE_PARAMETERS = ("case", "nodes", "method", "sensitivity_weight", "gain_lower
 #: bounded case 2 updates, gain-rate limit, update delay, terminal weights);
 #: ``article``: the ``ocp`` section alone (the article's formulation).
 FORMULATIONS = ("flight", "article")
+#: the range of ``nodes`` (the NLP's size and IPOPT's memory grow linearly with N, its time
+#: faster); a problem whose ocp.nodes lies outside it is refused at start, naming ocp.nodes,
+#: unless ``nodes`` is given
 NODES_RANGE = (10, 2000)
-MAX_ITER_RANGE = (1, 100000)
+#: the range of ``max_iter``: at least one iteration, at most IPOPT's int; a problem whose
+#: solver.max_iter lies outside it is refused at start, naming solver.max_iter, unless
+#: ``max_iter`` is given
+MAX_ITER_RANGE = (1, 2**31 - 1)
+#: the field of the problem's OCP settings a ConfigError names -> the planner parameter
+#: that set it (the refusal of a parameter set names the parameter)
+_SETTING_PARAMETER = {
+    "ocp.nodes": "nodes", "ocp.gain_hold": "nodes", "ocp.method": "method",
+    "ocp.gain_bounds.lower": "gain_lower", "ocp.gain_bounds.upper": "gain_upper",
+    "final_time.upper": "final_time_upper", "final_time.guess": "final_time_upper",
+    "ocp.update_delay": "final_time_upper", "ocp.sensitivity_weights": "sensitivity_weight",
+}
+#: ``SolveError.status`` of a solve that raised outside IPOPT (building the NLP, a setting)
+EXCEPTION_STATUS = "exception"
 
 
 class PlannerConfigError(ConfigError):
     """Invalid planner parameters at start-up."""
+
+
+class SolveException(SolveError):
+    """A solve that raised outside IPOPT (building the NLP, an invalid setting): status
+    :data:`EXCEPTION_STATUS`, ``error`` the exception's type and text."""
+
+    def __init__(self, error: BaseException, solve_time_s: float):
+        self.error = f"{type(error).__name__}: {error}"
+        super().__init__(self.error, EXCEPTION_STATUS, -1, solve_time_s)
 
 
 @dataclass(frozen=True)
@@ -172,9 +204,8 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
               choices=FORMULATIONS),
         Param("case", 3, "OCP case of spec Table 3: 0 min tf, 1 open-loop sensitivity, "
               "2 closed-loop (feedback), 3 predicted feedback", range=(0, 3)),
-        Param("nodes", int(min(max(o.nodes, NODES_RANGE[0]), NODES_RANGE[1])),
-              "number N of collocation intervals", range=NODES_RANGE,
-              doc_default="ocp.nodes of the problem"),
+        Param("nodes", int(o.nodes), "number N of collocation intervals (>= ocp.gain_hold of "
+              "the problem)", range=NODES_RANGE, doc_default="ocp.nodes of the problem"),
         Param("method", o.method, "transcription", choices=METHODS,
               doc_default="ocp.method of the problem"),
         Param("sensitivity_weight", weight, f"w_i0 of cost (1) for (state sensitivity_state, "
@@ -190,8 +221,8 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
               doc_default="the formulation's: flight.final_time_upper (flight) or "
                           "final_time.upper (article) of the problem (range from its lower "
                           "bound)"),
-        Param("max_iter", int(o.solver.get("max_iter", 3000)), "IPOPT iteration limit",
-              range=MAX_ITER_RANGE, doc_default="ocp.solver.max_iter of the problem or 3000"),
+        Param("max_iter", _config_max_iter(problem), "IPOPT iteration limit",
+              range=MAX_ITER_RANGE, doc_default="solver.max_iter of the problem or 3000"),
         Param("start_time", -1.0, "time [s, ROS clock] of t = 0 of the plan; < 0: the time of "
               "the first publication + start_delay. Re-plans keep it.", read_only=True),
         Param("min_subscribers", 0, "the first publication waits until this many subscribers "
@@ -211,6 +242,83 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
 def _base_weights(problem: Problem) -> np.ndarray:
     m, o = problem.model, problem.ocp
     return np.zeros((m.nx, m.np)) if o.weights is None else np.asarray(o.weights, float)
+
+
+def _config_max_iter(problem: Problem) -> int:
+    """solver.max_iter of the problem (3000 if absent), as it is (never clamped)."""
+    return int(problem.ocp.solver.get("max_iter", 3000))
+
+
+def check_problem_defaults(problem: Problem, given=()) -> Optional[str]:
+    """Why the problem's values that are the defaults of ``nodes`` and ``max_iter``
+    (ocp.nodes, solver.max_iter) cannot be those parameters' values (outside
+    :data:`NODES_RANGE` / :data:`MAX_ITER_RANGE`), naming the problem's field; None if they
+    can. A parameter in ``given`` (set by the user) does not take its default and is not
+    checked here (its own value is checked by its range)."""
+    for name, field, value, (lo, hi) in (
+            ("nodes", "ocp.nodes", int(problem.ocp.nodes), NODES_RANGE),
+            ("max_iter", "solver.max_iter", _config_max_iter(problem), MAX_ITER_RANGE)):
+        if name not in given and not lo <= value <= hi:
+            return (f"{field}: {value} of the problem is outside the planner's range "
+                    f"[{lo}, {hi}] of {name} (the parameter it is the default of); set the "
+                    f"parameter {name} within it or change {field}")
+    return None
+
+
+def request_of(vals: dict, reason: str = "") -> SolveRequest:
+    """The solve request of parameter values (``vals``: at least :data:`SOLVE_PARAMETERS`)."""
+    return SolveRequest(int(vals["case"]), int(vals["nodes"]), str(vals["method"]),
+                        float(vals["sensitivity_weight"]), float(vals["gain_lower"]),
+                        float(vals["gain_upper"]), float(vals["final_time_upper"]),
+                        int(vals["max_iter"]), str(vals["formulation"]), reason)
+
+
+def solve_settings(problem: Problem, req: SolveRequest, sensitivity_state: str
+                   ) -> OCPSettings:
+    """The OCP settings of a solve request: the formulation's settings of the problem with
+    the request's values (``sensitivity_weight`` is w of (``sensitivity_state``, the first
+    uncertain parameter)). ConfigError (naming the settings' field) if they are invalid."""
+    w = _base_weights(problem).copy()
+    w[problem.model.state_names.index(sensitivity_state), 0] = req.sensitivity_weight
+    solver = dict(problem.ocp.solver)
+    solver["max_iter"] = req.max_iter
+    tf_guess = problem.ocp.tf_guess
+    if tf_guess is not None:
+        tf_guess = min(max(tf_guess, problem.ocp.tf_lower), req.final_time_upper)
+    base = problem.flight_ocp if req.formulation == "flight" else problem.ocp
+    return base.with_(nodes=req.nodes, method=req.method, weights=w,
+                      gain_lower=req.gain_lower, gain_upper=req.gain_upper,
+                      tf_upper=req.final_time_upper, tf_guess=tf_guess, solver=solver)
+
+
+def check_values(problem: Problem, vals: dict) -> Optional[str]:
+    """The planner's cross checks of a parameter set (``vals``: every parameter of the table,
+    a proposed change applied): None if valid, else the reason, naming the parameter. The
+    request's OCP settings are built, so a set that the solve would refuse is refused
+    here."""
+    if vals["gain_lower"] > vals["gain_upper"]:
+        return (f"gain_lower ({vals['gain_lower']}) must be <= gain_upper "
+                f"({vals['gain_upper']})")
+    flight = vals["formulation"] == "flight"
+    base = problem.flight_ocp if flight else problem.ocp
+    field = "flight.update_delay" if flight else "ocp.update_delay"
+    if vals["final_time_upper"] < base.update_delay:
+        return (f"final_time_upper: {vals['final_time_upper']} is below the "
+                f"{vals['formulation']} formulation's update_delay {base.update_delay} s "
+                f"({field} of the problem)")
+    if vals["nodes"] < base.gain_hold:
+        return (f"nodes: {vals['nodes']} is below ocp.gain_hold {base.gain_hold} of the "
+                f"problem (one gain is held over gain_hold intervals: nodes must be >= "
+                f"{base.gain_hold})")
+    try:
+        solve_settings(problem, request_of(vals), str(vals["sensitivity_state"]))
+    except ConfigError as e:
+        text = str(e)
+        name = _SETTING_PARAMETER.get(text.split(":", 1)[0])
+        if name is None:
+            return f"the solve parameters do not fit the problem: {text}"
+        return f"{name}: {vals[name]!r} does not fit the problem: {text}"
+    return None
 
 
 class PlannerNode(Node):
@@ -275,9 +383,14 @@ class PlannerNode(Node):
         cfg = declare_config_file(self)
         pb = problem if problem is not None else load_problem(cfg or None)
         self.problem = pb
-        p, _ = declare_parameters(self, parameters(pb), self._validate)
-        self._w_index = (pb.model.state_names.index(p["sensitivity_state"]), 0)
-        self._base_weights = _base_weights(pb)
+        # the parameters given (overrides, -p, --params-file), which do not take a default:
+        # rclpy keeps them in Node._parameter_overrides, which has no public accessor before
+        # a declaration (without it every parameter counts as not given, and a problem value
+        # outside the planner's range is refused even when the parameter is set)
+        why = check_problem_defaults(pb, set(getattr(self, "_parameter_overrides", {})))
+        if why:
+            raise ConfigError(why)
+        declare_parameters(self, parameters(pb), self._validate)
         return pb
 
     def _load_plan_file(self) -> Optional[Plan]:
@@ -299,16 +412,9 @@ class PlannerNode(Node):
         return vals
 
     def _validate(self, vals: dict) -> Optional[str]:
-        """Cross checks beyond the table's ranges and choices; None if valid, else the
-        reason."""
-        if vals["gain_lower"] > vals["gain_upper"]:
-            return (f"gain_lower ({vals['gain_lower']}) must be <= gain_upper "
-                    f"({vals['gain_upper']})")
-        delay = self.problem.flight.update_delay
-        if vals["formulation"] == "flight" and vals["final_time_upper"] < delay:
-            return (f"final_time_upper: {vals['final_time_upper']} is below the flight "
-                    f"formulation's update_delay {delay} s")
-        return None
+        """Cross checks beyond the table's ranges and choices (:func:`check_values`); None
+        if valid, else the reason."""
+        return check_values(self.problem, vals)
 
     def _after_set_parameters(self, params) -> None:
         changed = [p.name for p in params if p.name in SOLVE_PARAMETERS]
@@ -316,11 +422,7 @@ class PlannerNode(Node):
             self.request_solve("parameter change: " + ", ".join(changed), force=True)
 
     def solve_request(self, reason: str = "") -> SolveRequest:
-        v = self._values()
-        return SolveRequest(int(v["case"]), int(v["nodes"]), str(v["method"]),
-                            float(v["sensitivity_weight"]), float(v["gain_lower"]),
-                            float(v["gain_upper"]), float(v["final_time_upper"]),
-                            int(v["max_iter"]), str(v["formulation"]), reason)
+        return request_of(self._values(), reason)
 
     # ----------------------------------------------------------------- solve
     @property
@@ -354,18 +456,8 @@ class PlannerNode(Node):
         return response
 
     def _settings(self, req: SolveRequest) -> OCPSettings:
-        w = self._base_weights.copy()
-        w[self._w_index] = req.sensitivity_weight
-        solver = dict(self.problem.ocp.solver)
-        solver["max_iter"] = req.max_iter
-        tf_guess = self.problem.ocp.tf_guess
-        if tf_guess is not None:
-            tf_guess = min(max(tf_guess, self.problem.ocp.tf_lower), req.final_time_upper)
-        base = self.problem.flight_ocp if req.formulation == "flight" else self.problem.ocp
-        return base.with_(nodes=req.nodes, method=req.method, weights=w,
-                                      gain_lower=req.gain_lower, gain_upper=req.gain_upper,
-                                      tf_upper=req.final_time_upper, tf_guess=tf_guess,
-                                      solver=solver)
+        return solve_settings(self.problem, req,
+                              str(self.get_parameter("sensitivity_state").value))
 
     def _ocp(self, req: SolveRequest) -> RobustOCP:
         key = req.key()
@@ -397,8 +489,7 @@ class PlannerNode(Node):
             except SolveError as e:
                 outcome = e
             except Exception as e:  # noqa: BLE001 - reported, the node keeps running
-                outcome = SolveError(f"{type(e).__name__}: {e}", "exception", -1,
-                                     time.perf_counter() - t0)
+                outcome = SolveException(e, time.perf_counter() - t0)
                 self.get_logger().error("solver raised:\n" + traceback.format_exc())
             with self._lock:
                 self._results.append((req, outcome, time.perf_counter() - t0,
@@ -430,14 +521,24 @@ class PlannerNode(Node):
             self.failures += 1
             self.last_status = outcome.status
             self.last_error = outcome
-            self.get_logger().error(
-                f"case {req.case} solve failed ({req.reason}): IPOPT status {outcome.status}, "
-                f"{outcome.iterations} iterations, {wall:.2f} s; keeping the last good plan"
-                + ("" if self.plan is not None else " (none yet)"))
-            self._publish_diag(DiagnosticStatus.ERROR, f"solve failed: {outcome.status}", req, [
-                ("status", outcome.status), ("iterations", outcome.iterations),
-                ("solve_time_s", f"{wall:.3f}"),
-                ("reference", "last good plan kept" if self.plan is not None else "none")])
+            kept = "last good plan kept" if self.plan is not None else "none"
+            tail = ("; keeping the last good plan" + ("" if self.plan is not None
+                                                      else " (none yet)"))
+            if isinstance(outcome, SolveException):      # not IPOPT's: its error as it is
+                self.get_logger().error(
+                    f"case {req.case} solve failed ({req.reason}): {outcome.error}, "
+                    f"{wall:.2f} s{tail}")
+                self._publish_diag(DiagnosticStatus.ERROR, f"solve failed: {outcome.error}",
+                                   req, [("status", outcome.status), ("error", outcome.error),
+                                         ("solve_time_s", f"{wall:.3f}"), ("reference", kept)])
+            else:
+                self.get_logger().error(
+                    f"case {req.case} solve failed ({req.reason}): IPOPT status "
+                    f"{outcome.status}, {outcome.iterations} iterations, {wall:.2f} s{tail}")
+                self._publish_diag(DiagnosticStatus.ERROR, f"solve failed: {outcome.status}",
+                                   req, [("status", outcome.status),
+                                         ("iterations", outcome.iterations),
+                                         ("solve_time_s", f"{wall:.3f}"), ("reference", kept)])
         else:
             plan = outcome
             self.plan = plan

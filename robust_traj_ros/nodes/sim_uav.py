@@ -59,14 +59,15 @@ it):
 * ``noise_std`` (double[], read-only; default [0]; 1 or 6 finite values >= 0):
   measurement noise std per state ['x', 'y', 'h', 'chi', 'gamma', 'V'] (SI units), or
   one value for all; [0.0] = noise-free
-* ``seed`` (integer, read-only; default 0; [0, 2147483647]): seed of the measurement
+* ``seed`` (integer, read-only; default 0; [0, 4294967295]): seed of the measurement
   noise
 * ``initial_time`` (double, read-only; default 1; [1e-09, 1e+09]): simulated time at
   start [s] (> 0)
 * ``hold_until`` (string, read-only; default 'none'; none | control | reference_start):
   launch-rail hold of the initial state
 * ``initial_state`` (double[], read-only; default the problem's initial values; 6 finite
-  values): initial state ['x', 'y', 'h', 'chi', 'gamma', 'V'] (SI units, radians)
+  values within the states' bounds): initial state ['x', 'y', 'h', 'chi', 'gamma', 'V']
+  (SI units, radians)
 * ``vehicle`` (string, read-only; default 'point_mass'; point_mass | jsbsim): what
   flies: the point mass or a 6-DOF JSBSim aircraft
 * ``aircraft`` (string, read-only; default 'rtr_uav'): vehicle jsbsim: the aircraft (the
@@ -74,6 +75,10 @@ it):
 * ``state_qos`` (string, read-only; default 'reliable'; reliable | sensor_data): QoS
   profile of the published state: reliable (the simulated loop) or sensor_data (best
   effort, depth 5: a radio link); the same value for every node of a loop
+
+``initial_state`` is refused at start (naming the state and its bounds) unless every value
+lies within the problem's state bounds, and when no trim command exists at it (e.g. V = 0,
+where the model is singular).
 
 If the integration fails (non-finite state, stall V <= 0.1 m/s) the node logs the reason
 once and stops publishing the state; ``/clock`` keeps running.
@@ -93,7 +98,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 import robust_traj_ros.jsbsim  # noqa: F401  (registers the jsbsim vehicle)
-from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.checks import MAX_SEED, ConfigError
 from robust_traj_ros.core.model.trim import trim_control
 from robust_traj_ros.core.problem import Problem, load_problem
 from robust_traj_ros.core.sim.vehicles import vehicle_factory
@@ -149,6 +154,10 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
         x0 = [float(x) for x in v]
         if len(x0) != m.nx or not all(math.isfinite(x) for x in x0):
             return f"expected {m.nx} finite values {m.state_names}, got {x0}"
+        for s, x in zip(m.states, x0):
+            if not s.lower <= x <= s.upper:
+                return (f"{s.name} = {x:g} {s.unit} is outside the state's bounds "
+                        f"[{s.lower:g}, {s.upper:g}] {s.unit} of the problem")
         return None
 
     x0_default = [float(s.initial if s.initial is not None else min(max(0.0, s.lower), s.upper))
@@ -163,13 +172,14 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
         Param("noise_std", [0.0], f"measurement noise std per state {m.state_names} (SI "
               "units), or one value for all; [0.0] = noise-free", check=noise_ok,
               constraint=f"1 or {m.nx} finite values >= 0", read_only=True),
-        Param("seed", 0, "seed of the measurement noise", range=(0, 2**31 - 1), read_only=True),
+        Param("seed", 0, "seed of the measurement noise", range=(0, MAX_SEED), read_only=True),
         Param("initial_time", 1.0, "simulated time at start [s] (> 0)", range=(1e-9, 1e9),
               read_only=True),
         Param("hold_until", "none", "launch-rail hold of the initial state", choices=HOLD_MODES,
               read_only=True),
         Param("initial_state", x0_default, f"initial state {m.state_names} (SI units, "
-              "radians)", check=x0_ok, constraint=f"{m.nx} finite values", read_only=True,
+              "radians)", check=x0_ok,
+              constraint=f"{m.nx} finite values within the states' bounds", read_only=True,
               doc_default="the problem's initial values"),
         Param("vehicle", "point_mass", "what flies: the point mass or a 6-DOF JSBSim "
               "aircraft", choices=VEHICLES, read_only=True),
@@ -184,6 +194,20 @@ def _rates_ok(values: dict) -> Optional[str]:
         return (f"publish_rate_hz ({values['publish_rate_hz']}) must be <= rate_hz "
                 f"({values['rate_hz']})")
     return None
+
+
+def _trim(model, x0, p_true) -> np.ndarray:
+    """The trim command at ``x0`` (:func:`trim_control`); ConfigError naming
+    ``initial_state`` if there is none (e.g. at V = 0, where the model is singular)."""
+    try:
+        u = trim_control(model, x0, p_true)
+    except Exception as e:  # noqa: BLE001 - scipy's and CasADi's errors, reported by name
+        raise ConfigError(f"initial_state: no trim control at {list(map(float, x0))} "
+                          f"{model.state_names}: {e}") from e
+    if not np.all(np.isfinite(u)):
+        raise ConfigError(f"initial_state: no finite trim control at "
+                          f"{list(map(float, x0))} {model.state_names}")
+    return u
 
 
 class SimUavNode(Node):
@@ -222,7 +246,7 @@ class SimUavNode(Node):
                             seed=int(g["seed"]), t0=float(g["initial_time"]))
         self.hold_until = str(g["hold_until"])
         self.release_time: Optional[float] = None   # hold_until reference_start
-        self.trim = trim_control(m, self.vehicle.x0, p_true)
+        self.trim = _trim(m, self.vehicle.x0, p_true)
         self.u_cmd = self.trim.copy()
         self.controls_received = 0
         self.rejected_controls = 0
