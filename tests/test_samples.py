@@ -34,3 +34,18 @@ def test_samples_say_when_where_and_how():
         assert p['command'] == './robust-traj ' + ' '.join(c for c in cmd if c != '--json')
     fly = json.loads((REPO / 'docs' / 'samples' / 'fly.json').read_text())
     assert fly['hold']['within_targets'] and fly['hold']['duration_s'] >= 4.97
+
+
+def test_the_fly_summary_says_which_parameters_were_not_estimated():
+    """A parameter without an estimate reads 'no estimator' when there is none in the loop,
+    'not estimated: p0 used' when the estimator estimates others (np = 3: CD0 alone)."""
+    from robust_traj_ros.apps.fly import format_summary
+    s = json.loads((REPO / 'docs' / 'samples' / 'fly.json').read_text())
+    s.update(m_true=6.0, m_estimate=None, m_estimate_sigma=None)
+    text = format_summary(s)
+    assert '  m: true 6, estimate none (not estimated: p0 used)' in text
+    assert '  cd0: true 0.0195, estimate 0.0' in text
+    s.update(estimator_updates=None, cd0_estimate=None, cd0_estimate_sigma=None)
+    text = format_summary(s)
+    assert '  m: true 6, estimate none (no estimator)' in text
+    assert '  cd0: true 0.0195, estimate none (no estimator)' in text

@@ -8,7 +8,9 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   t = tf for each state with a final target: h, chi, gamma, V), ``final_state``;
 * per uncertain parameter p of the model (lower case: ``cd0`` for the shipped problem)
   ``<p>_true``, ``<p>_estimate`` and ``<p>_estimate_sigma``: the true value, the last
-  estimate and its standard deviation (None without an estimator);
+  estimate and its standard deviation (None without an estimator, and for a parameter
+  the estimator does not estimate: the drag EKF estimates CD0 alone, the controller holds
+  the others at p0);
 * ``mode`` (the law asked for) and ``watchdog_events`` (every controller mode change,
   ``t`` in plan time);
 * ``vehicle`` (``point_mass`` or ``jsbsim``: the simulator node's ``vehicle``) and
@@ -331,7 +333,8 @@ def format_summary(s: dict) -> str:
         est = s.get(f"{key}_estimate")
         lines.append(f"  {key}: true {s[f'{key}_true']:.5g}, estimate "
                      + (f"{est:.5g} +- {s[f'{key}_estimate_sigma']:.2g}" if est is not None
-                        else "none (no estimator)"))
+                        else "none (no estimator)" if s.get("estimator_updates") is None
+                        else "none (not estimated: p0 used)"))
     lines.append(f"  max |x - x_nom(t)| = {s['x_dev_max_m']:.3f} m")
     fe = s["final_error"]
     parts = []
