@@ -314,3 +314,24 @@ def test_planner_reports_a_failed_certificate_as_warn():
     assert d['values']['certificate'].startswith('FAIL')
     assert d['values']['certificate_worst'] == 'x/CD0'
     assert float(d['values']['certificate_tolerance']) == TOL
+
+
+def test_the_true_sensitivity_cost_is_the_same_in_either_weight_unit():
+    """One NLP written with its weights per unit of S^2 and again per unit of deviation
+    (``weight_units: deviation``, running and terminal weights divided by P's half width
+    squared): the same plan, the same certified sensitivity cost. (The certificate took the
+    terminal weights as written, not converted, and reported a cost ~6000x too large.)"""
+    pb = load_problem()
+    m = pb.model
+    hw = np.array([q.half_width for q in m.parameters])
+    w = pb.ocp.weights
+    wf = np.zeros_like(w)
+    wf[2, 0], wf[3, 0], wf[4, 0] = 1e-6, 1e-3, 1e-3
+    a = pb.ocp.with_(nodes=20, terminal_weights=wf)
+    b = pb.ocp.with_(nodes=20, weight_units='deviation', weights=w / hw ** 2,
+                     terminal_weights=wf / hw ** 2)
+    guess = RobustOCP(m, a, 0).solve()
+    pa, pb_ = RobustOCP(m, a, 1).solve(guess), RobustOCP(m, b, 1).solve(guess)
+    assert pb_.tf == pytest.approx(pa.tf, rel=1e-8)
+    ca_, cb = (p.certificate['sensitivity_cost_true'] for p in (pa, pb_))
+    assert cb == pytest.approx(ca_, rel=1e-6)

@@ -359,5 +359,6 @@ def make_plan(problem: RobustProblem, transcription: Transcription, vals: dict,
               **({"gain_regularization": reg} if reg else {})},
         stats=stats, **transcription.plan_data(problem, vals, K))
     st = problem.settings
-    plan.certificate = certify(plan, m, st.certificate, problem.weights, st.terminal_weights)
+    plan.certificate = certify(plan, m, st.certificate, problem.weights,
+                               problem.terminal_weights)     # both per unit of S^2
     return plan
