@@ -422,3 +422,24 @@ def test_pipelined_starts_the_next_build_before_handing_out_the_current():
         events.append(f'solve {i}')
     assert events == ['make 0', 'make 1', 'solve 0', 'make 2', 'solve 1', 'solve 2']
     assert list(pipelined([])) == []
+
+
+def test_a_later_start_wins_only_if_lower_by_the_tie_also_for_negative_costs(problem):
+    """The several-starts rule (docs/method.md): a later start replaces the best only if its
+    cost is lower by more than TIE of the best's magnitude. With a negative cost (a Mayer
+    term such as -h(tf)) a slightly higher later cost won before."""
+    from types import SimpleNamespace as NS
+
+    from robust_traj_ros.core.ocp.robust_ocp import TIE
+    o = RobustOCP(problem.model, problem.ocp.with_(nodes=5), 1)
+    for costs, kept in (({'guess': -10.0, 'slow_climb': -9.999995, 'continuation': -9.99999},
+                         'guess'),
+                        ({'guess': -10.0, 'slow_climb': -10.0 * (1 + 0.5 * TIE),
+                          'continuation': -10.1}, 'continuation'),
+                        ({'guess': 10.0, 'slow_climb': 10.0 * (1 - 0.5 * TIE),
+                          'continuation': 9.9}, 'continuation')):
+        o._solve_start = lambda name, g, c=costs: NS(
+            tf=1.0, cost={'total': c[name]},
+            stats=NS(status='ok', iterations=1, solve_time_s=0.0, start=None, starts=None))
+        p = o.solve_from_starts(('guess', 'slow_climb', 'continuation'), guess={})
+        assert p.stats.start == kept and p.cost['total'] == costs[kept], costs

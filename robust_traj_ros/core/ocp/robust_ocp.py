@@ -455,7 +455,10 @@ class RobustOCP:
             wall += plan.stats.solve_time_s
             tried[name] = {"tf": plan.tf, "cost": plan.cost["total"],
                            "status": plan.stats.status, "iterations": plan.stats.iterations}
-            if best is None or plan.cost["total"] < best[1].cost["total"] * (1 - TIE):
+            # lower by more than TIE of the best's magnitude (a Mayer term such as -h(tf)
+            # makes the cost negative, where best * (1 - TIE) would be above best)
+            if best is None or plan.cost["total"] < best[1].cost["total"] - TIE * abs(
+                    best[1].cost["total"]):
                 best = (name, plan, self._last)
         if best is None:
             raise first_error
