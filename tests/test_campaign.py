@@ -320,6 +320,29 @@ BAD_SPECS = [
         'nominal': 6.0, 'lower': 5.5, 'upper': 6.5}}}},
      "loop.estimator: the in-loop EKF estimates CD0 only"),
     ({'execution': {'batch_size': 0}}, 'execution.batch_size: 0 is outside the allowed range'),
+    # loop settings in the flight section: the loop takes them once, from loop.*
+    ({'sweep': {'points': {'flight.rate_hz': [10, 50]}}},
+     'sweep.points.flight.rate_hz: flight.rate_hz is not a plan option but a loop setting, '
+     'taken once for the whole campaign from loop.rate_hz'),
+    ({'sweep': {'points': {'flight.hold_compensation': [True, False]}}},
+     'sweep.points.flight.hold_compensation: flight.hold_compensation is not a plan option'),
+    ({'sweep': {'points': {'flight.estimate_weighting': ['none', 'shrink']}}},
+     'from loop.estimate_weighting'),
+    ({'sweep': {'points': {'flight': [{'rate_hz': 10}, {'rate_hz': 50}]}}},
+     'sweep.points.flight: flight.rate_hz is not a plan option but a loop setting'),
+    # the other flight options shape the plans of cases 2 and 3 (plan_options: flight) only
+    ({'cases': [0, 1], 'sweep': {'points': {'flight.gain_rate_limit': [0.5, 1.0]}}},
+     'sweep.points.flight.gain_rate_limit: the flight options shape only the plans of '
+     'cases 2 and 3 with plan_options: flight, but this campaign has cases [0, 1]'),
+    ({'plan_options': 'article', 'sweep': {'points': {'flight.gain_rate_limit': [0.5, 1.0]}}},
+     'and plan_options: article, so every sweep point would fly the same plans'),
+    # one grid point is the nominal: bounds would be ignored
+    ({'dispersions': {'m': {'dist': 'grid', 'points': 1, 'lower': 5.0, 'upper': 7.0}}},
+     'dispersions.m.points: 1 grid point is the nominal value 6, so lower/upper would be '
+     'ignored; for one fixed true value write values: [v]'),
+    ({'dispersions': {'CD0': {'dist': 'grid', 'points': 1, 'upper': 0.02}}},
+     'dispersions.CD0.points: 1 grid point is the nominal value 0.015, so upper would be'),
+    ({'name': 'a' * 256}, 'name: 256 bytes long; the name is the default output directory'),
     ({'report': {'ellipse': ['x', 'q']}}, "report.ellipse[1]: 'q' is not one of"),
     ({'fault_injection': {'marker_dir': '/tmp/x', 'batches': [{'batch': 99, 'action': 'exit'}]}},
      'fault_injection.batches[0].batch: 99 is outside the allowed range [0, 5]'),
@@ -331,6 +354,82 @@ def test_bad_specs_are_rejected_naming_field_and_reason(change, message):
     with pytest.raises(ConfigError) as e:
         spec_from_dict(spec_dict(**change))
     assert message in str(e.value)
+
+
+def test_accepted_neighbours_of_the_refused_specs():
+    """What the refusals above leave allowed: a flight option swept with case 3 flown, one
+    grid point without bounds (the nominal), the loop settings set by loop.*, a name of
+    255 bytes."""
+    spec = spec_from_dict(spec_dict(sweep={'points': {'flight.gain_rate_limit': [0.5, 1.0]}}))
+    assert len(spec.points) == 2
+    spec = spec_from_dict(spec_dict(dispersions={'m': {'dist': 'grid', 'points': 1}}))
+    assert spec.dispersions[0].values == (6.0,)
+    spec = spec_from_dict(spec_dict(loop={'rate_hz': 100, 'hold_compensation': False}))
+    assert spec.loop.rate_hz == 100 and not spec.loop.hold_compensation
+    assert spec_from_dict(spec_dict(name='a' * 255)).name == 'a' * 255
+
+
+def test_terminal_columns_cover_every_sweep_point(cluster, tmp_path):
+    """A sweep point that adds a final-state constraint (x.final = 150 m) gets its
+    terminal_x column and summary entry; the point without it has nulls there."""
+    from robust_traj_ros.campaign import run_campaign
+    spec = spec_from_dict(spec_dict(
+        name='terminal', cases=[0], dispersions={}, samples=1,
+        sweep={'points': {'states.x.final': ['free', 150]}},
+        loop={'simulator': 'ideal', 'saturation': False, 'rate_limits': False,
+              'rate_hz': None}))
+    summary = run_campaign(spec, tmp_path, scheduler=cluster, progress=False,
+                           log=lambda m: None)
+    assert summary['status'] == 'complete' and summary['runs']['ok'] == 2
+    table = pq.read_table(tmp_path / 'results.parquet')
+    assert [c for c in table.column_names if c.startswith('terminal_')] == [
+        'terminal_x', 'terminal_h', 'terminal_chi', 'terminal_gamma', 'terminal_V']
+    tx = table.column('terminal_x').to_pylist()
+    assert tx[0] is None and isinstance(tx[1], float) and abs(tx[1]) < 5.0
+    free, fixed = summary['groups']
+    assert free['terminal_error']['x']['mean'] is None
+    assert fixed['terminal_error']['x']['mean'] == pytest.approx(tx[1])
+    assert fixed['terminal_error']['h']['mean'] is not None
+
+
+def test_cli_out_that_cannot_be_created_is_a_configuration_error(tmp_path, capsys):
+    """An --out whose name the file system refuses (a component > 255 bytes) exits with 2
+    naming --out, before any cluster is started; nothing is left behind."""
+    import argparse
+
+    from robust_traj_ros.apps import campaign
+    ap = argparse.ArgumentParser()
+    campaign.register(ap.add_subparsers(dest='command'))
+    spec_file = tmp_path / 'spec.yaml'
+    spec_file.write_text(json.dumps(spec_dict()))
+    for out in (tmp_path / ('b' * 300), tmp_path / 'new' / ('b' * 300) / 'deeper'):
+        args = ap.parse_args(['campaign', str(spec_file), '--out', str(out), '--json'])
+        assert args.func(args) == 2
+        cap = capsys.readouterr()
+        assert cap.out == ''
+        assert 'configuration error: --out:' in cap.err
+        assert 'File name too long' in cap.err or 'longer than the 255 bytes' in cap.err
+        assert '--resume' not in cap.err and 'Traceback' not in cap.err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['spec.yaml']
+
+
+def test_store_lock_turns_os_errors_on_out_into_configuration_errors(tmp_path, monkeypatch):
+    """mkdir of --out failing after the checks passed (read-only file system, ...) is a
+    ConfigError naming --out, not a crash of the campaign."""
+    import errno
+    import pathlib
+
+    from robust_traj_ros.campaign.store import Store
+
+    def refuse(self, *a, **k):
+        raise OSError(errno.EROFS, 'Read-only file system', str(self))
+
+    store = Store(tmp_path / 'out', spec_from_dict(spec_dict()))
+    monkeypatch.setattr(pathlib.Path, 'mkdir', refuse)
+    with pytest.raises(ConfigError, match=r"--out: .*out' cannot be used as the output "
+                                          r"directory: Read-only file system"):
+        store.lock()
+    assert store._lock_fh is None
 
 
 def test_cli_rejects_bad_spec_file_with_exit_code_2(tmp_path, capsys):

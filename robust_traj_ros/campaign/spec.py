@@ -65,6 +65,11 @@ SWEEPABLE_SECTIONS = ("constants", "uncertain", "states", "controls", "final_tim
 _POSITIVE = ("m", "g", "rho", "Tmax", "S")
 #: result columns that depend on where and when a run was executed, not on what was run
 VOLATILE_COLUMNS = ("worker", "hostname", "pid", "sim_time_s", "sim_cpu_s", "solve_time_s")
+#: ``flight`` fields that set how the loop is flown, not the plan: the loop takes them once
+#: for the whole campaign (``loop.<field>``, default the problem file's ``flight.<field>``)
+LOOP_FLIGHT_FIELDS = ("rate_hz", "hold_compensation", "estimate_weighting")
+#: the campaign name is the default output directory: at most this many bytes (NAME_MAX)
+MAX_NAME_BYTES = 255
 MAX_POINTS = 100_000
 MAX_RUNS = 100_000_000
 
@@ -253,6 +258,11 @@ def _parse_dispersion(name: str, d, base: Problem) -> Dispersion:
                 raise ConfigError(f"{path}: a grid needs values: [...] or points: n "
                                   f"(with lower/upper, default P)")
             if n == 1:
+                given = [k for k in ("lower", "upper") if k in d]
+                if given:
+                    raise ConfigError(f"{path}.points: 1 grid point is the nominal value "
+                                      f"{nominal:g}, so {'/'.join(given)} would be ignored; "
+                                      f"for one fixed true value write values: [v]")
                 values = (nominal,)
             else:
                 lo, hi = bounds(why_no_P)
@@ -640,6 +650,35 @@ def _resolve_config(name: str, spec_dir: Optional[Path]) -> Path:
         raise ConfigError(f"problem.config: {e}") from e
 
 
+def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str) -> None:
+    """A sweep of the problem file's ``flight`` section must change what is flown.
+
+    ``flight.rate_hz``, ``hold_compensation`` and ``estimate_weighting`` are loop settings:
+    the loop takes them once, from ``loop.*`` (default: the base problem's ``flight``), so a
+    sweep of them would give points that differ in their label only. The other ``flight``
+    options shape the plans of cases 2 and 3 with ``plan_options: flight`` only."""
+    keys = path.split(".")
+    if keys[0] != "flight":
+        return
+    if len(keys) >= 2:
+        loop_keys = [keys[1]] if keys[1] in LOOP_FLIGHT_FIELDS else []
+    else:       # the whole section, one mapping per point
+        loop_keys = sorted({k for v in values if isinstance(v, Mapping) for k in v
+                            if k in LOOP_FLIGHT_FIELDS})
+    if loop_keys:
+        f = loop_keys[0]
+        raise ConfigError(
+            f"sweep.points.{path}: flight.{f} is not a plan option but a loop setting, "
+            f"taken once for the whole campaign from loop.{f} (default: the problem file's "
+            f"flight.{f}), so every sweep point would fly the same loop; set loop.{f} (or "
+            f"problem.overrides) and run one campaign per value")
+    if plan_options != "flight" or not set(cases) & {2, 3}:
+        raise ConfigError(
+            f"sweep.points.{path}: the flight options shape only the plans of cases 2 and 3 "
+            f"with plan_options: flight, but this campaign has cases {list(cases)} and "
+            f"plan_options: {plan_options}, so every sweep point would fly the same plans")
+
+
 def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
     """Validate a campaign mapping (see the module doc) and build the :class:`CampaignSpec`."""
     raw = _mapping("<root>", raw)
@@ -650,6 +689,10 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
     name = _string("name", raw.get("name", "campaign"))
     if any(c in name for c in "/\\\0") or name.startswith("."):
         raise ConfigError(f"name: {name!r} must be usable as a directory name")
+    if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        raise ConfigError(f"name: {len(name.encode('utf-8', 'surrogateescape'))} bytes long; "
+                          f"the name is the default output directory out/campaign/<name> "
+                          f"and must be at most {MAX_NAME_BYTES} bytes")
     desc = raw.get("description", "")
     if not isinstance(desc, str):
         raise ConfigError(f"description: expected a string, got {desc!r}")
@@ -715,6 +758,8 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
                 raise ConfigError(f"sweep.points.{k}: duplicate values in {vals}")
             lists.append((k, vals))
         sweep_paths = tuple(k for k, _ in lists)
+        for k, vals in lists:
+            _check_flight_sweep(k, vals, cases, plan_options)
         if sweep_mode == "zip":
             n = {len(v) for _, v in lists}
             if len(n) != 1:

@@ -67,6 +67,17 @@ def _numeric_sweep(spec: CampaignSpec, path: str) -> bool:
                for p in spec.points)
 
 
+def terminal_states(spec: CampaignSpec) -> list[str]:
+    """The states with a required final value in at least one sweep point (a sweep may add
+    or remove one), in the model's order: the ``terminal_<s>`` columns, null in the rows of
+    the points without it."""
+    constrained = set()
+    for p in spec.points:
+        constrained |= {st.name for st in problem_of(p.raw_json).model.states
+                        if st.final is not None}
+    return [n for n in spec.state_names if n in constrained]
+
+
 def result_schema(spec: CampaignSpec) -> pa.Schema:
     """The columns of the result table (one row per run)."""
     f64, i64, i32, s, b = pa.float64(), pa.int64(), pa.int32(), pa.string(), pa.bool_()
@@ -85,7 +96,7 @@ def result_schema(spec: CampaignSpec) -> pa.Schema:
                ("x_dev_vs_original_m", f64), ("estimate_error_pct", f64),
                ("control_bound_excess", f64), ("control_rate_excess", f64), ("t_end", f64)]
     model = problem_of(spec.points[0].raw_json).model
-    fields += [(f"terminal_{st.name}", f64) for st in model.states if st.final is not None]
+    fields += [(f"terminal_{n}", f64) for n in terminal_states(spec)]
     fields += [(f"final_{n}", f64) for n in model.state_names]
     fields += [(f"final_dev_{n}", f64) for n in model.state_names]
     fields += [(f"sat_{c}_s", f64) for c in model.control_names] + [("sat_max_s", f64)]
@@ -100,18 +111,39 @@ def _atomic_write_text(path: Path, text: str) -> None:
     atomic.write_text(path, text)
 
 
+def _out_error(out: Path, e: OSError) -> ConfigError:
+    """An OSError on ``--out`` itself (a name too long, no permission, ...) as the
+    configuration error it is."""
+    why = e.strerror or type(e).__name__
+    return ConfigError(f"--out: {str(out)!r} cannot be used as the output directory: {why}"
+                       f"{f' (errno {e.errno})' if e.errno else ''}; choose another --out")
+
+
 def check_out_dir(out: Path) -> None:
     """``--out`` must be a writable directory, or creatable: ConfigError otherwise."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out: {str(out)!r} is not a directory")
-    anc = out
-    while not anc.exists() and anc != anc.parent:
-        anc = anc.parent
-    if not anc.is_dir():
-        raise ConfigError(f"--out: {str(out)!r} cannot be created: {str(anc)!r} is not a "
-                          f"directory")
+    try:
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out: {str(out)!r} is not a directory")
+        anc = out
+        while not anc.exists() and anc != anc.parent:
+            anc = anc.parent
+        if not anc.is_dir():
+            raise ConfigError(f"--out: {str(out)!r} cannot be created: {str(anc)!r} is not a "
+                              f"directory")
+    except OSError as e:            # e.g. ENAMETOOLONG from stat()
+        raise _out_error(out, e) from e
     if not os.access(anc, os.W_OK | os.X_OK):
         raise ConfigError(f"--out: {str(anc)!r} is not writable")
+    try:
+        name_max = os.pathconf(anc, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in out.relative_to(anc).parts if out != anc else ():
+        if len(os.fsencode(part)) > name_max:     # before mkdir creates the parents
+            raise ConfigError(f"--out: {str(out)!r} cannot be created: the name {part[:20]!r}"
+                              f"... is {len(os.fsencode(part))} bytes, longer than the "
+                              f"{name_max} bytes the file system allows; choose another "
+                              f"--out")
 
 
 class Store:
@@ -135,11 +167,16 @@ class Store:
     def lock(self) -> None:
         """Take ``OUT/.lock`` (creating ``OUT``): ConfigError if another campaign holds it."""
         check_out_dir(self.out)
-        if not self.out.exists():
-            self.out.mkdir(parents=True)
-            self._created_out = True
-        path = self.out / LOCK_NAME
-        fh = open(path, "a+")
+        try:
+            if not self.out.exists():
+                self.out.mkdir(parents=True)
+                self._created_out = True
+            fh = open(self.out / LOCK_NAME, "a+")
+        except OSError as e:        # e.g. ENAMETOOLONG, EACCES, EROFS
+            if self._created_out:
+                with contextlib.suppress(OSError):
+                    self.out.rmdir()
+            raise _out_error(self.out, e) from e
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
