@@ -443,3 +443,28 @@ def test_a_later_start_wins_only_if_lower_by_the_tie_also_for_negative_costs(pro
             stats=NS(status='ok', iterations=1, solve_time_s=0.0, start=None, starts=None))
         p = o.solve_from_starts(('guess', 'slow_climb', 'continuation'), guess={})
         assert p.stats.start == kept and p.cost['total'] == costs[kept], costs
+
+
+@pytest.mark.parametrize('case', [0, 3])
+def test_a_one_sided_rate_limit_is_imposed_on_its_side_alone(tmp_path, case):
+    """C_L's rate limited from above only (``rate: [-.inf, 0.1]``): the plans solve, the
+    upper limit holds between the nodes of the plan (case 3: with the worst-case updated
+    controls' rows beside). (Before, h * inf in the lower row stopped IPOPT at its first
+    evaluation: Invalid_Number_Detected.)"""
+    from pathlib import Path
+
+    from robust_traj_ros.core.problem import load_problem
+    text = (Path(__file__).resolve().parents[1] / 'config' / 'uav_climb.yaml').read_text()
+    assert 'rate: [-0.1, 0.1], scale: 1}' in text
+    path = tmp_path / 'one_sided.yaml'
+    path.write_text(text.replace('rate: [-0.1, 0.1], scale: 1}', 'rate: [-.inf, 0.1], scale: 1}',
+                                 1))
+    pb = load_problem(path)
+    assert pb.model.rate_lb[0] == -np.inf and pb.model.rate_ub[0] == 0.1
+    st = pb.ocp.with_(nodes=20)
+    plan = RobustOCP(pb.model, st, 0).solve()
+    if case:
+        plan = RobustOCP(pb.model, st, case).solve(plan)
+    rate = np.diff(plan.u[:, 0]) / np.diff(plan.t)
+    assert rate.max() <= 0.1 + 1e-6
+    assert plan.stats.status == 'Solve_Succeeded'

@@ -260,8 +260,14 @@ class NLPBuilder:
         if k is not None and self.F is not None and "rate_backoff_hi" in self.F.slices:
             hi = self._row("rate_backoff_hi", k, ridx.size)
             lo = self._row("rate_backoff_lo", k, ridx.size)
-        self.rows.add(dv - self.h * ca.DM(m.rate_ub[ridx]) + hi, -np.inf, 0, self.R.u[ridx])
-        self.rows.add(dv - self.h * ca.DM(m.rate_lb[ridx]) - lo, 0, np.inf, self.R.u[ridx])
+        # a one-sided limit (the other side infinite): that side's row stays, unbounded
+        # (h * inf in a row would be an Inf that stops IPOPT at its first evaluation)
+        r_ub, r_lb = m.rate_ub[ridx], m.rate_lb[ridx]
+        up, down = np.isfinite(r_ub), np.isfinite(r_lb)
+        self.rows.add(dv - self.h * ca.DM(np.where(up, r_ub, 0.0)) + hi, -np.inf,
+                      0 if up.all() else np.where(up, 0.0, np.inf), self.R.u[ridx])
+        self.rows.add(dv - self.h * ca.DM(np.where(down, r_lb, 0.0)) - lo,
+                      0 if down.all() else np.where(down, 0.0, -np.inf), np.inf, self.R.u[ridx])
 
     def gain_rate_limits(self, nodes: list[Point]) -> None:
         """|K_{k+1} - K_k| <= kdot_max h element-wise (real actuators cannot follow gains
