@@ -308,3 +308,49 @@ def test_the_fly_seed_limit_is_the_sim_nodes():
     for bad in (-1, common.MAX_SEED + 1):
         with pytest.raises(ConfigError, match=r'^--seed: '):
             fly.check_arguments(parse(['fly', '--seed', str(bad), '--out-dir', '']))
+
+
+def test_a_saved_plan_stores_the_settings_it_was_solved_with(tmp_path):
+    """``solve --out``'s stored config is the problem file with the effective --nodes and
+    --method (not the file's 100 trapezoidal), plus a ``solve`` entry; it still loads as
+    the problem file (fly --plan, the planner's plan_file) and fits the problem."""
+    from robust_traj_ros.core.ocp.plan_file import check_plan_for
+    from robust_traj_ros.core.problem import load_problem, problem_from_dict
+    out = tmp_path / 'p.npz'
+    r = run('solve', '--case', '0', '--nodes', '12', '--method', 'hermite-simpson', '--flight',
+            '--out', str(out), '--json')
+    assert r.returncode == 0, r.stderr
+    plan = Plan.load(out)
+    assert plan.N == 12 and plan.method == 'hermite-simpson'
+    cfg = plan.config
+    assert cfg['name'] == 'uav_climb'
+    assert cfg['ocp']['nodes'] == 12 and cfg['ocp']['method'] == 'hermite-simpson'
+    assert 'method_by_case' not in cfg['ocp']
+    assert cfg['solve'] == {'case': 0, 'formulation': 'flight', 'nodes': 12,
+                            'method': 'hermite-simpson',
+                            'overrides': {'nodes': 12, 'method': 'hermite-simpson'}}
+    again = problem_from_dict({k: v for k, v in cfg.items() if k != 'solve'})
+    assert again.flight_ocp.nodes == plan.N
+    assert again.flight_ocp.method_of(plan.case) == plan.method
+    pb = load_problem()
+    check_plan_for(plan, pb.model, pb.raw)
+
+
+def test_fly_hold_time_error_names_the_option():
+    """``fly --hold-time`` out of range: the error names the command-line option (not the
+    keyword argument behind it), before anything is started."""
+    r = run('fly', '--hold-time', '-1', '--out-dir', '', timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert '--hold-time: -1' in r.stderr and 'hold_time' not in r.stderr
+
+
+def test_sitl_true_cd0_error_names_the_option():
+    """``sitl --true-cd0`` is checked with the other options, naming the option."""
+    pytest.importorskip('pymavlink')
+    from robust_traj_ros.apps import sitl
+    parse = cli.build_parser(['sitl']).parse_args
+    for bad in ('-1', '0', '0.5', 'nan'):
+        with pytest.raises(ConfigError, match=r'^--true-cd0: .*outside the allowed range '
+                                              r'\(0, 0\.2\]'):
+            sitl.check_arguments(parse(['sitl', '--true-cd0', bad]))
+    sitl.check_arguments(parse(['sitl', '--true-cd0', '0.02']))

@@ -286,3 +286,51 @@ def test_vehicle_drops_into_the_flown_loop_with_the_ekf(model):
     assert np.max(np.abs(dev[:, 0])) < 1.0 and abs(dev[-1, 2]) < 1.5
     used = r.p_est[np.isfinite(r.p_est[:, 0]), 0]
     assert abs(used[-1] - model.p_ub[0]) < 0.15 * model.p_ub[0]   # the EKF converges
+
+
+def test_fit_out_is_checked_before_the_fit(tmp_path, monkeypatch, capsys):
+    """``jsbsim fit --out``: a directory, or a file in a missing directory, is a
+    configuration error (exit 2) before the seconds of the fit, and no directory is made."""
+    from robust_traj_ros.apps.cli import main
+    from robust_traj_ros.jsbsim import fit as fit_module
+
+    def no_fit(*a, **k):
+        raise AssertionError('the fit ran before --out was checked')
+    monkeypatch.setattr(fit_module, 'fit_aircraft', no_fit)
+    assert main(['jsbsim', 'fit', '--out', str(tmp_path)]) == 2
+    assert '--out: ' in capsys.readouterr().err
+    missing = tmp_path / 'no' / 'such' / 'x.yaml'
+    assert main(['jsbsim', 'fit', '--out', str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert '--out: ' in err and 'does not exist' in err
+    assert not (tmp_path / 'no').exists()
+
+
+def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, monkeypatch):
+    from robust_traj_ros.core import atomic
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.core.problem import load_problem
+    from robust_traj_ros.jsbsim import fit as fit_module
+    fit = fit_module.fit_aircraft('rtr_uav', speeds=(15.0, 19.0), gammas_deg=(0.0, 20.0))
+    out = tmp_path / 'fitted.yaml'
+    out.write_text('previous\n')
+    written = []
+    real = atomic.write_text
+    monkeypatch.setattr(atomic, 'write_text', lambda p, text, **k: written.append(p) or
+                        real(p, text, **k))
+    fit_module.write_problem(fit, out)
+    assert written == [out] and load_problem(out).model.constants['CD0'] == pytest.approx(
+        fit.CD0, rel=1e-5)
+    assert not atomic.temp_files_in(tmp_path)
+    # a fitted problem that does not validate is not written: the old file stays
+    good = out.read_text()
+    bad = fit_module.problem_dict(fit, 'uav_climb.yaml')
+    bad['ocp'] = {'nodes': -1}
+    monkeypatch.setattr(fit_module, 'problem_dict', lambda *a: bad)
+    with pytest.raises(ConfigError, match='not written.*ocp.nodes'):
+        fit_module.write_problem(fit, out)
+    assert out.read_text() == good and not atomic.temp_files_in(tmp_path)
+    monkeypatch.undo()
+    # the directory must exist (the command line checks --out before the fit)
+    with pytest.raises(FileNotFoundError):
+        fit_module.write_problem(fit, tmp_path / 'missing' / 'f.yaml')

@@ -1,5 +1,6 @@
 """Plan object: interpolation consistent with the transcription, save/load, bad files."""
 
+import dataclasses
 import json
 import zipfile
 
@@ -107,3 +108,54 @@ def test_one_time_interpolants_equal_the_array_path_bit_for_bit(method):
         for i, t in enumerate(ts):
             assert np.array_equal(f(float(t)), vec[i]), (f.__name__, t)
             assert np.array_equal(f(np.float64(t)), vec[i]), (f.__name__, t)
+
+
+@pytest.fixture(scope='module')
+def small_plan():
+    """A case-0 plan on 10 nodes (cheap)."""
+    pb = load_problem()
+    return RobustOCP(pb.model, pb.flight_ocp.with_(nodes=10), 0).solve()
+
+
+def test_npy_file_is_refused_as_a_plan(tmp_path, small_plan):
+    """A .npy file (np.load gives one bare array, no archive) is a PlanFileError, for a
+    numeric and a text array alike."""
+    for name, arr in (('arr.npy', small_plan.x), ('txt.npy', np.array('meta'))):
+        np.save(tmp_path / name, arr)
+        with pytest.raises(PlanFileError, match=r'not a plan archive \(\.npz\)'):
+            Plan.load(tmp_path / name)
+    # also under a .npz name (np.load goes by the content, not the suffix)
+    (tmp_path / 'arr_as.npz').write_bytes((tmp_path / 'arr.npy').read_bytes())
+    with pytest.raises(PlanFileError, match='not a plan archive'):
+        Plan.load(tmp_path / 'arr_as.npz')
+    # the loader of fly --plan and of the planner's plan_file: a configuration error
+    from robust_traj_ros.core.checks import ConfigError
+    from robust_traj_ros.core.ocp.plan_file import load_plan_for
+    pb = load_problem()
+    with pytest.raises(ConfigError, match='plan file: .*not a plan archive'):
+        load_plan_for(tmp_path / 'arr.npy', pb.model, pb.raw)
+
+
+def _rewrite(src, dst, **arrays):
+    with np.load(src) as d:
+        out = {k: d[k] for k in d.files}
+    out.update(arrays)
+    np.savez(dst, **out)
+    return dst
+
+
+def test_time_grid_must_be_one_dimensional_and_start_at_zero(tmp_path, small_plan):
+    path = small_plan.save(tmp_path / 'p.npz')
+    t = small_plan.t
+    with pytest.raises(PlanFileError, match=r"'t' must start at 0.*t\[0\] = 5\.0"):
+        Plan.load(_rewrite(path, tmp_path / 'shift.npz', t=t + 5.0))
+    with pytest.raises(PlanFileError, match="'t' must start at 0"):
+        Plan.load(_rewrite(path, tmp_path / 'neg.npz', t=t - t[-1] - 1.0))
+    with pytest.raises(PlanFileError, match=r"'t' has shape \(11, 1\), expected a 1-D"):
+        Plan.load(_rewrite(path, tmp_path / 't2d.npz', t=t[:, None]))
+    # rounding at the start is tolerated (relative to tf)
+    back = Plan.load(_rewrite(path, tmp_path / 'eps.npz', t=t + 1e-14 * t[-1]))
+    assert back.t[0] > 0
+    # the check of an in-memory plan (the controller's, a message's) is the same
+    with pytest.raises(PlanFileError, match="'t' must start at 0"):
+        dataclasses.replace(small_plan, t=t + 0.5).check()

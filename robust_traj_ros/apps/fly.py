@@ -433,6 +433,7 @@ def check_arguments(args) -> None:
     option and its allowed range (exit status 2)."""
     if args.true_cd0 is not None:
         check_positive("--true-cd0", args.true_cd0, MAX_TRUE_CD0)
+    check_number("--hold-time", args.hold_time, 0.0, 3600.0)   # fly()'s hold_time range
     check_seed("--seed", args.seed)
     for v in args.noise_std or ():
         check_number("--noise-std", v, 0.0, MAX_NOISE_STD)

@@ -2,9 +2,13 @@
 
 ``jsbsim fit --aircraft NAME [--out FILE]`` trims the aircraft over a grid of speeds and
 flight-path angles, fits the point mass (CD0, k, Tmax, C_L range) and writes a problem
-file (:mod:`robust_traj_ros.jsbsim.fit`). :func:`register` adds the subcommand to the
-command line's subparsers; :func:`run` runs the chosen tool. Exit codes: 0 success, 2 an
-unknown aircraft, a failed trim or invalid arguments.
+file (:mod:`robust_traj_ros.jsbsim.fit`), atomically (complete or absent). ``--out`` is
+checked before the fit: a file name in an existing, writable directory (a directory, or a
+missing parent directory, is a configuration error); only the default
+``out/jsbsim/<aircraft>.yaml`` has its directory created. :func:`register` adds the
+subcommand to the command line's subparsers; :func:`run` runs the chosen tool. Exit
+codes: 0 success, 2 an unknown aircraft, a failed trim or invalid arguments (``--out``
+included).
 """
 
 from __future__ import annotations
@@ -12,8 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
-from robust_traj_ros.apps.common import exit_codes, print_output, standalone
+from robust_traj_ros.apps.common import (
+    check_output_dir,
+    check_output_file,
+    exit_codes,
+    print_output,
+    standalone,
+)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -36,7 +47,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="aircraft name: the package's own (rtr_uav) or one of the jsbsim "
                         "wheel's (c172p, ...)")
     f.add_argument("--out", default=None, metavar="FILE",
-                   help="problem file to write (default: out/jsbsim/<aircraft>.yaml)")
+                   help="problem file to write, in an existing directory (default: "
+                        "out/jsbsim/<aircraft>.yaml, its directory created if missing)")
     f.add_argument("--template", default="uav_climb.yaml",
                    help="problem file whose states, controls and settings are kept")
     f.add_argument("--speeds", type=float, nargs="+", default=[14.0, 15.5, 17.0, 18.5, 20.0],
@@ -56,17 +68,33 @@ def run(args) -> int:
     return args.tool(args)
 
 
+def output_path(args) -> Path:
+    """The problem file ``fit`` writes, checked: ``--out`` must name a file (not a
+    directory) in an existing, writable directory; the default
+    ``out/jsbsim/<aircraft>.yaml`` is in a directory created if missing. ConfigError
+    (exit 2) otherwise."""
+    if args.out is not None:
+        return check_output_file("--out", args.out)
+    out = Path("out") / "jsbsim" / f"{args.aircraft}.yaml"
+    check_output_dir("--out", out.parent)
+    if out.parent.exists():
+        check_output_file("--out", out)
+    return out
+
+
 def cmd_fit(args) -> int:
     from robust_traj_ros.core.problem import find_config, load_problem  # noqa: PLC0415
     from robust_traj_ros.jsbsim.fdm import JSBSimError  # noqa: PLC0415 (needs jsbsim)
     from robust_traj_ros.jsbsim.fit import fit_aircraft, write_problem  # noqa: PLC0415
 
+    out = output_path(args)                     # before the fit (seconds), not after it
     try:
         rho = None if args.standard_atmosphere else \
             load_problem(find_config(args.template)).model.constants["rho"]
         fit = fit_aircraft(args.aircraft, speeds=args.speeds, gammas_deg=args.gammas, rho=rho)
-        out = write_problem(fit, args.out or f"out/jsbsim/{args.aircraft}.yaml",
-                            template=args.template)
+        if args.out is None:
+            out.parent.mkdir(parents=True, exist_ok=True)     # the default directory only
+        out = write_problem(fit, out, template=args.template)
     except JSBSimError as e:
         print(f"robust-traj jsbsim fit: {e}", file=sys.stderr)
         return 2

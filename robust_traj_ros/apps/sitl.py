@@ -108,6 +108,8 @@ def check_arguments(args) -> list:
         if why and not args.allow_remote:
             raise ConfigError(f'--connect: {why}; only loopback (127.0.0.0/8, ::1, localhost) '
                               'is accepted without --allow-remote')
+    if args.true_cd0 is not None:       # (0, 0.2]: the simulated vehicle's own range
+        check_positive('--true-cd0', args.true_cd0, 0.2)
     if args.duration is not None:
         check_positive('--duration', args.duration, MAX_DURATION_S)
     check_number('--speed', args.speed, 0.01, 100.0)

@@ -6,10 +6,14 @@ instance, in a thread of its own while the case-0 start solves), ``solve_time_s`
 (IPOPT), ``nodes``, ``method``, ``start``, ``starts``, ``certificate``, ``out``); progress
 on stderr. ``--out`` writes the plan (``.npz``,
 :meth:`~robust_traj_ros.core.ocp.plan.Plan.save`, atomically: complete or absent) with the
-problem file it was solved from; ``robust-traj fly --plan`` and the planner node's
-``plan_file`` fly it without solving. ``--flight`` solves the flight formulation (the
-problem's ``ocp`` with its ``flight`` options: the plans that ``fly`` and the planner
-solve); without it the article's (``ocp`` alone, as ``compare``). A failed certificate
+problem file it was solved from, as solved: its stored config (``Plan.config``) is that
+problem file with the effective ``ocp.nodes`` and, with ``--method``, ``ocp.method`` (and
+no ``ocp.method_by_case``), plus a ``solve`` entry (case, formulation, N, transcription,
+the command-line overrides), so it describes the plan and not only the file.
+``robust-traj fly --plan`` and the planner node's ``plan_file`` fly it without solving.
+``--flight`` solves the flight formulation (the problem's ``ocp`` with its ``flight``
+options: the plans that ``fly`` and the planner solve); without it the article's (``ocp``
+alone, as ``compare``). A failed certificate
 (:mod:`~robust_traj_ros.core.ocp.certificate`) is a warning on stderr that says what it
 means.
 """
@@ -17,6 +21,7 @@ means.
 from __future__ import annotations
 
 import argparse
+import copy
 
 from robust_traj_ros.apps.common import (
     Ticker,
@@ -53,6 +58,25 @@ def register(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def stored_config(problem, settings, args, formulation: str) -> dict:
+    """The ``config`` a plan of ``solve`` stores: the problem file with the settings the
+    plan was solved with (``ocp.nodes``; with ``--method``, ``ocp.method`` and no
+    ``ocp.method_by_case``), so that it describes the plan, and a ``solve`` entry: the
+    case, the formulation (``article`` or ``flight``), N, the transcription of the case and
+    the command-line overrides (``--nodes``, ``--method``; null when not given)."""
+    config = copy.deepcopy(problem.raw)
+    ocp = dict(config.get("ocp") or {})
+    ocp["nodes"] = settings.nodes
+    if args.method is not None:
+        ocp["method"] = args.method
+        ocp.pop("method_by_case", None)
+    config["ocp"] = ocp
+    config["solve"] = {"case": args.case, "formulation": formulation, "nodes": settings.nodes,
+                       "method": settings.method_of(args.case),
+                       "overrides": {"nodes": args.nodes, "method": args.method}}
+    return config
+
+
 def run(args) -> int:
     """``robust-traj solve``: 0 on success (2 configuration error, 3 solver failure)."""
     if args.out:
@@ -70,7 +94,7 @@ def run(args) -> int:
     with Ticker(say, f"case {args.case}: IPOPT{start}"):
         plan = ocp.solve()
     build = ocp.build_time_s
-    plan.config = problem.raw
+    plan.config = {**plan.config, **stored_config(problem, settings, args, formulation)}
     if args.out:
         plan.save(args.out)
         say(f"plan written to {args.out}")

@@ -34,7 +34,9 @@ from typing import Optional, Sequence
 import numpy as np
 import yaml
 
-from robust_traj_ros.core.problem import find_config, load_problem
+from robust_traj_ros.core import atomic
+from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.problem import find_config, problem_from_dict
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
 from robust_traj_ros.jsbsim.trim import set_state, set_throttle, spin_up, trim
 from robust_traj_ros.jsbsim.vehicle import LATITUDE_DEG, LONGITUDE_DEG
@@ -175,8 +177,10 @@ def problem_dict(fit: FitResult, template: str | Path = "uav_climb.yaml") -> dic
 
 def write_problem(fit: FitResult, out: str | Path, template: str | Path = "uav_climb.yaml"
                   ) -> Path:
-    """Write the fitted problem file (see the module docstring); it is loaded back once
-    to validate it."""
+    """Write the fitted problem file (see the module docstring), atomically
+    (:func:`robust_traj_ros.core.atomic.write_text`: complete or absent) into the existing
+    directory of ``out``; the text is validated as a problem file before it is written
+    (ConfigError, nothing written, if it is not one)."""
     raw = problem_dict(fit, template)
     out = Path(out)
     head = [f"# Point-mass problem fitted to the JSBSim aircraft {fit.aircraft!r}",
@@ -196,7 +200,10 @@ def write_problem(fit: FitResult, out: str | Path, template: str | Path = "uav_c
             f"# C_L max (alpha sweep) {fit.C_L_max:.4f}; mass {fit.mass:.4f} kg, "
             f"S {fit.S:.4f} m^2, effective g {fit.g:.4f} m/s^2 (not used: g is the "
             "template's).", ""]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(head) + yaml.safe_dump(raw, sort_keys=False))
-    load_problem(out)
+    text = "\n".join(head) + yaml.safe_dump(raw, sort_keys=False)
+    try:
+        problem_from_dict(yaml.safe_load(text), source=str(out))
+    except ConfigError as e:
+        raise ConfigError(f"{out}: the fitted problem is not valid, not written: {e}") from e
+    atomic.write_text(out, text)
     return out

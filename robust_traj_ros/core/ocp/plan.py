@@ -255,7 +255,14 @@ class Plan:
         """Read a plan written by :meth:`save`; raise :class:`PlanFileError` if unusable."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+            raise PlanFileError(f"{path}: not a readable plan file ({e})") from e
+        if not isinstance(data, np.lib.npyio.NpzFile):     # a .npy file: one bare array
+            raise PlanFileError(f"{path}: not a plan archive (.npz); the file holds a single "
+                                f"array of shape {getattr(data, 'shape', '?')}")
+        try:
+            with data:
                 contents = {k: data[k] for k in data.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             raise PlanFileError(f"{path}: not a readable plan file ({e})") from e
@@ -292,7 +299,11 @@ class Plan:
         return plan
 
     def check(self) -> None:
-        """Raise :class:`PlanFileError` if array shapes disagree with the names."""
+        """Raise :class:`PlanFileError` if array shapes disagree with the names, or the
+        time grid is not a 1-D, strictly increasing grid from t = 0."""
+        t = np.asarray(self.t)
+        if t.ndim != 1:
+            raise PlanFileError(f"plan field 't' has shape {t.shape}, expected a 1-D time grid")
         n1, nx, nu, npar = len(self.t), len(self.state_names), len(self.control_names), \
             len(self.parameter_names)
         expect = {"x": (n1, nx), "u": (n1, nu), "xdot": (n1, nx), "S": (n1, nx, npar),
@@ -320,6 +331,9 @@ class Plan:
             arr = getattr(self, key)
             if arr is not None and not np.all(np.isfinite(arr)):
                 raise PlanFileError(f"plan field {key!r} contains NaN or inf")
+        if abs(t[0]) > 1e-12 * max(1.0, abs(t[-1])):
+            raise PlanFileError(f"plan field 't' must start at 0 (times are relative to the "
+                                f"start of the plan), got t[0] = {float(t[0])!r}")
         if any(v is None for v in (self.p0, self.p_lb, self.p_ub)):
             return
         if np.any(self.p_lb >= self.p_ub) or np.any(self.p0 < self.p_lb) or \
