@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from robust_traj_ros.apps.soak import run_soak
@@ -19,7 +20,7 @@ from robust_traj_ros.apps.soak import run_soak
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--minutes', type=float, default=30.0, help='simulated minutes')
+    ap.add_argument('--minutes', type=float, default=30.0, help='simulated minutes (> 0)')
     ap.add_argument('--resolve-every', type=int, default=1,
                     help='re-solve the OCP every K manoeuvres (else re-send the last plan); '
                          '0: solve once')
@@ -27,6 +28,8 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--json', default=None)
     a = ap.parse_args(argv)
+    if not (math.isfinite(a.minutes) and a.minutes > 0):
+        ap.error(f'--minutes: {a.minutes:g} must be a finite number of minutes > 0')
     r = run_soak(a.minutes * 60.0, resolve_every=a.resolve_every, nodes=a.nodes, seed=a.seed,
                  progress=lambda s: print(s, file=sys.stderr, flush=True))
     print(r.table())
@@ -37,7 +40,8 @@ def main(argv=None) -> int:
                        'solve_wall_s': r.solve_wall_s, 'rss_start': r.rss_start,
                        'rss_warm': r.rss_warm, 'rss_end': r.rss_end,
                        'rss_trace': r.rss_trace, 'latency': r.latency(),
-                       'x_dev_max_m': max(r.x_dev), 'x_dev': r.x_dev, 'h_err': r.h_err,
+                       'x_dev_max_m': max(r.x_dev, default=None), 'x_dev': r.x_dev,
+                       'h_err': r.h_err,
                        'nonfinite': r.nonfinite, 'failures': r.failures}, fh, indent=1)
     ok = r.nonfinite == 0 and not r.failures
     return 0 if ok else 1

@@ -66,7 +66,7 @@ def test_injected_instance_flies_as_the_default_vehicle(model):
     plan = get_plan(3)
     st = LoopSettings(noise_std={'h': 0.05, 'V': 0.05})
     a = fly_loop(plan, model, [CD0_HI], st, seed=3)
-    sim = VehicleSim(model, [CD0_HI], plan.x[0] + 1.0, st.physics_dt, noise_std=st.noise_std,
+    sim = VehicleSim(model, [CD0_HI], plan.x[0] + 1.0, st.physics_step, noise_std=st.noise_std,
                      seed=3)
     b = fly_loop(plan, model, [CD0_HI], st, seed=3, vehicle=sim)
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)

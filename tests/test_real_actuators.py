@@ -245,3 +245,25 @@ def test_the_final_state_is_the_last_sample_of_the_plan(problem, flown):
     met = run_metrics(plan, problem, r)
     assert met['x_dev_final_m'] == pytest.approx(abs(dev[kf]))
     assert met['x_dev_max_m'] >= met['x_dev_final_m']
+
+
+def test_every_control_period_is_whole_physics_steps(problem, flown):
+    """The flown loop's RK4 step divides the control period: 2 ms at 50 Hz, 1/600 s at
+    200 Hz, 1 ms at 1 kHz; an explicit step that does not divide it is refused. (With a
+    fixed 2 ms, 200 Hz periods were flown as 4 ms and 1 kHz ones as none: the aircraft did
+    not move.) Flown at 50, 200 and 1000 Hz the case-3 climb ends alike."""
+    assert LoopSettings().physics_step == 0.002
+    assert LoopSettings(rate_hz=200).physics_step == pytest.approx(1 / 600, rel=1e-15)
+    assert LoopSettings(rate_hz=1000).physics_step == pytest.approx(1e-3, rel=1e-15)
+    assert LoopSettings(rate_hz=200, physics_dt=0.001).physics_step == 0.001
+    with pytest.raises(ConfigError, match=r'physics_dt: the control period 1/rate_hz = '
+                                          r'0.005 s is not a whole number of steps of 0.002'):
+        LoopSettings(rate_hz=200, physics_dt=0.002)
+    m, plan = problem.model, flown[3]
+    final = {}
+    for rate in (50, 200, 1000):
+        r = fly_loop(plan, m, m.p0, LoopSettings(rate_hz=rate, estimator=False, noise_std={}),
+                     seed=0)
+        final[rate] = r.x[r.final_index]
+    for rate in (200, 1000):
+        assert np.abs(final[rate] - final[50])[:3].max() < 0.5, final

@@ -14,11 +14,17 @@ x dev <= 0.32 m):
 * no non-finite command or state, no simulation failure, every manoeuvre within 0.5 m.
 """
 
+import subprocess
+import sys
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
+import pytest
 
-from robust_traj_ros.apps.soak import run_soak
+from robust_traj_ros.apps.soak import SoakResult, run_soak
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_soak_short():
@@ -50,3 +56,26 @@ def test_soak_python_heap_does_not_grow():
     finally:
         tracemalloc.stop()
     assert b - a < 2 * 2**20, f'Python heap grew by {(b - a) / 2**20:.2f} MiB'
+
+
+@pytest.mark.parametrize('duration', [0.0, -30.0, float('nan'), float('inf')])
+def test_soak_duration_must_be_positive(duration):
+    with pytest.raises(ValueError, match=r'^duration_s: .* > 0'):
+        run_soak(duration)
+
+
+def test_soak_benchmark_refuses_a_duration_that_is_not_positive():
+    """benchmarks/soak.py --minutes 0 (or < 0): a usage error naming the option (exit 2),
+    before anything is solved or flown."""
+    for minutes in ('0', '-1'):
+        r = subprocess.run([sys.executable, str(REPO / 'benchmarks' / 'soak.py'), '--minutes',
+                            minutes], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert '--minutes: ' in r.stderr and 'Traceback' not in r.stderr
+
+
+def test_soak_result_without_ticks_reports_instead_of_raising():
+    r = SoakResult(0.0, 1.0, 0, 0, 0.0, 1, 1, 1, np.zeros(0), 0.02)
+    assert r.latency() == {'median_ms': None, 'p99_ms': None, 'max_ms': None, 'ticks': 0,
+                           'deadline_misses': 0}
+    assert 'nan' in r.table() and '(0 ticks)' in r.table()

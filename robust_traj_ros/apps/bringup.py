@@ -63,6 +63,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 from robust_traj_ros.core.ocp.case import Case  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
+from robust_traj_ros.core.sim.vehicle import physics_steps  # noqa: E402
 from robust_traj_ros.nodes.controller import ControllerNode  # noqa: E402
 from robust_traj_ros.nodes.drag_estimator import DragEstimatorNode  # noqa: E402
 from robust_traj_ros.nodes.planner import PlannerNode  # noqa: E402
@@ -94,26 +95,21 @@ def _params(d: Optional[dict]) -> list:
     return [Parameter(k, value=v) for k, v in (d or {}).items()]
 
 
-#: the simulator's physics rate is the smallest whole multiple of the control rate at or
-#: above this [Hz] (500 Hz for the shipped 50 Hz: 10 RK4 steps per control period)
-PHYSICS_RATE_HZ = 500.0
-
-
 def loop_rates(control_rate_hz, physics_rate_hz: Optional[float] = None,
                field: str = "control_rate_hz") -> tuple[int, float]:
     """The lockstep loop's control and physics rates [Hz], checked. Every control period
     is a whole number of physics steps (the simulator advances whole steps; a period of
     1.67 steps would run its time 20 % ahead of the clock): the control rate is whole Hz
     (the controller's ``rate_hz``), and the physics rate a whole multiple of it, by default
-    the smallest at or above :data:`PHYSICS_RATE_HZ`. ``field`` names the control rate in
-    the errors."""
+    the smallest at or above 500 Hz (:func:`~robust_traj_ros.core.sim.vehicle.
+    physics_steps`, as the ROS-free loop). ``field`` names the control rate in the errors."""
     rate = float(control_rate_hz)
     if not (math.isfinite(rate) and rate >= 1.0 and rate == round(rate) and rate <= 1000.0):
         raise ValueError(f"{field}: the lockstep loop flies a whole number of Hz in "
                          f"[1, 1000], got {control_rate_hz!r}")
     rate = int(rate)
     if physics_rate_hz is None:
-        return rate, float(rate * max(1, math.ceil(PHYSICS_RATE_HZ / rate - 1e-9)))
+        return rate, float(rate * physics_steps(rate))
     physics = float(physics_rate_hz)
     steps = physics / rate if math.isfinite(physics) and physics > 0 else math.nan
     if not (steps >= 1.0 and abs(steps - round(steps)) <= 1e-9 * steps):

@@ -19,6 +19,7 @@ manoeuvre: max |x - x_plan|, terminal error; any non-finite command or state.
 from __future__ import annotations
 
 import math
+import numbers
 import resource
 import time
 from collections.abc import Callable
@@ -70,15 +71,22 @@ class SoakResult:
         return self.sim_s / self.wall_s
 
     def latency(self) -> dict:
+        """Tick wall-time statistics [ms]; None for each without a tick."""
         w = self.tick_wall
+        if w.size == 0:
+            return {'median_ms': None, 'p99_ms': None, 'max_ms': None, 'ticks': 0,
+                    'deadline_misses': 0}
         return {'median_ms': float(np.median(w) * 1e3),
                 'p99_ms': float(np.percentile(w, 99) * 1e3),
                 'max_ms': float(w.max() * 1e3), 'ticks': int(w.size),
                 'deadline_misses': int(np.sum(w > self.period))}
 
     def table(self) -> str:
-        lat = self.latency()
+        lat = {k: float('nan') if v is None else v for k, v in self.latency().items()}
         mb = 1 / 2**20
+        x_worst, x_median = ((max(self.x_dev), float(np.median(self.x_dev))) if self.x_dev
+                             else (float('nan'), float('nan')))
+        h_worst = max((abs(v) for v in self.h_err), default=float('nan'))
         rows = [
             ('simulated duration', f'{self.sim_s:.1f} s ({self.manoeuvres} manoeuvres)'),
             ('wall time', f'{self.wall_s:.1f} s (of which re-solves {self.solve_wall_s:.1f} s, '
@@ -91,9 +99,8 @@ class SoakResult:
             ('tick latency median / p99 / max', f'{lat["median_ms"]:.3f} / {lat["p99_ms"]:.3f} / '
                                                 f'{lat["max_ms"]:.2f} ms ({lat["ticks"]} ticks)'),
             ('deadline misses (tick wall > 20 ms)', f'{lat["deadline_misses"]}'),
-            ('max |x - x_plan| worst / median', f'{max(self.x_dev):.3f} / '
-                                                f'{float(np.median(self.x_dev)):.3f} m'),
-            ('|h(tf) error| worst', f'{max(abs(v) for v in self.h_err):.3f} m'),
+            ('max |x - x_plan| worst / median', f'{x_worst:.3f} / {x_median:.3f} m'),
+            ('|h(tf) error| worst', f'{h_worst:.3f} m'),
             ('non-finite ticks / failures', f'{self.nonfinite} / {len(self.failures)}'),
         ]
         w = max(len(a) for a, _ in rows)
@@ -103,7 +110,12 @@ class SoakResult:
 def run_soak(duration_s: float = 120.0, resolve_every: int = 1, nodes: int = 30,
              seed: int = 0, warmup_manoeuvres: int = 2,
              progress: Callable[[str], None] | None = None) -> SoakResult:
-
+    """Fly the manoeuvre back to back for ``duration_s`` simulated seconds (> 0: at least
+    one manoeuvre); ValueError naming the argument otherwise."""
+    if isinstance(duration_s, bool) or not isinstance(duration_s, numbers.Real) or not (
+            math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f'duration_s: {duration_s!r} must be a finite number of simulated '
+                         'seconds > 0')
     rss0 = rss_bytes()
     w_start = time.perf_counter()
     pb = load_problem()
@@ -138,7 +150,7 @@ def run_soak(duration_s: float = 120.0, resolve_every: int = 1, nodes: int = 30,
         ctl.reset()          # the vehicle is put back at x0: restart the rate limiter
         ekf.reset()
         cd0 = cd0s[k % len(cd0s)]
-        sim = VehicleSim(m, [cd0], flown.x[0], settings.physics_dt,
+        sim = VehicleSim(m, [cd0], flown.x[0], settings.physics_step,
                          noise_std=dict(settings.noise_std), seed=int(rng.integers(2**31)))
         n = int(math.ceil(flown.tf / T - 1e-9))
         est = var = None

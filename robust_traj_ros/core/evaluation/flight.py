@@ -37,7 +37,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
 from robust_traj_ros.core.ocp.solve import SolveError
-from robust_traj_ros.core.sim.vehicle import VehicleSim
+from robust_traj_ros.core.sim.vehicle import VehicleSim, physics_steps
 from robust_traj_ros.core.sim.vehicles import (  # noqa: F401 (the registry's names, here too)
     VehicleFactory,
     VehicleKind,
@@ -59,7 +59,9 @@ class LoopSettings:
     estimator: bool = True                 # EKF in the loop (else: the true parameter)
     estimate_weighting: str = "shrink"     # "shrink" | "none" (see TrackingController)
     noise_std: dict = field(default_factory=lambda: {"h": 0.05, "V": 0.05})
-    physics_dt: float = 0.002
+    #: the vehicle's RK4 step [s]; None: 1 / (rate_hz physics_steps(rate_hz)), 2 ms at
+    #: 50 Hz (:attr:`physics_step`). A control period must be a whole number of steps
+    physics_dt: Optional[float] = None
     extra_time: float = 0.0                # fly this long past tf (hold command)
     replan: bool = False                   # predicted law: re-plan the rest once the
     #                                        estimate has converged (other laws: ignored)
@@ -69,10 +71,26 @@ class LoopSettings:
     replan_margin: float = 0.0             # the zero-order solve's margin on the back-offs
 
     def __post_init__(self):
+        check_number("rate_hz", self.rate_hz, 1.0, 1000.0)
+        if self.physics_dt is not None:
+            check_number("physics_dt", self.physics_dt, 1e-5, 0.1)
+            steps = 1.0 / (self.rate_hz * self.physics_dt)
+            if not (steps >= 1.0 - 1e-9 and abs(steps - round(steps)) <= 1e-9 * steps):
+                raise ConfigError(f"physics_dt: the control period 1/rate_hz = "
+                                  f"{1 / self.rate_hz:g} s is not a whole number of steps "
+                                  f"of {self.physics_dt:g} s")
         if self.replan_method not in REPLAN_METHODS:
             raise ConfigError(f"replan_method: {self.replan_method!r} is not one of "
                               f"{list(REPLAN_METHODS)}")
         check_number("replan_margin", self.replan_margin, 0.0, 0.1)
+
+    @property
+    def physics_step(self) -> float:
+        """The vehicle's RK4 step [s]: ``physics_dt``, else whole steps per control period
+        at or above 500 Hz (:func:`~robust_traj_ros.core.sim.vehicle.physics_steps`)."""
+        if self.physics_dt is not None:
+            return float(self.physics_dt)
+        return 1.0 / (self.rate_hz * physics_steps(self.rate_hz))
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":
@@ -199,7 +217,7 @@ class FlownLoop:
 
     ``vehicle``: what flies. A factory (default :class:`VehicleSim`, the point mass; or
     one of :func:`vehicle_factory`) is called as ``vehicle(model, p_true, plan.x[0],
-    settings.physics_dt, noise_std=settings.noise_std, seed=seed)``; an instance with
+    settings.physics_step, noise_std=settings.noise_std, seed=seed)``; an instance with
     VehicleSim's interface is reset to ``plan.x[0]`` and flown as it is (its own true
     parameter, which must be ``p_true``, its step and noise).
     """
@@ -224,7 +242,7 @@ class FlownLoop:
             self.sim = vehicle
         else:
             make = VehicleSim if vehicle is None else vehicle
-            self.sim = make(model, self.p_true, plan.x[0], settings.physics_dt,
+            self.sim = make(model, self.p_true, plan.x[0], settings.physics_step,
                             noise_std=noise, seed=seed)
         self.ekf = DragEstimator(estimator_config(model, **(estimator_overrides or {}))) \
             if settings.estimator else None

@@ -27,7 +27,21 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.model.trim import trim_control  # noqa: F401  (re-exported: the sim holds trim before a command)
 
 __all__ = ["VehicleBase", "VehicleSim", "VehicleError", "check_noise_std", "check_vector",
-           "trim_control"]
+           "trim_control", "PHYSICS_RATE_HZ", "physics_steps"]
+
+#: a flown loop's physics (RK4) rate is the smallest whole multiple of its control rate at
+#: or above this [Hz]: 500 Hz (10 steps of 2 ms) for the shipped 50 Hz
+PHYSICS_RATE_HZ = 500.0
+
+
+def physics_steps(control_rate_hz: float) -> int:
+    """RK4 steps per control period of a flown loop (:data:`PHYSICS_RATE_HZ`). A period must
+    be whole steps: the vehicle advances whole steps, and a period of 2.5 steps of a fixed
+    2 ms would be flown as 2 (the simulated aircraft 20 % behind the controller's clock)."""
+    rate = float(control_rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise VehicleError(f"control rate: must be a finite rate > 0 Hz, got {control_rate_hz!r}")
+    return max(1, math.ceil(PHYSICS_RATE_HZ / rate - 1e-9))
 
 
 class VehicleError(ValueError):
