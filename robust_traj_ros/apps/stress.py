@@ -66,7 +66,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help=f"seeds of the measurement noise, one run per seed and end of P, "
                         f"each in [0, {MAX_SEED}], at most {MAX_SEEDS} (default 0 1 2 3 4)")
     p.add_argument("--rate", type=float, default=None, help=f"controller rate [Hz], in "
-                   f"[{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] (default: flight.rate_hz of the config)")
+                   f"[{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] (default: flight.rate_hz of the config); "
+                   f"the point mass integrates at its smallest multiple at or above 500 Hz")
     p.add_argument("--no-estimator", action="store_true",
                    help="feed the true parameter instead of the EKF estimate")
     p.add_argument("--no-hold-compensation", action="store_true",
