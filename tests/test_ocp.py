@@ -468,3 +468,19 @@ def test_a_one_sided_rate_limit_is_imposed_on_its_side_alone(tmp_path, case):
     rate = np.diff(plan.u[:, 0]) / np.diff(plan.t)
     assert rate.max() <= 0.1 + 1e-6
     assert plan.stats.status == 'Solve_Succeeded'
+
+
+def test_no_update_acts_before_the_delay_without_a_final_time_guess(problem):
+    """update_delay 1.5 s and no final_time.guess: the zero gains were placed with
+    tf_upper (10 s), and the plan's faster tf (~9 s) put the first free gain's interval at
+    1.35 s. The OCP now holds the blocks the solved tf needs and solves again: every gain
+    whose interval starts before 1.5 s is zero, and so is the update K S there."""
+    st = problem.ocp.with_(nodes=20, update_delay=1.5, tf_guess=None)
+    ocp = RobustOCP(problem.model, st, 3)
+    plan = ocp.solve()
+    G = np.abs(plan.node_update_gains()).reshape(plan.N + 1, -1).max(axis=1)
+    K = np.abs(plan.K).reshape(plan.N + 1, -1).max(axis=1)
+    first = int(np.flatnonzero(K > 0)[0])
+    assert plan.t[first - 1] >= 1.5 - 1e-9, (first, plan.t[first - 1])
+    assert not G[:first].any()
+    assert plan.stats.status == 'Solve_Succeeded'

@@ -416,7 +416,39 @@ class RobustOCP:
             guess = self._default_start()           # while this OCP builds (__init__)
         b = self._built
         z0 = np.clip(self._start(guess), b.lbz, b.ubz)
-        return self._run(b.solver, z0)
+        plan = self._run(b.solver, z0)
+        wall = plan.stats.solve_time_s
+        for _ in range(3):                      # (one is the rule; tf moves little)
+            if not self._hold_gains_through_delay(plan):
+                break
+            plan = self._run(b.solver, np.clip(self._start(plan), b.lbz, b.ubz))
+            wall += plan.stats.solve_time_s
+            plan.stats.solve_time_s = wall
+        return plan
+
+    def _hold_gains_through_delay(self, plan: Plan) -> bool:
+        """No update before ``update_delay`` (docs/method.md 8.3) at the plan's own tf.
+
+        The gains held at zero (:meth:`~.description.RobustProblem.delay_nodes`) are
+        placed before the solve with tf_guess, else tf_upper. Node k's gain acts after
+        t_{k-1} (the gains are interpolated from the zero node before it), so nodes
+        0..d-1 are zero with (d - 1) tf / N >= update_delay. If the plan's tf puts a free
+        gain's interval before the delay -- a plan faster than the guess, or no guess and
+        tf well below tf_upper -- the blocks it needs are held at zero in this OCP's
+        bounds and True is returned: the caller solves again from the plan."""
+        st, pb = self.settings, self.problem
+        if not pb.case.has_gains or st.update_delay <= 0 or self.zero_order:
+            return False
+        N = self.N
+        d = min(N + 1, int(np.ceil(st.update_delay / plan.tf * N - 1e-9)) + 1)
+        b = self._built
+        sl, shape = b.vars.slices["K"]
+        per_block = int(np.prod(shape[1:]))
+        idx = np.arange(sl.start, sl.start + min(-(-d // st.gain_hold), shape[0]) * per_block)
+        if not (np.any(b.lbz[idx] != 0.0) or np.any(b.ubz[idx] != 0.0)):
+            return False
+        b.lbz[idx] = b.ubz[idx] = 0.0
+        return True
 
     def solve_from_starts(self, starts=STARTS, guess: Optional[Plan | dict] = None) -> Plan:
         """Solve from each start and keep the plan of the lowest total cost (the earlier
