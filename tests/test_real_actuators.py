@@ -267,3 +267,17 @@ def test_every_control_period_is_whole_physics_steps(problem, flown):
         final[rate] = r.x[r.final_index]
     for rate in (200, 1000):
         assert np.abs(final[rate] - final[50])[:3].max() < 0.5, final
+
+
+def test_the_flown_loop_feeds_the_cd0_estimate_to_a_model_of_three_parameters(flown):
+    """np = 3 (m, Tmax, CD0; the synthetic plan of test_tracking): the law gets the EKF's
+    CD0 with m and Tmax at p0. (The loop passed the EKF's one value for three, the
+    controller refused it as the wrong size, and case 3 flew on p0: open loop.)"""
+    from test_tracking import _plan_np3
+    m3, plan = _plan_np3(flown[3], np.random.default_rng(0))
+    p_true = m3.p0.copy()
+    p_true[2] = m3.p_ub[2]
+    r = fly_loop(plan, m3, p_true, LoopSettings(), seed=0)
+    used = r.p_est[np.isfinite(r.p_est).all(axis=1)]
+    assert np.all(used[:, :2] == m3.p0[:2])
+    assert np.abs(used[:, 2] - m3.p0[2]).max() > 0.1 * (m3.p_ub[2] - m3.p0[2])

@@ -38,6 +38,7 @@ from robust_traj_ros.apps.common import (
     stderr,
 )
 from robust_traj_ros.core.checks import ConfigError, check_number
+from robust_traj_ros.core.estimation.drag_estimator import ESTIMATED
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
 from robust_traj_ros.core.evaluation.metrics import run_metrics
 from robust_traj_ros.core.ocp import certificate
@@ -318,11 +319,13 @@ def _certificate_brief(cert) -> dict | None:
 
 def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     """The stress table (one row per plan); ``parameter_names``: the model's uncertain
-    parameters (``Model.parameter_names``; the estimate error is that of the first)."""
+    parameters (``Model.parameter_names``; the estimate error is that of the one the EKF
+    estimates, CD0)."""
     names = ", ".join(parameter_names)
+    estimated = ESTIMATED if ESTIMATED in parameter_names else parameter_names[0]
     replan = _replan_note(summary)
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
-            f"{'V(tf)':>7} {'sat [s]':>7} {parameter_names[0] + ' err%':>8} {'diverged':>8} "
+            f"{'V(tf)':>7} {'sat [s]':>7} {estimated + ' err%':>8} {'diverged':>8} "
             f"{'certificate':>11}")
     lines = [f"{summary['problem']}: {_loop_note(summary)}, saturation + "
              f"rate limits, noise {summary['noise_std']}, EKF in the loop: "

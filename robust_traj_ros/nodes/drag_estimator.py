@@ -80,6 +80,7 @@ from std_srvs.srv import Trigger
 
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.estimation.drag_estimator import (
+    ESTIMATED,
     DragEstimator,
     EstimatorConfig,
     estimator_config,
@@ -96,7 +97,7 @@ from robust_traj_ros.ros.params import (
     state_qos_param,
 )
 
-PARAMETER = "CD0"
+PARAMETER = ESTIMATED
 #: Energy averaging block (EstimatorConfig's own default is 1 s). In the loop the first EKF
 #: update comes after two blocks; until then the predicted law flies on p0. Measured with
 #: the article's case 3 (no update delay): 1 s blocks -> 1.8-2.8 m of x deviation at the

@@ -91,7 +91,19 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from robust_traj_ros.core.model.model import Model
 
-__all__ = ["EstimatorConfig", "EstimateResult", "DragEstimator"]
+__all__ = ["EstimatorConfig", "EstimateResult", "DragEstimator", "ESTIMATED", "estimated_index"]
+
+#: the uncertain parameter this EKF estimates (the others of a model stay at p0)
+ESTIMATED = "CD0"
+
+
+def estimated_index(parameter_names) -> int:
+    """The index of :data:`ESTIMATED` among a model's uncertain parameters."""
+    names = list(parameter_names)
+    if ESTIMATED not in names:
+        raise ValueError(f"the problem has no uncertain parameter {ESTIMATED!r} (its "
+                         f"uncertain parameters are {names})")
+    return names.index(ESTIMATED)
 
 
 @dataclass(frozen=True)
@@ -485,8 +497,7 @@ class DragEstimator:
 def estimator_config(model: Model, **overrides) -> EstimatorConfig:
     """EKF settings from a UAV model: Table 1 constants, prior = p0 with sigma = P's half
     width, clamp range P widened by its width on each side, 0.5 s energy blocks."""
-    j = model.parameter_names.index("CD0")
-    q = model.parameters[j]
+    q = model.parameters[estimated_index(model.parameter_names)]
     c = model.constants
     width = q.upper - q.lower
     values = dict(m=c["m"], g=c["g"], rho=c["rho"], S=c["S"], k=c["k"], Tmax=c["Tmax"],

@@ -32,7 +32,11 @@ import numpy as np
 from robust_traj_ros.core.checks import ConfigError, check_number
 from robust_traj_ros.core.control.law import command
 from robust_traj_ros.core.control.tracking import ControlOutput, TrackingController
-from robust_traj_ros.core.estimation.drag_estimator import DragEstimator, estimator_config
+from robust_traj_ros.core.estimation.drag_estimator import (
+    DragEstimator,
+    estimated_index,
+    estimator_config,
+)
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
@@ -251,6 +255,12 @@ class FlownLoop:
         self.estimate: Optional[Message] = None      # the estimator's latest (t, p, var)
         self._j = [model.state_names.index("h"), model.state_names.index("V"),
                    model.control_names.index("C_L"), model.control_names.index("delta_T")]
+        # the estimate as the law takes it: the EKF's parameter, the others of a model of
+        # several uncertain parameters at p0 with variance 0 (as the controller node holds
+        # those an estimate leaves out)
+        self._p_est = np.asarray(plan.p0, float).copy()
+        self._var_est = np.zeros(model.np)
+        self._i_est = estimated_index(model.parameter_names) if self.ekf is not None else 0
 
     def new_controller(self) -> TrackingController:
         ctl = TrackingController(self.model, mode=self.law, state_timeout=self.state_timeout,
@@ -289,7 +299,9 @@ class FlownLoop:
             hooks.after_tick(self, tick)
             if ekf is not None:
                 r = ekf.update(t, y[jh], y[jV], applied[jCL], applied[jdT])
-                self.estimate = (t, np.array([r.cd0]), np.array([r.variance]))
+                p, var = self._p_est.copy(), self._var_est.copy()
+                p[self._i_est], var[self._i_est] = r.cd0, r.variance
+                self.estimate = (t, p, var)
                 tick.variance = r.variance
             ticks.append(tick)
             if k < self.n:

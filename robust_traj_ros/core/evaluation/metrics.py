@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from robust_traj_ros.core.estimation.drag_estimator import ESTIMATED, estimated_index
 from robust_traj_ros.core.evaluation.flight import FlightResult
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.problem import Problem
@@ -24,9 +25,11 @@ def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     rate = np.diff(u, axis=0) / r.hold_period
     rate_exc = float(np.max(np.maximum(rate - m.rate_ub, 0) + np.maximum(m.rate_lb - rate, 0)))
     sat = ((r.u_law < m.u_lb - 1e-9) | (r.u_law > m.u_ub + 1e-9)).sum(axis=0) * r.hold_period
-    pe = r.p_est[:kf, 0]
+    # the error of the parameter the EKF estimates (the others are held at p0)
+    j = estimated_index(m.parameter_names) if ESTIMATED in m.parameter_names else 0
+    pe = r.p_est[:kf, j]
     pe = pe[np.isfinite(pe)]
-    est_err = float(100 * abs(pe[-1] - r.p_true[0]) / r.p_true[0]) if pe.size and plan.case == 3 \
+    est_err = float(100 * abs(pe[-1] - r.p_true[j]) / r.p_true[j]) if pe.size and plan.case == 3 \
         else float("nan")
     x_dev_max = float(np.max(np.abs(dev[:kf + 1, ix])))
     return {
