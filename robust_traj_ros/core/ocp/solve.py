@@ -257,6 +257,9 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
         if pc is not None and (pc[0] not in (0, 1, 2, 3) or not pc[1]):
             return key, "per-case options are case0.<option> ... case3.<option>"
         name = pc[1] if pc is not None else key
+        if isinstance(val, int) and not isinstance(val, bool) and not (
+                -2 ** 31 <= val < 2 ** 31):       # IPOPT's Index: it would wrap around
+            return key, f"{val!r} is outside IPOPT's integer range [-2^31, 2^31 - 1]"
         if name in ("print_level", "ipopt.print_level") and not (
                 isinstance(val, int) and not isinstance(val, bool) and 0 <= val <= 12):
             return key, f"{val!r} is outside the allowed range [0, 12] (an integer)"
