@@ -354,3 +354,18 @@ def test_sitl_true_cd0_error_names_the_option():
                                               r'\(0, 0\.2\]'):
             sitl.check_arguments(parse(['sitl', '--true-cd0', bad]))
     sitl.check_arguments(parse(['sitl', '--true-cd0', '0.02']))
+
+
+def test_json_safe_makes_plain_json_of_numpy_values():
+    """Every --json output goes through json_safe (sitl's and jsbsim fit's too, which used
+    json.dumps(default=float) and would print NaN, which is not JSON): numpy booleans and
+    arrays become plain values, NaN and inf null."""
+    import json
+
+    import numpy as np
+
+    from robust_traj_ros.core.jsonio import json_safe
+    obj = {'ok': np.bool_(True), 'x': np.array([1.0, np.nan]), 1: np.float32(np.inf),
+           'n': [np.int64(3), (np.nan,)]}
+    text = json.dumps(json_safe(obj), allow_nan=False)
+    assert json.loads(text) == {'ok': True, 'x': [1.0, None], '1': None, 'n': [3, [None]]}

@@ -14,7 +14,6 @@ included).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from robust_traj_ros.apps.common import (
     check_output_dir,
     check_output_file,
     exit_codes,
-    print_output,
+    print_json,
     standalone,
 )
 
@@ -99,7 +98,7 @@ def cmd_fit(args) -> int:
         print(f"robust-traj jsbsim fit: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print_output(json.dumps({**fit.to_dict(), "out": str(out)}, default=float))
+        print_json({**fit.to_dict(), "out": str(out)})
     else:
         print(f"{fit.aircraft}: CD0 {fit.CD0:.6g}, k {fit.k:.6g}, Tmax {fit.Tmax:.4g} N, "
               f"C_L max {fit.C_L_max:.4g}; C_D residuals rms {fit.rms_residual:.3g}, max "

@@ -16,7 +16,6 @@ complete) and the summary printed.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
@@ -26,6 +25,7 @@ from robust_traj_ros.apps.common import (
     check_output_file,
     check_positive,
     exit_codes,
+    print_json,
     print_output,
     standalone,
 )
@@ -170,7 +170,7 @@ def run(args) -> int:
     if data is not None:
         atomic.write_text(args.log, data)
     if args.json:
-        print_output(json.dumps(summary, indent=2, default=float))
+        print_json(summary)
     else:
         st = summary['state']
         print_output(f'sitl: t = {summary["t"]:.2f} s, mode {summary["mode"]}, armed '

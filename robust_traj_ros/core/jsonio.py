@@ -9,9 +9,12 @@ import numpy as np
 
 
 def json_safe(o):
-    """Plain JSON values: NaN/inf -> null, numpy scalars -> Python numbers, keys -> str."""
-    if isinstance(o, (np.floating, np.integer)):
+    """Plain JSON values: NaN/inf -> null, numpy scalars (bool too) -> Python values,
+    numpy arrays -> lists, keys -> str."""
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
         o = o.item()
+    if isinstance(o, np.ndarray):
+        o = o.tolist()
     if isinstance(o, float) and not math.isfinite(o):
         return None
     if isinstance(o, dict):
