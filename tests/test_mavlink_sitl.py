@@ -424,7 +424,7 @@ def test_sitl_cli(tmp_path):
     assert bad.returncode == 2 and 'loopback' in bad.stderr
     bad = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.sitl', '--true-cd0',
                           '0.5', '--duration', '1'], capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and 'true_cd0' in bad.stderr
+    assert bad.returncode == 2 and '--true-cd0: 0.5 is outside' in bad.stderr
 
 
 def test_sitl_subcommand_options():
