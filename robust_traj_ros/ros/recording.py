@@ -44,6 +44,8 @@ from typing import Optional, Sequence
 
 import yaml
 
+from robust_traj_ros.core import atomic
+
 __all__ = ["message_definition", "type_name", "McapRecorder", "TopicSpec", "qos_to_yaml",
            "qos_dict", "recorded_topics", "prepare_bag_directory", "METADATA_VERSION"]
 
@@ -360,7 +362,8 @@ class McapRecorder:
         self._writer.add_metadata("rosbag2", {"serialized_metadata": text})
         self._writer.finish()
         self._fh.close()
-        (self.directory / "metadata.yaml").write_text(text)
+        # renamed into place: a bag with a metadata.yaml is whole (readers open the bag by it)
+        atomic.write_text(self.directory / "metadata.yaml", text)
         return self.directory
 
 
