@@ -293,6 +293,21 @@ def test_a_stale_attitude_gives_no_bank_angle():
     assert r.out.states[-1][2] is None           # no bank angle (nor yaw) from it
 
 
+def test_an_impossible_local_position_is_refused():
+    """LOCAL_POSITION_NED with a position of 3e38 m or a speed of 1e5 m/s (finite: the link
+    passes it) is refused and counted: no state is published from it."""
+    r = Rig()
+    r.position(1000)
+    n = len(r.out.states)
+    r.position(1020, n=3e38)
+    r.position(1040, vn=1e5)
+    assert len(r.out.states) == n
+    assert r.s.counters['position_out_of_range'] == 2
+    assert 'vx = 100000' in r.s.diagnostics_values()['last_telemetry_refusal']
+    r.position(1060, n=2000.0)
+    assert len(r.out.states) == n + 1
+
+
 def test_impossible_attitude_and_airspeed_are_refused():
     r = Rig()
     # finite but impossible values are refused, counted, and change nothing

@@ -75,7 +75,7 @@ from robust_traj_ros.mavlink.offboard import (
 
 __all__ = ["SessionConfig", "SessionOutputs", "BridgeSession", "control_problem",
            "telemetry_problem", "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES",
-           "MAX_AIRSPEED"]
+           "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED"]
 
 #: The controls a setpoint encodes, by model name.
 BRIDGE_CONTROLS = ("C_L", "mu", "delta_T")
@@ -85,14 +85,26 @@ _TYPE_MASK_RATES_IGNORED = 0b0000_0111      # body roll/pitch/yaw rates ignored
 _LOG_THROTTLE_S = 2.0
 #: The largest VFR_HUD airspeed taken as a measurement [m/s].
 MAX_AIRSPEED = 1000.0
+#: The largest LOCAL_POSITION_NED position [m] and speed [m/s] taken as a measurement.
+MAX_LOCAL_POSITION = 1.0e6
+MAX_LOCAL_SPEED = MAX_AIRSPEED
 _ANGLE_TOL = 1e-6                             # float32 rounding of +-pi, +-pi/2
 
 
 def telemetry_problem(msg) -> Optional[tuple]:
     """(counter, reason) if the finite values ``msg`` carries are physically impossible:
     ATTITUDE |roll| > pi, |pitch| > pi/2, |yaw| > 2 pi; VFR_HUD airspeed outside
-    [0, :data:`MAX_AIRSPEED`]. None if ``msg`` is fine (or of another type)."""
+    [0, :data:`MAX_AIRSPEED`]; LOCAL_POSITION_NED a position beyond
+    :data:`MAX_LOCAL_POSITION` or a speed beyond :data:`MAX_LOCAL_SPEED`. None if ``msg``
+    is fine (or of another type)."""
     t = msg.get_type()
+    if t == 'LOCAL_POSITION_NED':
+        bad = [f'{n} = {getattr(msg, n):.6g}' for n, lim in
+               (('x', MAX_LOCAL_POSITION), ('y', MAX_LOCAL_POSITION),
+                ('z', MAX_LOCAL_POSITION), ('vx', MAX_LOCAL_SPEED), ('vy', MAX_LOCAL_SPEED),
+                ('vz', MAX_LOCAL_SPEED)) if not abs(getattr(msg, n)) <= lim]
+        return ('position_out_of_range', f'LOCAL_POSITION_NED: {"; ".join(bad)} beyond '
+                f'{MAX_LOCAL_POSITION:g} m / {MAX_LOCAL_SPEED:g} m/s') if bad else None
     if t == 'ATTITUDE':
         bad = [f'{n} = {v:.6g} outside [-{lim:.6g}, {lim:.6g}]' for n, v, lim in
                (('roll', msg.roll, math.pi), ('pitch', msg.pitch, math.pi / 2),
