@@ -336,6 +336,11 @@ BAD_SPECS = [
      'cases 2 and 3 with plan_options: flight, but this campaign has cases [0, 1]'),
     ({'plan_options': 'article', 'sweep': {'points': {'flight.gain_rate_limit': [0.5, 1.0]}}},
      'and plan_options: article, so every sweep point would fly the same plans'),
+    ({'cases': [0], 'sweep': {'points': {'ocp.gain_bounds.upper': [0.5, 1.0]}}},
+     'sweep.points.ocp.gain_bounds.upper: ocp.gain_bounds shapes only the plans of cases '
+     '2, 3, but this campaign has cases [0]'),
+    ({'cases': [0], 'sweep': {'points': {'ocp.sensitivity_weights.x.CD0': [1e-5, 1e-4]}}},
+     'ocp.sensitivity_weights shapes only the plans of cases 1, 2, 3'),
     # one grid point is the nominal: bounds would be ignored
     ({'dispersions': {'m': {'dist': 'grid', 'points': 1, 'lower': 5.0, 'upper': 7.0}}},
      'dispersions.m.points: 1 grid point is the nominal value 6, so lower/upper would be '

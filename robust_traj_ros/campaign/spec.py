@@ -68,6 +68,9 @@ VOLATILE_COLUMNS = ("worker", "hostname", "pid", "sim_time_s", "sim_cpu_s", "sol
 #: ``flight`` fields that set how the loop is flown, not the plan: the loop takes them once
 #: for the whole campaign (``loop.<field>``, default the problem file's ``flight.<field>``)
 LOOP_FLIGHT_FIELDS = ("rate_hz", "hold_compensation", "estimate_weighting")
+#: ocp options that only the robust cases see -> the cases that do (case 0 has no S, K)
+ROBUST_OCP_FIELDS = {"sensitivity_weights": (1, 2, 3), "gain_bounds": (2, 3),
+                     "gain_hold": (2, 3), "gain_regularization": (2, 3)}
 #: the campaign name is the default output directory: at most this many bytes (NAME_MAX)
 MAX_NAME_BYTES = 255
 MAX_POINTS = 100_000
@@ -656,8 +659,17 @@ def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str
     ``flight.rate_hz``, ``hold_compensation`` and ``estimate_weighting`` are loop settings:
     the loop takes them once, from ``loop.*`` (default: the base problem's ``flight``), so a
     sweep of them would give points that differ in their label only. The other ``flight``
-    options shape the plans of cases 2 and 3 with ``plan_options: flight`` only."""
+    options shape the plans of cases 2 and 3 with ``plan_options: flight`` only. So do the
+    ``ocp`` options of :data:`ROBUST_OCP_FIELDS` for the cases listed there."""
     keys = path.split(".")
+    if keys[0] == "ocp" and len(keys) >= 2 and keys[1] in ROBUST_OCP_FIELDS:
+        seen = ROBUST_OCP_FIELDS[keys[1]]
+        if not set(cases) & set(seen):
+            raise ConfigError(
+                f"sweep.points.{path}: ocp.{keys[1]} shapes only the plans of cases "
+                f"{', '.join(map(str, seen))}, but this campaign has cases {list(cases)}, so "
+                f"every sweep point would fly the same plans")
+        return
     if keys[0] != "flight":
         return
     if len(keys) >= 2:
