@@ -16,6 +16,7 @@ import math
 import sys
 
 from robust_traj_ros.apps.soak import run_soak
+from robust_traj_ros.core import atomic
 
 
 def main(argv=None) -> int:
@@ -30,11 +31,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if not (math.isfinite(a.minutes) and a.minutes > 0):
         ap.error(f'--minutes: {a.minutes:g} must be a finite number of minutes > 0')
+    if not 10 <= a.nodes <= 2000:
+        ap.error(f'--nodes: {a.nodes} is outside the allowed range [10, 2000]')
+    if a.resolve_every < 0:
+        ap.error(f'--resolve-every: {a.resolve_every} must be >= 0 (0: solve once)')
     r = run_soak(a.minutes * 60.0, resolve_every=a.resolve_every, nodes=a.nodes, seed=a.seed,
                  progress=lambda s: print(s, file=sys.stderr, flush=True))
     print(r.table())
     if a.json:
-        with open(a.json, 'w') as fh:
+        with atomic.atomic_open(a.json, 'w') as fh:      # renamed into place when whole
             json.dump({'sim_s': r.sim_s, 'wall_s': r.wall_s, 'speedup': r.speedup,
                        'manoeuvres': r.manoeuvres, 'solves': r.solves,
                        'solve_wall_s': r.solve_wall_s, 'rss_start': r.rss_start,

@@ -67,11 +67,13 @@ def test_soak_duration_must_be_positive(duration):
 def test_soak_benchmark_refuses_a_duration_that_is_not_positive():
     """benchmarks/soak.py --minutes 0 (or < 0): a usage error naming the option (exit 2),
     before anything is solved or flown."""
-    for minutes in ('0', '-1'):
-        r = subprocess.run([sys.executable, str(REPO / 'benchmarks' / 'soak.py'), '--minutes',
-                            minutes], capture_output=True, text=True, timeout=120)
+    for args, option in ((['--minutes', '0'], '--minutes: '), (['--minutes', '-1'], '--minutes: '),
+                         (['--nodes', '5'], '--nodes: 5 is outside'),
+                         (['--resolve-every', '-1'], '--resolve-every: -1')):
+        r = subprocess.run([sys.executable, str(REPO / 'benchmarks' / 'soak.py'), *args],
+                           capture_output=True, text=True, timeout=120)
         assert r.returncode == 2, r.stderr
-        assert '--minutes: ' in r.stderr and 'Traceback' not in r.stderr
+        assert option in r.stderr and 'Traceback' not in r.stderr
 
 
 def test_soak_result_without_ticks_reports_instead_of_raising():
