@@ -321,8 +321,10 @@ def test_the_planner_takes_nodes_and_max_iter_of_the_config_as_they_are():
             lo, hi = table[name].range
             assert lo <= d[name] <= hi, (name, d[name], table[name].range)
         assert planner.check_problem_defaults(pb) is None
+    # (a solver.max_iter beyond 2^31 - 1 is refused when the problem loads:
+    # test_ocp.py::test_an_integer_option_beyond_ipopts_range_is_refused_by_name)
     for section, key, value in (('ocp', 'nodes', 5), ('ocp', 'nodes', 5000),
-                                ('solver', 'max_iter', 0), ('solver', 'max_iter', 2**40)):
+                                ('solver', 'max_iter', 0)):
         pb = _problem_with({section: {key: value}})
         name = 'nodes' if key == 'nodes' else 'max_iter'
         assert _defaults(planner, pb)[name] == value              # not clamped
