@@ -334,3 +334,15 @@ def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, mo
     # the directory must exist (the command line checks --out before the fit)
     with pytest.raises(FileNotFoundError):
         fit_module.write_problem(fit, tmp_path / 'missing' / 'f.yaml')
+
+
+def test_fly_plan_refuses_a_rate_whose_period_is_not_whole_steps(model):
+    """JSBSim steps at 2.5 ms by default: 300 Hz (3.33 ms) would be flown as 2.5 ms periods
+    (the aircraft 25 % behind the controller's clock); refused, naming the rate. 200 Hz
+    (two steps) flies."""
+    plan = get_plan(0)
+    with pytest.raises(ValueError, match=r'rate_hz: the control period 1/rate_hz = '
+                                         r'0.00333333 s is not a whole number of JSBSim'):
+        fly_plan(plan, model, model.p0, rate_hz=300.0)
+    r = fly_plan(plan, model, model.p0, rate_hz=200.0)
+    assert r.failure is None

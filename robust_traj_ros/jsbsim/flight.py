@@ -56,6 +56,10 @@ def fly_plan(plan: Plan, model: Model, p_true, rate_hz: float = 50.0,
     p_true = np.asarray(p_true, float).reshape(model.np)
     sim = vehicle if vehicle is not None else JSBSimVehicle(model, p_true, plan.x[0],
                                                             launch=launch, **vehicle_options)
+    steps = T / sim.dt             # the vehicle advances whole steps: a period must be whole
+    if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
+        raise ValueError(f"rate_hz: the control period 1/rate_hz = {T:g} s is not a whole "
+                         f"number of JSBSim steps of {sim.dt:g} s")
     if vehicle is not None:
         sim.reset(plan.x[0])
     ctl = TrackingController(model, mode=law, state_timeout=10 * T, estimate_timeout=1e9,
