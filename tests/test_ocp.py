@@ -496,3 +496,25 @@ def test_no_update_acts_before_the_delay_without_a_final_time_guess(problem):
     assert plan.t[first - 1] >= 1.5 - 1e-9, (first, plan.t[first - 1])
     assert not G[:first].any()
     assert plan.stats.status == 'Solve_Succeeded'
+
+
+def test_a_path_row_in_x_and_p_holds_at_the_worst_case_parameter(problem):
+    """Spec (14), (15): the path constraints at the worst-case p. A row in x and p alone, the
+    zero-lift drag 0.5 rho V^2 S CD0 <= 2.6 N (V <= 17.6 m/s at p_ub; at p0 it would allow
+    more than the 20 m/s bound), is imposed at p_ub as well in case 3. It held at p0 only,
+    and the climb's V of up to 20 m/s gave 3.3 N at p_ub."""
+    m = problem.model
+    c = m.constants
+
+    def drag0(x, u, p):
+        return 0.5 * c['rho'] * x[5] ** 2 * c['S'] * p[0]
+
+    st = problem.ocp.with_(nodes=20)
+    guess = RobustOCP(m, st, 0).solve()
+    ocp = RobustOCP(m, st, 3, path_constraints=(drag0, -np.inf, 2.6))
+    assert ocp.problem.path.worst_rows.tolist() == [0]
+    plan = ocp.solve(guess)
+    V = plan.x[:, 5]
+    at = {name: 0.5 * c['rho'] * V ** 2 * c['S'] * p for name, p in
+          (('p0', m.p0[0]), ('p_ub', m.p_ub[0]))}
+    assert at['p_ub'].max() <= 2.6 + 1e-6 and at['p0'].max() < 2.6

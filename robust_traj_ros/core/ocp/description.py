@@ -12,7 +12,7 @@
           g_lb <= g(x, u; p0) <= g_ub                                                 (5)
           K_lb <= K <= K_ub, K_ij = 0 for the states j without feedback         (11), (30)
           u_p = u + K S (p - p0) within the control bounds and rate limits, and
-                g_lb <= g(x, u_p; p) <= g_ub for the rows of g that involve u,
+                g_lb <= g(x, u_p; p) <= g_ub for the rows of g that involve u or p,
                 at the worst-case p (case 3; case 2 with ``bounded_updates``)  (13)-(15)
           f_i(x(tf), u(tf); p0) = 0 for the states the controls act on directly
                 (``terminal_trim``, cases 0, 1, 3: the plan ends on a trim)
@@ -64,7 +64,8 @@ def minimum_time(x0: ca.SX, xf: ca.SX, tf: ca.SX) -> ca.SX:
 @dataclass(frozen=True)
 class PathConstraints:
     """lower <= g(x, u, p) <= upper, imposed at every node (5) with p = p0, and for the
-    rows of g that involve u also on the worst-case updated controls (14), (15).
+    rows of g that involve u or p also at the worst-case p, on the updated controls
+    (14), (15).
 
     ``g``: a function of CasADi SX symbols x (nx x 1), u (nu x 1), p (np x 1) returning
     a column vector of n rows; ``lower``, ``upper``: n numbers or one for every row,
@@ -180,8 +181,9 @@ class CheckedPath:
     fn: ca.Function
     lower: np.ndarray
     upper: np.ndarray
-    #: rows of g that depend on u: imposed on the worst-case updated controls too
-    u_rows: np.ndarray
+    #: rows of g that depend on u or p: imposed at the worst-case p on the updated controls
+    #: too (a row in x alone is the same there)
+    worst_rows: np.ndarray
 
     @property
     def n(self) -> int:
@@ -271,9 +273,10 @@ class RobustProblem:
             if not ca.depends_on(e[i], ca.vertcat(x, u)):
                 raise ConfigError(f"{sig}: row {i} depends on neither x nor u (a path "
                                   f"constraint bounds the trajectory x(t), u(t))")
-        u_rows = np.array([i for i in range(n) if ca.depends_on(e[i], u)], dtype=int)
+        up = ca.vertcat(u, p)
+        worst_rows = np.array([i for i in range(n) if ca.depends_on(e[i], up)], dtype=int)
         fn = ca.Function("g", [x, u, p], [e], ["x", "u", "p"], ["g"])
-        return CheckedPath(fn, lo, hi, u_rows)
+        return CheckedPath(fn, lo, hi, worst_rows)
 
     def _check_boundary(self, bc) -> ca.Function:
         m = self.model
@@ -521,7 +524,7 @@ class RobustProblem:
             text.append(("lagrange", self.lagrange.serialize()))
         if self.path is not None:       # its bounds are constraint bounds of the NLP
             text.append(("path", self.path.fn.serialize()))
-            arrays += [self.path.lower, self.path.upper, self.path.u_rows]
+            arrays += [self.path.lower, self.path.upper, self.path.worst_rows]
         if self.boundary is not None:
             text.append(("boundary", self.boundary.serialize()))
         return text, arrays

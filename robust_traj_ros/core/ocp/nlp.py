@@ -15,7 +15,7 @@ Constraint rows (:class:`NLPBuilder`, in this order):
    the rate limits between nodes: (14), (15);
 4. the problem's own constraints, when given: the path constraints (5)
    g_lb <= g(X_k, U_k, p0) <= g_ub at every node; per worst-case offset d, the rows of g
-   that involve u on the updated controls, g(X_k, U_k + K_k S_k d, p0 + d), at every
+   that involve u or p on the updated controls, g(X_k, U_k + K_k S_k d, p0 + d), at every
    node (with (14), (15)); the boundary conditions (4) psi(X_0, X_N, p0) = 0.
 5. ``terminal_trim`` (:attr:`RobustProblem.has_terminal_trim`): f_i(X_N, U_N; p0) = 0 for
    the states the controls act on directly
@@ -299,7 +299,7 @@ class NLPBuilder:
 
     def path_constraints(self, nodes: list[Point]) -> None:
         """(5): g_lb <= g(x, u, p0) <= g_ub at every node; with (14), (15), the rows of
-        g that involve u also on the updated controls (13) at each worst-case offset,
+        g that involve u or p also on the updated controls (13) at each worst-case offset,
         g(x, u + K S d, p0 + d) (the nominal state, the updated control, the worst-case
         parameter)."""
         pb, path = self.problem, self.problem.path
@@ -308,10 +308,10 @@ class NLPBuilder:
         one = self.R.one
         for n in nodes:
             self.rows.add(path.fn(n.x, n.u, self.p0), path.lower, path.upper, one)
-        if not (pb.has_update_constraints and path.u_rows.size):
+        if not (pb.has_update_constraints and path.worst_rows.size):
             return
-        rows = path.u_rows.tolist()
-        lo, hi = path.lower[path.u_rows], path.upper[path.u_rows]
+        rows = path.worst_rows.tolist()
+        lo, hi = path.lower[path.worst_rows], path.upper[path.worst_rows]
         for d in self.deltas:
             for n in nodes:
                 up = pb.updated_control(n.u, n.K, n.S, d)

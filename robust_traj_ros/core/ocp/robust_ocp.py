@@ -170,7 +170,8 @@ class RobustOCP:
       ``plan.cost["lagrange"]``);
     * ``path_constraints=(g, lower, upper)`` (or a :class:`PathConstraints`):
       ``g(x, u, p)`` -> column vector of n rows, lower <= g <= upper at every node (5)
-      with p = p0; the rows that involve u also hold for the worst-case updated controls
+      with p = p0; the rows that involve u or p also hold at the worst-case p, for the
+      updated controls
       g(x, u + K S dp, p0 + dp) wherever (14), (15) are imposed (case 3);
     * ``boundary_conditions(x0, xf, p)`` -> column vector psi, psi = 0 (4) at p = p0,
       beside the states' ``initial`` and ``final`` values.
