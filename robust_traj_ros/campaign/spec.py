@@ -295,6 +295,8 @@ class SweepPoint:
     values: dict            # dotted path -> value (problem-file units)
     label: str
     raw: dict               # the problem file of this point (validated)
+    #: the states with a required final value at this point (its ``terminal_<s>`` columns)
+    terminal: tuple = ()
 
     @property
     def raw_json(self) -> str:
@@ -797,7 +799,8 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
             raise ConfigError(f"sweep point {i} ({point_label(values)}): the sweep must not "
                               f"change which parameters are uncertain "
                               f"({base.model.parameter_names} -> {pp.model.parameter_names})")
-        points.append(SweepPoint(i, values, point_label(values), praw))
+        points.append(SweepPoint(i, values, point_label(values), praw, tuple(
+            st.name for st in pp.model.states if st.final is not None)))
 
     # --- loop
     loop = _parse_loop(raw.get("loop"), base)

@@ -71,10 +71,7 @@ def terminal_states(spec: CampaignSpec) -> list[str]:
     """The states with a required final value in at least one sweep point (a sweep may add
     or remove one), in the model's order: the ``terminal_<s>`` columns, null in the rows of
     the points without it."""
-    constrained = set()
-    for p in spec.points:
-        constrained |= {st.name for st in problem_of(p.raw_json).model.states
-                        if st.final is not None}
+    constrained = {n for p in spec.points for n in p.terminal}
     return [n for n in spec.state_names if n in constrained]
 
 
