@@ -63,7 +63,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 
 from robust_traj_ros.core.ocp.case import Case  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
-from robust_traj_ros.core.sim.vehicle import physics_steps  # noqa: E402
+from robust_traj_ros.core.sim.vehicle import physics_steps, whole_steps  # noqa: E402
 from robust_traj_ros.nodes.controller import ControllerNode  # noqa: E402
 from robust_traj_ros.nodes.drag_estimator import DragEstimatorNode  # noqa: E402
 from robust_traj_ros.nodes.planner import PlannerNode  # noqa: E402
@@ -111,8 +111,8 @@ def loop_rates(control_rate_hz, physics_rate_hz: Optional[float] = None,
     if physics_rate_hz is None:
         return rate, float(rate * physics_steps(rate))
     physics = float(physics_rate_hz)
-    steps = physics / rate if math.isfinite(physics) and physics > 0 else math.nan
-    if not (steps >= 1.0 and abs(steps - round(steps)) <= 1e-9 * steps):
+    if not (math.isfinite(physics) and physics > 0) or whole_steps(1.0 / rate,
+                                                                   1.0 / physics) is None:
         raise ValueError(f"physics_rate_hz: must be a whole multiple of the control rate "
                          f"({field} = {rate} Hz), got {physics_rate_hz!r}")
     return rate, physics

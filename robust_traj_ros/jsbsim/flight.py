@@ -34,6 +34,7 @@ from robust_traj_ros.core.evaluation.metrics import run_metrics
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.robust_ocp import discrete_sensitivity
+from robust_traj_ros.core.sim.vehicle import whole_steps
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT
 from robust_traj_ros.jsbsim.vehicle import JSBSimVehicle
 
@@ -56,8 +57,7 @@ def fly_plan(plan: Plan, model: Model, p_true, rate_hz: float = 50.0,
     p_true = np.asarray(p_true, float).reshape(model.np)
     sim = vehicle if vehicle is not None else JSBSimVehicle(model, p_true, plan.x[0],
                                                             launch=launch, **vehicle_options)
-    steps = T / sim.dt             # the vehicle advances whole steps: a period must be whole
-    if abs(steps - round(steps)) > 1e-9 * steps or round(steps) < 1:
+    if whole_steps(T, sim.dt) is None:       # the vehicle advances whole steps
         raise ValueError(f"rate_hz: the control period 1/rate_hz = {T:g} s is not a whole "
                          f"number of JSBSim steps of {sim.dt:g} s")
     if vehicle is not None:

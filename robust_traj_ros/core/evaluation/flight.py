@@ -41,7 +41,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
 from robust_traj_ros.core.ocp.solve import SolveError
-from robust_traj_ros.core.sim.vehicle import VehicleSim, physics_steps
+from robust_traj_ros.core.sim.vehicle import VehicleSim, physics_steps, whole_steps
 from robust_traj_ros.core.sim.vehicles import (  # noqa: F401 (the registry's names, here too)
     VehicleFactory,
     VehicleKind,
@@ -78,8 +78,7 @@ class LoopSettings:
         check_number("rate_hz", self.rate_hz, 1.0, 1000.0)
         if self.physics_dt is not None:
             check_number("physics_dt", self.physics_dt, 1e-5, 0.1)
-            steps = 1.0 / (self.rate_hz * self.physics_dt)
-            if not (steps >= 1.0 - 1e-9 and abs(steps - round(steps)) <= 1e-9 * steps):
+            if whole_steps(1.0 / self.rate_hz, self.physics_dt) is None:
                 raise ConfigError(f"physics_dt: the control period 1/rate_hz = "
                                   f"{1 / self.rate_hz:g} s is not a whole number of steps "
                                   f"of {self.physics_dt:g} s")

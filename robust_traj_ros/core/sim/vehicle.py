@@ -27,7 +27,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.model.trim import trim_control  # noqa: F401  (re-exported: the sim holds trim before a command)
 
 __all__ = ["VehicleBase", "VehicleSim", "VehicleError", "check_noise_std", "check_vector",
-           "trim_control", "PHYSICS_RATE_HZ", "physics_steps"]
+           "trim_control", "PHYSICS_RATE_HZ", "physics_steps", "whole_steps"]
 
 #: a flown loop's physics (RK4) rate is the smallest whole multiple of its control rate at
 #: or above this [Hz]: 500 Hz (10 steps of 2 ms) for the shipped 50 Hz
@@ -42,6 +42,17 @@ def physics_steps(control_rate_hz: float) -> int:
     if not (math.isfinite(rate) and rate > 0):
         raise VehicleError(f"control rate: must be a finite rate > 0 Hz, got {control_rate_hz!r}")
     return max(1, math.ceil(PHYSICS_RATE_HZ / rate - 1e-9))
+
+
+def whole_steps(period: float, dt: float) -> Optional[int]:
+    """The number of steps of ``dt`` in a control ``period`` if it is whole (at least one,
+    to 1e-9 relative), else None: the vehicle advances whole steps, so a loop must not
+    pass it a fractional period."""
+    steps = float(period) / float(dt) if dt > 0 else math.nan
+    if not math.isfinite(steps):
+        return None
+    n = round(steps)
+    return n if n >= 1 and abs(steps - n) <= 1e-9 * steps else None
 
 
 class VehicleError(ValueError):
