@@ -111,6 +111,7 @@ from robust_traj_ros.ros.conversions import (
     from_time_msg,
     joint_state_to_estimate,
     odometry_to_state,
+    stamp_or_receipt,
     trajectory_to_plan,
 )
 from robust_traj_ros.ros.params import (
@@ -415,8 +416,7 @@ class ControllerNode(LifecycleNode):
 
     def _stamp(self, header) -> float:
         """The message stamp, or the receipt time if the stamp is unset (0)."""
-        t = from_time_msg(header.stamp)
-        return t if t > 0 else self._now()
+        return stamp_or_receipt(from_time_msg(header.stamp), self._now())
 
     def _on_reference(self, data: bytes) -> None:
         if self._converter is None:                 # lockstep: convert and install here

@@ -229,11 +229,6 @@ class DragEstimatorNode(Node):
             self._last_control_t = self._controls[-1][0] if self._controls else None
         return t > limit
 
-    def _stamp(self, t: float, now: Optional[float]) -> float:
-        """A message's stamp, or the receipt time if the stamp is unset (0), as the
-        controller takes it (ros_interfaces.md, "The state message")."""
-        return now if t <= 0.0 and now is not None else t
-
     def _on_controls(self, msg: JointState) -> None:
         try:
             t, u = conversions.joint_state_to_controls(msg, self.control_names)
@@ -241,7 +236,7 @@ class DragEstimatorNode(Node):
             self._reject("rejected_invalid_controls", f"controls rejected: {e}")
             return
         now = self._now()
-        t = self._stamp(t, now)
+        t = conversions.stamp_or_receipt(t, now)
         if self._future(t, now):
             self._reject("rejected_future_controls",
                          f"controls rejected: stamp {t:.6f} s is more than "
@@ -269,7 +264,7 @@ class DragEstimatorNode(Node):
             self._reject("rejected_invalid_state", f"state rejected: {e}")
             return
         now = self._now()
-        t = self._stamp(t, now)
+        t = conversions.stamp_or_receipt(t, now)
         if self._future(t, now):
             self._reject("rejected_future_state",
                          f"state rejected: stamp {t:.6f} s is more than "

@@ -113,6 +113,13 @@ def from_time_msg(msg) -> float:
     return msg.sec + msg.nanosec * 1e-9
 
 
+def stamp_or_receipt(t: float, now: Optional[float]) -> float:
+    """A message's stamp ``t`` [s], or the receipt time ``now`` where the stamp is unset
+    (0; ros_interfaces.md, "The state message"); ``t`` as it is while there is no clock
+    (``now`` None)."""
+    return now if t <= 0.0 and now is not None else t
+
+
 def stamp_of_serialized(data: bytes) -> float:
     """``header.stamp`` [s] of a serialized (CDR) message whose first field is a
     ``std_msgs/Header``, without deserializing the rest (a large reference costs the
