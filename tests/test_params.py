@@ -409,28 +409,39 @@ def test_the_planner_refuses_invalid_ocp_settings_at_start_and_live():
     assert r['after'] == {'solves': 1, 'failures': 0, 'busy': False, 'nodes': 20}, r
 
 
-def body_planner_config_defaults():
+def _start_each(starts: dict, read) -> dict:
+    """In one rclpy context: each ``starts[key]()`` creates a node; ``read(node)`` what it
+    started with, or the ConfigError's text if it refused to start."""
     import rclpy
-    from rclpy.parameter import Parameter
 
     from robust_traj_ros.core.checks import ConfigError
-    from robust_traj_ros.nodes.planner import PlannerNode
-
     rclpy.init()
     out = {}
-    for key, changes, over in (
-            ('max_iter=200000', {'solver': {'max_iter': 200000}}, {'nodes': 10}),
-            ('nodes=5', {'ocp': {'nodes': 5}}, {}),
-            ('nodes=5,given', {'ocp': {'nodes': 5}}, {'nodes': 10})):
+    for key, start in starts.items():
         try:
-            node = PlannerNode(problem=_problem_with(changes), parameter_overrides=[
-                Parameter(k, value=v) for k, v in dict(over, case=0).items()])
-            out[key] = [node.get_parameter('nodes').value, node.get_parameter('max_iter').value]
+            node = start()
+            out[key] = read(node)
             node.destroy_node()
         except ConfigError as e:
             out[key] = str(e)
     rclpy.try_shutdown()
     return out
+
+
+def body_planner_config_defaults():
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    def start(changes, over):
+        return lambda: PlannerNode(problem=_problem_with(changes), parameter_overrides=[
+            Parameter(k, value=v) for k, v in dict(over, case=0).items()])
+
+    return _start_each(
+        {'max_iter=200000': start({'solver': {'max_iter': 200000}}, {'nodes': 10}),
+         'nodes=5': start({'ocp': {'nodes': 5}}, {}),
+         'nodes=5,given': start({'ocp': {'nodes': 5}}, {'nodes': 10})},
+        lambda node: [node.get_parameter('nodes').value, node.get_parameter('max_iter').value])
 
 
 def test_the_planner_starts_with_the_config_values_or_names_the_config_field():
@@ -448,25 +459,17 @@ def test_the_planner_starts_with_the_config_values_or_names_the_config_field():
 
 
 def body_sim_start(overrides):
-    import rclpy
     from rclpy.parameter import Parameter
 
-    from robust_traj_ros.core.checks import ConfigError
     from robust_traj_ros.nodes.sim_uav import SimUavNode
 
-    rclpy.init()
-    out = {}
-    for key, over in overrides.items():
-        try:
-            node = SimUavNode(lockstep=True, parameter_overrides=[
-                Parameter(k, value=v) for k, v in over.items()])
-            out[key] = {'seed': node.get_parameter('seed').value,
-                        'trim': [float(u) for u in node.trim]}
-            node.destroy_node()
-        except ConfigError as e:
-            out[key] = str(e)
-    rclpy.try_shutdown()
-    return out
+    def start(over):
+        return lambda: SimUavNode(lockstep=True, parameter_overrides=[
+            Parameter(k, value=v) for k, v in over.items()])
+
+    return _start_each({key: start(over) for key, over in overrides.items()},
+                       lambda node: {'seed': node.get_parameter('seed').value,
+                                     'trim': [float(u) for u in node.trim]})
 
 
 def test_the_sim_refuses_an_initial_state_without_trim_and_takes_every_seed():
