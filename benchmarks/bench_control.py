@@ -46,8 +46,8 @@ def load() -> float:
 
 
 def solve_plan(problem, case: int = 3):
-    from robust_traj_ros.core.ocp.robust_ocp import RobustOCP  # noqa: PLC0415
-    base = RobustOCP(problem.model, problem.ocp, 0).solve()
+    from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_plan  # noqa: PLC0415
+    base = start_plan(problem.model, problem.ocp)
     return RobustOCP(problem.model, problem.ocp, case).solve(base)
 
 

@@ -14,7 +14,7 @@ import statistics
 import sys
 import time
 
-from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP, start_plan
 from robust_traj_ros.core.problem import load_problem
 from robust_traj_ros.core.sim.simulate import simulate
 
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     rows = []
     for N in args.nodes:
         settings = problem.ocp.with_(nodes=N)
-        base = RobustOCP(problem.model, settings, Case.NOMINAL).solve()
+        base = start_plan(problem.model, settings)    # the robust cases' start
         for case in Case:
             times, iters, build = [], [], []
             for _ in range(args.repeats):

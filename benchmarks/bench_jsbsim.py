@@ -29,7 +29,7 @@ import numpy as np
 
 import robust_traj_ros.jsbsim  # noqa: F401  (registers the jsbsim vehicle)
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop, vehicle_factory
-from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP, start_plan
 from robust_traj_ros.core.problem import load_problem
 from robust_traj_ros.jsbsim.flight import deviation_table, fly_plan
 
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
              f"{os.getloadavg()[0]:.1f}), python {platform.python_version()}")
     print(f"# {stamp}\n# {' '.join(sys.argv)}")
     t0 = time.perf_counter()
-    p0 = RobustOCP(m, pb.ocp, Case.NOMINAL).solve()
+    p0 = start_plan(m, pb.ocp)      # the robust cases' start
     p3 = RobustOCP(m, pb.flight_ocp, Case.PREDICTED).solve(p0)
     print(f"# plans: case 0 tf {p0.tf:.4f} s, case 3 tf {p3.tf:.4f} s "
           f"({time.perf_counter() - t0:.1f} s)")

@@ -14,7 +14,9 @@ shipped config, in this process:
 * "construction + first solve": from an empty build cache, everything from the problem
   to the plan. Case 0 from the default guess; case 1 from case 0's plan, and for ours
   case 0's construction and solve are counted in (rockit gets the same case-0 plan as its
-  guess, uncounted). Ours case 1 solves from the one start rockit gets (``starts``
+  guess, uncounted; with the config's ``start.`` options the robust cases' start, the
+  case-0 plan solved with them, is that guess and counted in too). Ours case 1 solves
+  from the one start rockit gets (``starts``
   left out: the shipped config tries three, see docs/performance.md);
 * "re-solve": the built problem solved again from the same guess (median of
   ``--repeats``), the solver call alone; with its iterations and ms per iteration.
@@ -47,13 +49,14 @@ from robust_traj_ros.core.ocp.robust_ocp import (  # noqa: E402
     RobustOCP,
     Trapezoidal,
     clear_build_cache,
+    start_settings,
 )
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
 
 
 def ours(problem, N: int, transcription, repeats: int) -> tuple[list[dict], object, object]:
     """Cases 0 and 1 of ours: construction + first solve from an empty cache, re-solves.
-    Returns the rows, case 0's plan and the case-1 OCP (rockit's case-1 guess)."""
+    Returns the rows, case 1's start and the case-1 OCP (rockit's case-1 guess)."""
     m = problem.model
     st = problem.ocp.with_(nodes=N, starts={})
     rows = []
@@ -65,11 +68,15 @@ def ours(problem, N: int, transcription, repeats: int) -> tuple[list[dict], obje
     (o0, p0), w0, c0 = timed(first0)
 
     def first1():
+        # the robust cases' start: case 0's plan, or with the config's start. options
+        # (start_settings) case 0 solved with them, as compare does
+        first = p0 if start_settings(st) is st else RobustOCP(
+            m, start_settings(st), Case.NOMINAL, transcription=transcription).solve()
         o = RobustOCP(m, st, Case.OPEN_LOOP, transcription=transcription)
-        return o, o.solve(p0)
-    (o1, p1), w1, c1 = timed(first1)
+        return o, o.solve(first), first
+    (o1, p1, s1), w1, c1 = timed(first1)
     for case, ocp, plan, w, c, guess in ((0, o0, p0, w0, c0, None),
-                                         (1, o1, p1, w0 + w1, c0 + c1, p0)):
+                                         (1, o1, p1, w0 + w1, c0 + c1, s1)):
         again = [timed(lambda: ocp.solve(guess)) for _ in range(repeats)]
         last = again[-1][0]
         solve = statistics.median(a[0].stats.solve_time_s for a in again)
@@ -78,7 +85,7 @@ def ours(problem, N: int, transcription, repeats: int) -> tuple[list[dict], obje
                      "resolve_cpu_s": statistics.median(a[2] for a in again),
                      "iterations": last.stats.iterations, "tf": last.tf,
                      "cost": last.cost["total"], "first_tf": plan.tf, "load": load()})
-    return rows, p0, o1
+    return rows, s1, o1
 
 
 def rockit_rows(problem, N: int, plan0, o1, repeats: int) -> list[dict]:

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
-from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP, start_plan
 from robust_traj_ros.core.problem import load_problem
 from robust_traj_ros.core.sim.simulate import Actuators, deviation_from_plan, simulate
 
@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     pb = load_problem(args.config)
     m, f = pb.model, pb.flight
-    p0 = RobustOCP(m, pb.ocp, Case.NOMINAL).solve()
+    p0 = start_plan(m, pb.ocp)      # the robust cases' start
     steps = [
         ("article's OCP, naive sample and hold", pb.ocp, False),
         ("+ reference taken mid-hold", pb.ocp, True),

@@ -70,6 +70,8 @@ from robust_traj_ros.core.ocp.robust_ocp import (  # noqa: E402
     RobustOCP,
     SolveError,
     clear_build_cache,
+    start_plan,
+    start_settings,
 )
 from robust_traj_ros.core.problem import load_problem, problem_from_dict  # noqa: E402
 
@@ -93,7 +95,8 @@ def solve_row(problem, settings, case, base, repeats, label="", solver_options=N
     row = {"label": label, "N": settings.nodes, "case": int(case), "load_start": load()}
     if total:   # from nothing: empty structure cache, build + solve case 0 (+ case k)
         clear_build_cache()
-        o0, b0, _ = timed(lambda: RobustOCP(m, settings, 0, solver_options=solver_options))
+        o0, b0, _ = timed(lambda: RobustOCP(m, settings if case == 0 else start_settings(settings),
+                                            0, solver_options=solver_options))
         p0, s0, _ = timed(lambda: o0.solve())
         tot = b0 + s0
         if case != 0:
@@ -127,7 +130,7 @@ def section_solves(problem, nodes, repeats, out):
     rows = []
     for N in nodes:
         st = problem.ocp.with_(nodes=N)
-        base = RobustOCP(problem.model, st, 0).solve()
+        base = start_plan(problem.model, st)
         for case in Case:
             r, _ = solve_row(problem, st, case, base, repeats)
             rows.append(r)
@@ -169,7 +172,7 @@ def section_np(repeats, out, N=100):
     rows = []
     for npar, pb in np_problems().items():
         st = pb.ocp.with_(nodes=N)
-        base = RobustOCP(pb.model, st, 0).solve()
+        base = start_plan(pb.model, st)
         for case in (1, 2, 3):
             r, _ = solve_row(pb, st, case, base, repeats, label=f"np={npar}", total=False)
             r["np"] = npar
@@ -182,7 +185,7 @@ def section_weights(problem, repeats, out, N=100):
     rows = []
     names = problem.model.state_names
     st0 = problem.ocp.with_(nodes=N)
-    base = RobustOCP(problem.model, st0, 0).solve()
+    base = start_plan(problem.model, st0)
     # the same weight per unit of predicted deviation over P: w (S * half width)^2
     sets = {"x": {"x": 2e-6}, "x,h": {"x": 2e-6, "h": 2e-6},
             "x,h,V": {"x": 2e-6, "h": 2e-6, "V": 2e-6 * 25}}
@@ -230,7 +233,7 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
     for cfg in configs:
         pb = load_problem(CONFIG / cfg)
         st = pb.ocp.with_(nodes=N)
-        base = RobustOCP(pb.model, st, 0).solve()
+        base = start_plan(pb.model, st)
         ref = {}
 
         def record(r, case):
@@ -261,7 +264,7 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
     # exact vs limited-memory Hessian (case 0, 1 only: case 3 takes ~2850 iterations)
     pb = load_problem(CONFIG / "uav_climb.yaml")
     st = pb.ocp.with_(nodes=N)
-    base = RobustOCP(pb.model, st, 0).solve()
+    base = start_plan(pb.model, st)
     for case in (0, 1):
         r, _ = solve_row(pb, st, case, base, 1, label="limited-memory Hessian",
                          solver_options={"hessian_approximation": "limited-memory",
@@ -277,7 +280,7 @@ def section_gain_hold(problem, repeats, out, N=100, holds=(1, 2, 5, 10)):
     from robust_traj_ros.core.evaluation.validation import validate_plan  # noqa: PLC0415
     rows = []
     st0 = problem.ocp.with_(nodes=N)
-    base = RobustOCP(problem.model, st0, 0).solve()
+    base = start_plan(problem.model, st0)
     for case in (2, 3):
         for M in holds:
             st = st0.with_(gain_hold=M)
@@ -303,7 +306,7 @@ def section_replan(problem, repeats, out, N=100):
 
     m = problem.model
     st = problem.ocp.with_(nodes=N)
-    base = RobustOCP(m, st, 0).solve()
+    base = start_plan(m, st)
     o = RobustOCP(m, st, 3)
     plan3 = o.solve(base)
     _, wbuild, _ = timed(o.warm_solver)
@@ -568,7 +571,7 @@ def section_control(problem, out, n=20000, repeats=5):
     import bench_control  # noqa: PLC0415
 
     m = problem.model
-    base = RobustOCP(m, problem.ocp, 0).solve()
+    base = start_plan(m, problem.ocp)
     plan = RobustOCP(m, problem.ocp, 3).solve(base)
     rows = bench_control.section_step(problem, plan, n, repeats, {})
     out["control"] = rows

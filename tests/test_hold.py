@@ -16,7 +16,7 @@ from robust_traj_ros.core.control.hold import HoldLaw, HoldSettings
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
 from robust_traj_ros.core.model.trim import trim_control, trim_states
 from robust_traj_ros.core.ocp.case import Case
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_settings
 from robust_traj_ros.core.problem import load_problem
 
 CONFIG = os.path.join(os.path.dirname(__file__), '..', 'config')
@@ -147,11 +147,14 @@ def test_default_starts_follow_the_trim_end(problem):
     plan, which starts from the case-0 plan without the trim end; case 2 (never
     trim-ending) from the latter. Each default solve is the solve from that plan, the same
     iterations and the same plan to the last bit; and the trim-ending case 0 is itself a
-    trim (its final rates of the acted-on states are zero)."""
+    trim (its final rates of the acted-on states are zero). Both case-0 plans are solved
+    with the start's solver options (start_settings)."""
     m = problem.model
     fl = problem.flight_ocp.with_(nodes=30)
-    free = RobustOCP(m, fl.with_(terminal_trim=False), Case.NOMINAL).solve()
-    trim0 = RobustOCP(m, fl, Case.NOMINAL).solve(free)
+    first = start_settings(fl)
+    assert first is not fl                  # the shipped start.mu_init
+    free = RobustOCP(m, first.with_(terminal_trim=False), Case.NOMINAL).solve()
+    trim0 = RobustOCP(m, first, Case.NOMINAL).solve(free)
     acted = trim_states(m)
     rates = np.array(m.f(trim0.x[-1], trim0.u[-1], m.p0)).ravel()[acted]
     assert np.abs(rates).max() < 1e-6

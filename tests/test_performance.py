@@ -14,6 +14,8 @@ from robust_traj_ros.core.ocp.robust_ocp import (
     RobustOCP,
     clear_build_cache,
     discrete_sensitivity,
+    start_plan,
+    start_settings,
 )
 from robust_traj_ros.core.ocp.solve import (
     STOPPED,
@@ -21,6 +23,7 @@ from robust_traj_ros.core.ocp.solve import (
     SolveError,
     ipopt_derivatives,
     ipopt_options,
+    start_options,
     stoppable,
 )
 
@@ -258,7 +261,7 @@ def test_replan_remaining_reuses_the_built_solver(problem, small, method):
 TUNED = {"case0.mu_init": 1e-2, "case1.mu_init": 1e-2}   # docs/performance.md
 # the speed options of config/uav_climb.yaml: without them IPOPT must find the
 # same optimum (the reference of the "same optimum" claim)
-SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init")
+SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init", "case0.mu_init", "start.mu_init")
 
 
 def test_shipped_config_carries_the_speed_options(problem):
@@ -285,10 +288,8 @@ def test_speed_options_leave_the_flown_plans_bit_for_bit(problem, case):
     gains are not unique, so another path means other gains): identical K, u, tf."""
     fst = problem.flight_ocp.with_(nodes=N)
     off = fst.with_(solver={k: v for k, v in fst.solver.items() if k not in SPEED_KEYS})
-    a = RobustOCP(problem.model, fst, 0).solve()
-    b = RobustOCP(problem.model, off, 0).solve()
-    pa = RobustOCP(problem.model, fst, case).solve(a)
-    pb = RobustOCP(problem.model, off, case).solve(b)
+    pa = RobustOCP(problem.model, fst, case).solve()       # from their starts, as flown
+    pb = RobustOCP(problem.model, off, case).solve()
     assert pa.tf == pb.tf and pa.stats.iterations == pb.stats.iterations
     np.testing.assert_array_equal(pa.K, pb.K)
     np.testing.assert_array_equal(pa.u, pb.u)
@@ -327,6 +328,41 @@ def test_per_case_options_apply_to_their_case_only(problem):
         o = ipopt_options(c, st.solver)
         assert o["ipopt.mu_init"] == (1e-2 if c in (0, 1) else problem.ocp.solver["mu_init"])
         assert not any(k.startswith("case") for k in o)
+
+
+def test_start_options_are_the_robust_cases_start_only(problem):
+    """``start.<option>`` is an option of the case-0 solve the robust cases start from: no
+    case's own solve sees it, the start sees it in place of ``case0.<option>``."""
+    solver = problem.ocp.solver
+    assert solver["case0.mu_init"] == 1e-2 and solver["start.mu_init"] == 1e-3
+    for c in range(4):
+        assert not any(k.startswith("start") for k in ipopt_options(c, solver))
+    assert ipopt_options(0, solver)["ipopt.mu_init"] == 1e-2
+    assert ipopt_options(0, start_options(solver))["ipopt.mu_init"] == 1e-3
+    assert start_options({"tol": 1e-8}) == {"tol": 1e-8}
+    st = problem.ocp.with_(nodes=5)
+    assert start_settings(st.with_(solver={"tol": 1e-8})).solver == {"tol": 1e-8}
+    assert start_settings(st).solver["case0.mu_init"] == 1e-3
+
+
+def test_the_robust_cases_start_from_the_start_not_from_case_0s_plan(problem):
+    """On the N = 30 grid the two barrier starts reach different case-0 optima: case 0's
+    own plan (``case0.mu_init`` 1e-2) is faster than the start (1e-3). The default start of
+    a robust case and :func:`start_plan` (compare's, stress's and the campaign's start) are
+    the case-0 plan solved with ``case0.mu_init`` 1e-3 itself; the robust case from either
+    is the same plan."""
+    st = problem.ocp.with_(nodes=N)
+    own = RobustOCP(problem.model, st, 0).solve()
+    ref = RobustOCP(problem.model, st, 0, solver_options={"case0.mu_init": 1e-3}).solve()
+    assert own.tf < ref.tf - 0.05                       # two optima on this grid
+    first = start_plan(problem.model, st, own)
+    assert first is not own
+    np.testing.assert_array_equal(first.x, ref.x)
+    ocp = RobustOCP(problem.model, st, 2)
+    np.testing.assert_array_equal(ocp._default_start().x, ref.x)
+    same(ocp.solve(), RobustOCP(problem.model, st, 2).solve(ref), rel=1e-9)
+    plain = st.with_(solver={k: v for k, v in st.solver.items() if not k.startswith("start.")})
+    assert start_plan(problem.model, plain, own) is own      # no start options: case 0's
 
 
 # ------------------------------------------------ coarser gains (ocp.gain_hold)

@@ -179,6 +179,10 @@ SOLVER_BAD = [
      'option'),
     ('max_iter: 3000', 'max_iter: 3000\n  case7.tol: 1.0e-3', 'solver.case7.tol: per-case '
      'options are case0.<option> ... case3.<option>'),
+    ('max_iter: 3000', 'max_iter: 3000\n  start.nosuch: 3', 'solver.start.nosuch: not an IPOPT '
+     'option'),
+    ('max_iter: 3000', 'max_iter: 3000\n  start.case1.tol: 1.0e-3', 'solver.start.case1.tol: '
+     'start options are start.<option>'),
     ('max_iter: 3000', 'max_iter: 3000\n  linear_solver: nosuch',
      "solver.linear_solver: 'nosuch' is not a valid setting (valid: ma27"),
     ('print_level: 0', 'print_level: 5.5', 'solver.print_level: 5.5 is outside the allowed '

@@ -44,7 +44,7 @@ from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined, start_plan
 from robust_traj_ros.core.problem import Problem
 from robust_traj_ros.core.sim.simulate import SimResult, simulate
 
@@ -90,15 +90,20 @@ def run(args) -> int:
 
 def solve_all(problem: Problem, progress: Callable[[str], None] = stderr,
               build_times: Optional[dict] = None) -> dict[int, Plan]:
-    """Case 0 first; it warm-starts cases 1-3 (the initial-guess strategy).
+    """Case 0 first; its plan warm-starts cases 1-3 (the initial-guess strategy; case 0
+    solved with the ``start.`` solver options where the config has them,
+    :func:`~robust_traj_ros.core.ocp.robust_ocp.start_plan`).
     ``build_times``: filled with each case's wall time to build its NLP [s] (each builds
     in a thread of its own while the case before it solves)."""
-    plans = {}
+    plans, first = {}, None
     # the next case's NLP builds (in its own thread) while this one solves
     makers = [lambda case=case: RobustOCP(problem.model, problem.ocp, case) for case in Case]
     for c, ocp in zip((int(case) for case in Case), pipelined(makers)):
+        if c > 0 and first is None:
+            with Ticker(progress, "start of cases 1-3: IPOPT"):
+                first = start_plan(problem.model, problem.ocp, plans[0])
         with Ticker(progress, f"case {c}: IPOPT"):
-            plan = plans[c] = ocp.solve(plans.get(0))
+            plan = plans[c] = ocp.solve(first)
         build = ocp.build_time_s
         if build_times is not None:
             build_times[c] = build

@@ -45,7 +45,7 @@ from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, pipelined, start_plan
 from robust_traj_ros.core.problem import Problem
 
 #: the controller rates --rate accepts: from one command per second to the 1 kHz of the
@@ -155,9 +155,12 @@ def solve_flown_plans(problem: Problem, progress: Callable = stderr) -> dict[str
              ("2-article", problem.ocp, Case.CLOSED_LOOP))
     # the next plan's NLP builds (in its own thread) while this one solves
     makers = [lambda st=st, case=case: RobustOCP(m, st, case) for _, st, case in specs]
+    start = None
     for key, ocp in zip((key for key, _, _ in specs), pipelined(makers)):
+        if key != "0" and start is None:      # as in compare: the robust cases' start
+            start = start_plan(m, problem.ocp, plans["0"])
         with Ticker(progress, f"plan {key}: IPOPT"):
-            plans[key] = ocp.solve(plans.get("0"))
+            plans[key] = ocp.solve(start)
         progress(f"plan {key}: tf = {plans[key].tf:.4f} s, {plans[key].stats.iterations} "
                  f"iterations; build {ocp.build_time_s:.2f} s, IPOPT "
                  f"{plans[key].stats.solve_time_s:.2f} s")

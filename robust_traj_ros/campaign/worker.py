@@ -33,7 +33,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.model.uav import build_fixed_wing_model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_plan
 from robust_traj_ros.core.ocp.solve import SolveError
 from robust_traj_ros.core.problem import Problem, problem_from_dict
 from robust_traj_ros.core.sim.simulate import simulate
@@ -116,6 +116,9 @@ def solve_plan(job: PlanJob, guess: Optional[dict] = None) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     res = {"job": job.id, "case": job.case, "plan": None, **worker_identity()}
     try:
+        if guess_plan is not None and job.case != 0:   # the robust cases' start (start_plan)
+            guess_plan = start_plan(problem.model, plan_settings(problem, 0, job.options),
+                                    guess_plan)
         plan = RobustOCP(problem.model, settings, job.case).solve(guess_plan)
         res.update(plan=plan, ok=True, status=plan.stats.status,
                    iterations=plan.stats.iterations, solve_time_s=plan.stats.solve_time_s,

@@ -62,6 +62,7 @@ from robust_traj_ros.core.ocp.solve import (
     ipopt_options,
     make_plan,
     run_ipopt,
+    start_options,
 )
 from robust_traj_ros.core.ocp.transcription import (
     HermiteSimpson,
@@ -397,6 +398,9 @@ class RobustOCP:
         ``terminal_trim`` the case-0 plan without the trim end (a continuation: from the
         default guess the trim end alone lands in another local optimum).
 
+        A robust case's start is solved with the ``start.`` solver options
+        (:func:`start_settings`).
+
         From the trim-ending case 0 a trim-ending robust case starts feasible at its end:
         the flown case 3 takes 40 instead of 50 iterations to the same plan at N = 100
         (the update gain K S within 5e-7), its solve 16 % less time (docs/performance.md,
@@ -409,6 +413,7 @@ class RobustOCP:
             first = st.with_(terminal_trim=False)
         else:
             first = st if trim or not st.terminal_trim else st.with_(terminal_trim=False)
+            first = start_settings(first)       # with the start's solver options
         return RobustOCP(self.model, first, Case.NOMINAL, transcription=self.transcription,
                          **self.problem.terms()).solve()
 
@@ -755,6 +760,30 @@ def pipelined(makers: Iterable[Callable[[], "RobustOCP"]]) -> Iterator["RobustOC
         if len(made) == 2:                  # the one before it, handed out here
             yield made.pop(0)
     yield from made
+
+
+def start_settings(settings: OCPSettings) -> OCPSettings:
+    """The settings of the case-0 solve that the robust cases of ``settings`` start from:
+    the ``solver`` section with its ``start.<option>`` keys in place of
+    ``case0.<option>`` (:func:`~.solve.start_options`); ``settings`` itself without them.
+
+    The shipped config solves case 0's own plan with ``case0.mu_init`` 1e-2 (35 instead
+    of 87 iterations to the same optimum at N = 100) and the start with ``start.mu_init``
+    1e-3: on coarse grids the two reach different local optima, and the robust cases'
+    gains fly well from the start of 1e-3 (docs/performance.md, "Case 0 in 35
+    iterations")."""
+    solver = start_options(settings.solver)
+    return settings if solver == dict(settings.solver) else settings.with_(solver=solver)
+
+
+def start_plan(model: Model, settings: OCPSettings, plan0: Optional[Plan] = None) -> Plan:
+    """The case-0 plan that the robust cases of ``settings`` start from: ``plan0`` (case
+    0's own plan of ``settings``) when the start's solver options are case 0's, else
+    case 0 solved with them (:func:`start_settings`)."""
+    first = start_settings(settings)
+    if plan0 is not None and first is settings:
+        return plan0
+    return RobustOCP(model, first, Case.NOMINAL).solve()
 
 
 def solve_case(problem, case: Case | int, guess: Optional[Plan] = None, **overrides) -> Plan:

@@ -52,11 +52,30 @@ class SolveError(RuntimeError):
         self.solve_time_s = solve_time_s
 
 
+#: the head of a ``solver`` key that applies to the case-0 solve a robust case starts
+#: from (:func:`start_options`), not to case 0's own plan
+START = "start"
+
+
+def start_options(solver_options: Mapping) -> dict:
+    """The ``solver`` section of the case-0 solve that a robust case starts from (its
+    default start, and the start ``compare`` and ``stress`` give cases 1-3): every
+    ``start.<name>`` in place of ``case0.<name>``. Without ``start.`` keys this is the
+    section itself, and the robust cases start from case 0's own plan."""
+    out = {k: v for k, v in solver_options.items() if k.partition(".")[0] != START}
+    for key, val in solver_options.items():
+        head, _, rest = key.partition(".")
+        if head == START:
+            out[f"case0.{rest}"] = val
+    return out
+
+
 def ipopt_options(case: int, solver_options: dict) -> dict:
     """nlpsol options from the ``solver`` section: IPOPT options by their name (or
     ``ipopt.<name>``, or another plugin's ``<plugin>.<name>``); ``case<N>.<name>``
-    applies to case N only, after the common ones."""
-    sopts = dict(solver_options)
+    applies to case N only, after the common ones. ``start.<name>`` keys are not
+    options of any case's own solve (:func:`start_options`)."""
+    sopts = {k: v for k, v in solver_options.items() if k.partition(".")[0] != START}
     opts = {
         "ipopt.print_level": int(sopts.pop("print_level", 0)),
         "print_time": False,
@@ -256,7 +275,12 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
         pc = _per_case(key)
         if pc is not None and (pc[0] not in (0, 1, 2, 3) or not pc[1]):
             return key, "per-case options are case0.<option> ... case3.<option>"
-        name = pc[1] if pc is not None else key
+        head, _, rest = key.partition(".")
+        if head == START and (not rest or _per_case(rest) is not None
+                              or rest.partition(".")[0] == START):
+            return key, ("start options are start.<option>, an option of the case-0 solve "
+                         "the robust cases start from")
+        name = pc[1] if pc is not None else (rest if head == START else key)
         if isinstance(val, int) and not isinstance(val, bool) and not (
                 -2 ** 31 <= val < 2 ** 31):       # IPOPT's Index: it would wrap around
             return key, f"{val!r} is outside IPOPT's integer range [-2^31, 2^31 - 1]"
@@ -264,18 +288,23 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
                 isinstance(val, int) and not isinstance(val, bool) and 0 <= val <= 12):
             return key, f"{val!r} is outside the allowed range [0, 12] (an integer)"
     quiet = {"print_time": False, "ipopt.sb": "yes", "ipopt.print_level": 0}
-    for case in (0, 1, 2, 3):
-        opts = ipopt_options(case, solver)
+    start = start_options(solver)
+    # each case's own solve, then the case-0 solve the robust cases start from
+    for case, section in ((0, solver), (1, solver), (2, solver), (3, solver), (0, start)):
+        opts = ipopt_options(case, section)
         if _creation_error({**opts, "ipopt.print_level": 0}) is None:
             continue
         # name the culprit: each of this case's options alone
         for key in solver:
-            pc = _per_case(key)
+            alone = {key: solver[key]}
+            if section is start:
+                alone = start_options(alone)
+            pc = _per_case(next(iter(alone)))
             if pc is not None and pc[0] != case:
                 continue
-            one = ipopt_options(case, {key: solver[key]})
+            one = ipopt_options(case, alone)
             why = _creation_error({**quiet, **one, "ipopt.print_level": 0}) if key not in (
-                "print_level", f"case{case}.print_level") else None
+                "print_level", f"case{case}.print_level", f"{START}.print_level") else None
             if why:
                 if why.startswith("wrong type"):
                     why += f" (got {type(solver[key]).__name__} {solver[key]!r})"
@@ -288,7 +317,8 @@ def check_solver_options(solver_options: Mapping, where: str = "solver") -> None
     """Raise :class:`ConfigError` naming ``<where>.<key>`` unless every option of the
     ``solver`` section is one CasADi's IPOPT interface accepts for every case, with a
     valid value: names, types and ranges are IPOPT's own (checked by creating the solver of
-    a one-variable NLP with them, a few ms, cached). ``case<N>.<option>`` needs N in 0-3."""
+    a one-variable NLP with them, a few ms, cached). ``case<N>.<option>`` needs N in 0-3;
+    ``start.<option>`` is checked as an option of case 0 (:func:`start_options`)."""
     try:
         items = tuple(sorted(dict(solver_options).items()))
         hash(items)
