@@ -36,6 +36,8 @@ import numpy as np
 def build_rockit(problem, N: int, case: int, guess: dict, intg: str = "heun", expand=False):
     import rockit  # noqa: PLC0415
 
+    from robust_traj_ros.core.ocp.solve import ipopt_options  # noqa: PLC0415
+
     m = problem.model
     st = problem.ocp
     ocp = rockit.Ocp(T=rockit.FreeTime(float(guess["tf"][0])))
@@ -90,19 +92,9 @@ def build_rockit(problem, N: int, case: int, guess: dict, intg: str = "heun", ex
         for i, si in enumerate(S):
             ocp.set_initial(si, guess["S"][:, i, 0])
     del tgrid
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-            "error_on_fail": False, "expand": bool(expand)}
-    per_case = {}
-    for k, v in problem.ocp.solver.items():
-        head, _, rest = k.partition(".")
-        if head.startswith("case") and head[4:].isdigit() and rest:   # as RobustOCP does
-            if int(head[4:]) == case:
-                per_case[rest] = v
-        elif k != "print_level":
-            opts[f"ipopt.{k}"] = v
-    for k, v in per_case.items():
-        if k != "print_level":
-            opts[f"ipopt.{k}"] = v
+    # the same IPOPT options as RobustOCP's case (per-case ones included), quiet
+    opts = {**ipopt_options(case, problem.ocp.solver), "ipopt.print_level": 0,
+            "expand": bool(expand)}
     ocp.solver("ipopt", opts)
     ocp.method(rockit.MultipleShooting(N=N, M=1, intg=intg))
     return ocp

@@ -204,7 +204,7 @@ def section_weights(problem, repeats, out, N=100):
 
 
 #: the speed options of config/uav_climb.yaml (docs/performance.md, "Levers")
-SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init")
+SPEED_KEYS = ("mumps_mem_percent", "case1.mu_init", "case0.mu_init", "start.mu_init")
 
 
 def untuned(problem):
@@ -217,7 +217,7 @@ def untuned(problem):
 LEVERS = {
     "reference (config)": {},
     "mu_init 0.1": {"mu_init": 0.1},
-    "case0.mu_init 1e-2": {"case0.mu_init": 1e-2},
+    "case0.mu_init 1e-3 (the start's)": {"case0.mu_init": 1e-3},
     "case2.mumps_pivtol 1e-8": {"case2.mumps_pivtol": 1e-8},
     "mu_strategy adaptive": {"mu_strategy": "adaptive"},
     "MUMPS AMD ordering": {"mumps_pivot_order": 0},
@@ -257,7 +257,7 @@ def section_levers(problem, repeats, out, N=100, configs=("uav_climb.yaml",
         if any(k in pb.ocp.solver for k in SPEED_KEYS):
             pu = untuned(pb)
             stu = pu.ocp.with_(nodes=N)
-            base_u = RobustOCP(pu.model, stu, 0).solve()
+            base_u = start_plan(pu.model, stu)
             for case in Case:
                 record(solve_row(pu, stu, case, base_u, repeats, label="speed options off",
                                  total=False)[0], case)
@@ -591,13 +591,10 @@ def section_e2e(problem, out, n=2000):
 
 
 def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
-    """Ours vs rockit with the config's IPOPT options, without the speed options, and with
-    case0.mu_init 1e-2 (where both transcriptions reach the same case-0 optimum); both
-    get the same options each time."""
+    """Ours vs rockit with the config's IPOPT options and without the speed options (case
+    0 with mu_init 1e-3 then); both get the same options each time."""
     rows = []
-    tuned0 = problem.with_ocp(solver={**problem.ocp.solver, "case0.mu_init": 1e-2})
-    for label, pb in (("config", problem), ("speed options off", untuned(problem)),
-                      ("config + case0.mu_init 1e-2", tuned0)):
+    for label, pb in (("config", problem), ("speed options off", untuned(problem))):
         rows += _rockit_rows(pb, repeats, nodes, expand, label)
     out["rockit"] = rows
 
@@ -610,7 +607,7 @@ def _rockit_rows(problem, repeats, nodes, expand, label):
         o0 = RobustOCP(problem.model, st, 0)
         g0 = o0.default_guess()
         ours0, _ = solve_row(problem, st, 0, None, repeats, total=False)
-        plan0 = o0.solve()
+        plan0 = start_plan(problem.model, st, o0.solve())    # case 1's start
         o1 = RobustOCP(problem.model, st, 1)
         g1 = o1.complete_guess(o1.guess_from_plan(plan0))
         ours1, _ = solve_row(problem, st, 1, plan0, repeats, total=False)
