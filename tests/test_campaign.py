@@ -297,6 +297,8 @@ BAD_SPECS = [
      "sweep point 0 (x.CD0=0): ocp: unknown key(s) ['sensitivity_weight']"),
     ({'sweep': {'points': {'ocp.nodes': [30, 1]}}},
      'sweep point 1 (nodes=1): ocp.nodes: 1 is outside the allowed range [2, 100000]'),
+    ({'sweep': {'points': {'ocp.gain_regularization': [0, 0.0]}}},   # one value, one point
+     'sweep.points.ocp.gain_regularization: duplicate values in [0, 0.0]'),
     ({'sweep': {'points': {'ocp.gain_bounds.upper': [0.5, -1.0]}}},
      'sweep point 1 (gain_bounds.upper=-1): ocp.gain_bounds.upper: -1.0 is outside'),
     ({'sweep': {'points': {'name': ['a', 'b']}}},

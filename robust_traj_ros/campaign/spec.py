@@ -110,6 +110,18 @@ def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
 
 
+def _same_value(obj):
+    """``obj`` with every number as a float, so that values a problem file reads alike
+    (0 and 0.0, 100 and 100.0) compare equal; booleans and text as they are."""
+    if isinstance(obj, bool) or not isinstance(obj, (int, float, list, tuple, dict)):
+        return obj
+    if isinstance(obj, (int, float)):
+        return float(obj)
+    if isinstance(obj, dict):
+        return {k: _same_value(v) for k, v in obj.items()}
+    return [_same_value(v) for v in obj]
+
+
 def problem_json(raw: Mapping) -> str:
     """A problem file as JSON, key order kept (states and controls are ordered)."""
     return json.dumps(raw, separators=(",", ":"), default=_json_default)
@@ -768,8 +780,9 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
             if not isinstance(vals, list) or not vals:
                 raise ConfigError(f"sweep.points.{k}: expected a non-empty list of values, "
                                   f"got {vals!r}")
-            if len({_canonical(v) for v in vals}) != len(vals):
-                raise ConfigError(f"sweep.points.{k}: duplicate values in {vals}")
+            if len({_canonical(_same_value(v)) for v in vals}) != len(vals):
+                raise ConfigError(f"sweep.points.{k}: duplicate values in {vals} (numbers "
+                                  f"compare by value: 0 and 0.0 are one point)")
             lists.append((k, vals))
         sweep_paths = tuple(k for k, _ in lists)
         for k, vals in lists:
