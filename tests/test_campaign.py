@@ -299,6 +299,14 @@ BAD_SPECS = [
      'sweep point 1 (nodes=1): ocp.nodes: 1 is outside the allowed range [2, 100000]'),
     ({'sweep': {'points': {'ocp.gain_regularization': [0, 0.0]}}},   # one value, one point
      'sweep.points.ocp.gain_regularization: duplicate values in [0, 0.0]'),
+    ({'cases': [0], 'sweep': {'points': {'solver.start.mu_init': [1e-3, 1e-2]}}},
+     'sweep.points.solver.start.mu_init: solver.start.mu_init is an option of the case-0 '
+     'solve that the robust cases 1-3 start from, but this campaign has cases [0]'),
+    ({'sweep': {'points': {'solver.case2.mu_init': [1e-3, 1e-2]}}},
+     "sweep.points.solver.case2.mu_init: solver.case2.mu_init is an option of case 2's own "
+     'solve, but this campaign has cases [0, 3]'),
+    ({'sweep': {'points': {'solver.case3.nosuch': [1, 2]}}},
+     'sweep point 0 (case3.nosuch=1): solver.case3.nosuch: not an IPOPT option'),
     ({'sweep': {'points': {'ocp.gain_bounds.upper': [0.5, -1.0]}}},
      'sweep point 1 (gain_bounds.upper=-1): ocp.gain_bounds.upper: -1.0 is outside'),
     ({'sweep': {'points': {'name': ['a', 'b']}}},
@@ -374,6 +382,16 @@ def test_accepted_neighbours_of_the_refused_specs():
     spec = spec_from_dict(spec_dict(loop={'rate_hz': 100, 'hold_compensation': False}))
     assert spec.loop.rate_hz == 100 and not spec.loop.hold_compensation
     assert spec_from_dict(spec_dict(name='a' * 255)).name == 'a' * 255
+
+
+def test_a_sweep_sets_solver_options_by_their_dotted_names():
+    """The solver section's option names hold dots (case<N>.<option>, start.<option>):
+    ``solver.case3.mu_init`` sets that option, not a mapping ``case3``."""
+    spec = spec_from_dict(spec_dict(sweep={'points': {'solver.case3.mu_init': [1e-3, 1e-2],
+                                                      'solver.start.mu_init': [1e-3]}}))
+    solvers = [json.loads(p.raw_json)['solver'] for p in spec.points]
+    assert [s['case3.mu_init'] for s in solvers] == [1e-3, 1e-2]
+    assert all(s['start.mu_init'] == 1e-3 and 'case3' not in s for s in solvers)
 
 
 def test_terminal_columns_cover_every_sweep_point(cluster, tmp_path):

@@ -47,6 +47,7 @@ from robust_traj_ros.core.checks import (
 )
 from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
+from robust_traj_ros.core.ocp.solve import START, per_case
 from robust_traj_ros.core.problem import Problem, find_config, problem_from_dict
 from robust_traj_ros.core.sim.simulate import Actuators
 from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options
@@ -137,9 +138,17 @@ def _json_default(o):
     raise TypeError(f"not JSON serializable: {type(o).__name__}")
 
 
-def set_path(raw: dict, dotted: str, value, where: str) -> None:
-    """Set ``raw[a][b][c] = value`` for ``dotted = "a.b.c"``, creating mappings on the way."""
+def _path_keys(dotted: str) -> list[str]:
     keys = dotted.split(".")
+    return keys[:1] + [".".join(keys[1:])] if keys[0] == "solver" and len(keys) > 2 else keys
+
+
+def set_path(raw: dict, dotted: str, value, where: str) -> None:
+    """Set ``raw[a][b][c] = value`` for ``dotted = "a.b.c"``, creating mappings on the way.
+    The ``solver`` section's option names are flat and may hold dots themselves
+    (``case1.mu_init``, ``start.mu_init``, ``ipopt.tol``): ``solver.<rest>`` sets the
+    option named ``<rest>``."""
+    keys = _path_keys(dotted)
     if not all(keys):
         raise ConfigError(f"{where}: {dotted!r} is not a dotted path like 'ocp.nodes'")
     if keys[0] not in SWEEPABLE_SECTIONS:
@@ -674,8 +683,21 @@ def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str
     the loop takes them once, from ``loop.*`` (default: the base problem's ``flight``), so a
     sweep of them would give points that differ in their label only. The other ``flight``
     options shape the plans of cases 2 and 3 with ``plan_options: flight`` only. So do the
-    ``ocp`` options of :data:`ROBUST_OCP_FIELDS` for the cases listed there."""
+    ``ocp`` options of :data:`ROBUST_OCP_FIELDS` for the cases listed there, a
+    ``solver.case<N>.<option>`` case N only and a ``solver.start.<option>`` the robust
+    cases' start only."""
     keys = path.split(".")
+    if keys[0] == "solver" and len(keys) >= 3:
+        pc = per_case(".".join(keys[1:]))
+        seen = (pc[0],) if pc is not None else (1, 2, 3) if keys[1] == START else None
+        if seen is not None and not set(cases) & set(seen):
+            what = (f"case {pc[0]}'s own solve" if pc is not None
+                    else "the case-0 solve that the robust cases 1-3 start from")
+            raise ConfigError(
+                f"sweep.points.{path}: solver.{'.'.join(keys[1:])} is an option of {what}, "
+                f"but this campaign has cases {list(cases)}, so every sweep point would fly "
+                f"the same plans")
+        return
     if keys[0] == "ocp" and len(keys) >= 2 and keys[1] in ROBUST_OCP_FIELDS:
         seen = ROBUST_OCP_FIELDS[keys[1]]
         if not set(cases) & set(seen):

@@ -181,7 +181,7 @@ def instance_options(nlp: dict) -> dict:
     return {**ipopt_derivatives(nlp), **stop_check(nlp)}
 
 
-def _per_case(key: str):
+def per_case(key: str):
     """(case, option) of a ``case<N>.<option>`` key, else None."""
     head, _, rest = key.partition(".")
     m = _CASE_KEY.match(head)
@@ -272,11 +272,11 @@ def _creation_error(opts: dict) -> Optional[str]:
 def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
     solver = dict(items)
     for key, val in solver.items():
-        pc = _per_case(key)
+        pc = per_case(key)
         if pc is not None and (pc[0] not in (0, 1, 2, 3) or not pc[1]):
             return key, "per-case options are case0.<option> ... case3.<option>"
         head, _, rest = key.partition(".")
-        if head == START and (not rest or _per_case(rest) is not None
+        if head == START and (not rest or per_case(rest) is not None
                               or rest.partition(".")[0] == START):
             return key, ("start options are start.<option>, an option of the case-0 solve "
                          "the robust cases start from")
@@ -299,7 +299,7 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
             alone = {key: solver[key]}
             if section is start:
                 alone = start_options(alone)
-            pc = _per_case(next(iter(alone)))
+            pc = per_case(next(iter(alone)))
             if pc is not None and pc[0] != case:
                 continue
             one = ipopt_options(case, alone)
