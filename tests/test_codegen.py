@@ -69,6 +69,26 @@ def test_a_compiled_library_is_loaded_not_rebuilt(fresh, problem, monkeypatch):
     assert not [p for p in fresh.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
+def test_the_cache_keeps_the_most_recently_used_libraries(fresh, problem, monkeypatch):
+    """A build removes the least recently used libraries beyond MAX_LIBRARIES; a load
+    marks its library used, so it is kept."""
+    import os
+    monkeypatch.setattr(codegen, "MAX_LIBRARIES", 3)
+    fresh.mkdir(parents=True)
+    for i in range(5):                                   # older and older
+        old = fresh / f"old{i}.so"
+        old.write_bytes(b"")
+        os.utime(old, (1e9 - i, 1e9 - i))
+    codegen.compiled(_step(problem.model))
+    assert sorted(p.name for p in fresh.glob("old*.so")) == ["old0.so", "old1.so"]
+    (lib,) = fresh.glob("certificate_rk4_*.so")
+    os.utime(lib, (1.0, 1.0))                            # as if long unused
+    monkeypatch.setattr(codegen, "_loaded", {})          # another process: loads it
+    codegen.compiled(_step(problem.model))
+    assert lib.stat().st_mtime > 1e9                     # marked used
+    assert len(list(fresh.glob("*.so"))) == 3
+
+
 def test_a_library_that_does_not_load_is_built_again(fresh, problem, monkeypatch):
     """(Its load is made to fail once: a damaged file cannot be written over a library
     this process has mapped, and dlopen would hand back the mapped one by its path.)"""

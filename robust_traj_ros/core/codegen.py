@@ -20,6 +20,11 @@ CasADi cannot generate code for fall back. A library that does not load (a damag
 another machine's) is built again, once. Libraries are only ever renamed into place, never
 written over, so a process that has one loaded keeps its copy.
 
+The directory keeps the :data:`MAX_LIBRARIES` most recently used libraries: loading one
+marks it used (its modification time), and each build removes the least recently used
+beyond that count (a process that has one loaded keeps its mapping; a later process
+builds it again).
+
 Environment: ``ROBUST_TRAJ_CODEGEN`` (``0`` off, default on), ``ROBUST_TRAJ_CODEGEN_DIR``
 (the cache directory; default ``$XDG_CACHE_HOME/robust_traj_ros/codegen``, else
 ``~/.cache/robust_traj_ros/codegen``), ``CC`` (the compiler, default ``cc``).
@@ -48,6 +53,9 @@ FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
 
 #: the longest a compilation may take [s] before the function falls back
 COMPILE_TIMEOUT_S = 300.0
+
+#: libraries the cache directory keeps, the most recently used (module docstring)
+MAX_LIBRARIES = 64
 
 _lock = threading.Lock()
 _loaded: dict[str, ca.Function] = {}
@@ -112,8 +120,10 @@ def compiled(fn: ca.Function) -> ca.Function:
             why = _build(source, cc, library)
             if why is not None:
                 return _fall_back(fn, why)
+            _prune(library.parent, MAX_LIBRARIES)
         try:
             ext = ca.external(name, str(library))
+            _mark_used(library)
             break
         except RuntimeError as e:
             if attempt == 2:
@@ -122,6 +132,29 @@ def compiled(fn: ca.Function) -> ca.Function:
     with _lock:
         _loaded[key] = ext
     return ext
+
+
+def _mark_used(library: Path) -> None:
+    try:
+        os.utime(library)
+    except OSError:             # (a read-only cache still serves; pruning is best effort)
+        pass
+
+
+def _prune(directory: Path, keep: int) -> None:
+    """Remove the libraries of ``directory`` beyond the ``keep`` most recently used."""
+    used = []
+    for lib in directory.glob("*.so"):
+        try:
+            used.append((lib.stat().st_mtime, lib.name, lib))
+        except OSError:         # (removed by another process meanwhile)
+            continue
+    used.sort(reverse=True)
+    for _, _, lib in used[keep:]:
+        try:
+            lib.unlink()
+        except OSError:
+            pass
 
 
 def _build(source: str, cc: list[str], library: Path) -> Optional[str]:
