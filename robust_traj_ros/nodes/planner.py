@@ -125,7 +125,6 @@ from robust_traj_ros.ros.params import (
     Param,
     declare_config_file,
     declare_parameters,
-    given_parameters,
 )
 
 #: Parameters whose change triggers a re-solve.
@@ -384,10 +383,11 @@ class PlannerNode(Node):
         cfg = declare_config_file(self)
         pb = problem if problem is not None else load_problem(cfg or None)
         self.problem = pb
-        # the parameters given (overrides, -p, --params-file) do not take a default: a
-        # problem value outside the planner's range is refused only when its parameter is
-        # not set
-        why = check_problem_defaults(pb, given_parameters(self, ("nodes", "max_iter")))
+        # the parameters given (overrides, -p, --params-file), which do not take a default:
+        # rclpy keeps them in Node._parameter_overrides, which has no public accessor before
+        # a declaration (without it every parameter counts as not given, and a problem value
+        # outside the planner's range is refused even when the parameter is set)
+        why = check_problem_defaults(pb, set(getattr(self, "_parameter_overrides", {})))
         if why:
             raise ConfigError(why)
         declare_parameters(self, parameters(pb), self._validate)

@@ -39,7 +39,6 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.exceptions import ParameterException
-from rclpy.parameter import Parameter
 
 from robust_traj_ros.core.checks import ConfigError
 
@@ -295,21 +294,6 @@ def declare_config_file(node) -> str:
                                       CONFIG_FILE.descriptor(CONFIG_FILE.default)).value
     except ParameterException as e:
         raise ConfigError(_start_reason(CONFIG_FILE, e)) from e
-
-
-def given_parameters(node, names: Iterable[str]) -> set[str]:
-    """The parameters among ``names`` that the user set (overrides, ``-p``,
-    ``--params-file``), before they are declared: each is declared untyped without a
-    value, which an override gives its value, read and undeclared again. (rclpy has no
-    public accessor of the overrides before a declaration.) Call it before the table's
-    declaration and before any on-set callback is added."""
-    given = set()
-    for name in names:
-        p = node.declare_parameter(name, None, ParameterDescriptor(dynamic_typing=True))
-        if p.type_ != Parameter.Type.NOT_SET:
-            given.add(name)
-        node.undeclare_parameter(name)
-    return given
 
 
 def _resolved(table: Iterable[Param]):
