@@ -121,7 +121,7 @@ def solve_rockit(problem, N: int, case: int, guess: dict, repeats: int = 3, intg
 
 
 def main(argv=None) -> int:
-    from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP  # noqa: PLC0415
+    from robust_traj_ros.core.ocp.robust_ocp import Case, RobustOCP, start_plan  # noqa: PLC0415
     from robust_traj_ros.core.problem import load_problem  # noqa: PLC0415
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -138,7 +138,7 @@ def main(argv=None) -> int:
         st = problem.ocp.with_(nodes=N)
         o0 = RobustOCP(problem.model, st, Case.NOMINAL)
         g0 = o0.default_guess()
-        plan0 = o0.solve()
+        plan0 = start_plan(problem.model, st, o0.solve())      # case 1's start
         o1 = RobustOCP(problem.model, st, Case.OPEN_LOOP)
         g1 = o1.complete_guess(o1.guess_from_plan(plan0))
         for case, g in ((0, g0), (1, g1)):

@@ -68,10 +68,11 @@ solver:
   mumps_mem_percent: 50 # MUMPS workspace 1.5x its estimate, not 11x: no page faults per factorization
   case1.mu_init: 1.0e-2 # per-case barrier start: case 1 111 -> 51 iterations from case 0's plan
   case0.mu_init: 1.0e-2 # case 0's own plan: 87 -> 35 iterations, the same optimum at N = 100, 200
+  # (the article's formulation; the trim-ending flight case 0 at N = 100 finds a faster one)
   start.mu_init: 1.0e-3 # the case-0 solve the robust cases start from keeps 1e-3: on coarse
   # grids 1e-2 reaches another (faster) case-0 optimum, and the robust cases' gains, of
   # which only K S is determined (ocp.gain_regularization), fly worse from it (case 2
-  # through the nodes at N = 50: 0.13 -> 0.33 m). At N = 100 both starts are the same plan.
+  # through the nodes at N = 50: 0.13 -> 0.33 m). The robust plans are the ones before.
   # Not shipped: case2.mumps_pivtol 1e-8 (17 -> 9 ms/it), the same tf and cost, other gains
   # that fly case 2 worse in the same way.
 

@@ -168,6 +168,42 @@ def body_case2_and_lockstep_vs_core():
     return out
 
 
+def body_planner_robust_after_case0():
+    """Case 3 solved at start, and case 3 solved after a case-0 solve (the planner warm-starts
+    from its last plan): the same plan, because a robust case starts from the robust cases'
+    start (start.mu_init), not from case 0's own plan (case0.mu_init), which on this grid
+    is another optimum."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    out = {}
+    for first in (3, 0):
+        node = PlannerNode(parameter_overrides=[Parameter('case', value=first),
+                                                Parameter('nodes', value=30)])
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+
+        def wait(n):
+            end = time.monotonic() + 120
+            while (node.busy or node.solves < n) and time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.05)
+        wait(1)
+        out[f'first_{first}_tf'] = node.plan.tf
+        if first == 0:
+            node.set_parameters([Parameter('case', value=3)])
+            wait(2)
+        out[f'after_{first}'] = [node.plan.case, node.plan.tf,
+                                 np.asarray(node.plan.K).tolist()]
+        ex.remove_node(node)
+        node.destroy_node()
+    rclpy.shutdown()
+    return out
+
+
 def body_planner_failure():
     """A failing re-solve keeps the last good plan; diagnostics carry IPOPT's status."""
     import rclpy
@@ -594,6 +630,14 @@ def test_article_case2_with_rate_limited_actuators(case2_runs):
     assert ol < s['x_dev_max_m'] < 15.0                 # observed 7.6 m
     fe = s['final_error']
     assert abs(fe['h']) < 8.0 and abs(fe['V']) < 4.0    # observed -3.8 m, +2.4 m/s
+
+
+def test_a_robust_case_after_case_0_starts_from_the_start():
+    r = run_ros('test_nodes_loop:body_planner_robust_after_case0', timeout=TIMEOUT)
+    assert r['first_0_tf'] < r['first_3_tf'] - 0.05      # case 0's own plan: another optimum
+    assert r['after_0'][0] == r['after_3'][0] == 3
+    assert r['after_0'][1] == r['after_3'][1]
+    np.testing.assert_array_equal(r['after_0'][2], r['after_3'][2])
 
 
 def test_planner_failure_keeps_last_plan():

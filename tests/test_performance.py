@@ -345,6 +345,18 @@ def test_start_options_are_the_robust_cases_start_only(problem):
     assert start_settings(st).solver["case0.mu_init"] == 1e-3
 
 
+def test_start_options_in_an_ocps_own_solver_options_reach_its_start(problem):
+    """``RobustOCP(solver_options={"start.mu_init": v})`` solves the default start with v
+    (as the same key in settings.solver does), not silently as the settings say."""
+    st = problem.ocp.with_(nodes=N)
+    given = RobustOCP(problem.model, st, 2, solver_options={"start.mu_init": 1e-2})
+    in_settings = st.with_(solver={**st.solver, "start.mu_init": 1e-2})
+    ref = RobustOCP(problem.model, in_settings, 2)
+    np.testing.assert_array_equal(given._default_start().x, ref._default_start().x)
+    own = RobustOCP(problem.model, st, 0).solve()             # case0.mu_init 1e-2
+    np.testing.assert_array_equal(given._default_start().x, own.x)
+
+
 def test_the_robust_cases_start_from_the_start_not_from_case_0s_plan(problem):
     """On the N = 30 grid the two barrier starts reach different case-0 optima: case 0's
     own plan (``case0.mu_init`` 1e-2) is faster than the start (1e-3). The default start of

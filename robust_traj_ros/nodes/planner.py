@@ -114,7 +114,7 @@ from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.plan_file import load_plan_for
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_settings
 from robust_traj_ros.core.ocp.settings import METHODS, OCPSettings
 from robust_traj_ros.core.ocp.solve import STOPPED, SolveError, stoppable
 from robust_traj_ros.core.problem import Problem, load_problem
@@ -484,7 +484,11 @@ class PlannerNode(Node):
             t0 = time.perf_counter()
             try:
                 with stoppable(stop):
-                    plan = self._ocp(req).solve(guess=guess)
+                    ocp = self._ocp(req)
+                    if (guess is not None and guess.case == 0 and ocp.case != 0
+                            and start_settings(ocp.settings) is not ocp.settings):
+                        guess = None      # the robust cases' start, not case 0's own plan
+                    plan = ocp.solve(guess=guess)
                 outcome = plan
             except SolveError as e:
                 outcome = e

@@ -54,6 +54,7 @@ from robust_traj_ros.core.ocp.nlp import (
 from robust_traj_ros.core.ocp.plan import Plan, SolverStats
 from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
+    START,
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
@@ -212,6 +213,10 @@ class RobustOCP:
             check_solver_options(solver_options, "solver_options")
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
+        #: the ``start.`` keys of ``solver_options``: they override the settings' for the
+        #: default start (:meth:`_default_start`); the other keys are this OCP's own
+        self._start_options = {k: v for k, v in (solver_options or {}).items()
+                               if k.partition(".")[0] == START}
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
         # the NLP and its IPOPT instance are built in a thread of their own (CasADi's
         # wheels release the GIL; the automatic differentiation of whole NLPs runs one at
@@ -399,7 +404,7 @@ class RobustOCP:
         default guess the trim end alone lands in another local optimum).
 
         A robust case's start is solved with the ``start.`` solver options
-        (:func:`start_settings`).
+        (:func:`start_settings`), those of ``solver_options`` over the settings'.
 
         From the trim-ending case 0 a trim-ending robust case starts feasible at its end:
         the flown case 3 takes 40 instead of 50 iterations to the same plan at N = 100
@@ -413,6 +418,8 @@ class RobustOCP:
             first = st.with_(terminal_trim=False)
         else:
             first = st if trim or not st.terminal_trim else st.with_(terminal_trim=False)
+            if self._start_options:
+                first = first.with_(solver={**first.solver, **self._start_options})
             first = start_settings(first)       # with the start's solver options
         return RobustOCP(self.model, first, Case.NOMINAL, transcription=self.transcription,
                          **self.problem.terms()).solve()
