@@ -299,6 +299,11 @@ BAD_SPECS = [
      'sweep point 1 (nodes=1): ocp.nodes: 1 is outside the allowed range [2, 100000]'),
     ({'sweep': {'points': {'ocp.gain_regularization': [0, 0.0]}}},   # one value, one point
      'sweep.points.ocp.gain_regularization: duplicate values in [0, 0.0]'),
+    ({'sweep': {'points': {'ocp.gain_regularization': [0.0, -0.0]}}},
+     'sweep.points.ocp.gain_regularization: duplicate values in [0.0, -0.0]'),
+    ({'sweep': {'points': {'solver.print_level': [1, True]}}},   # not the check's 1
+     "sweep point 1 (print_level=True): solver.print_level: True is outside the allowed "
+     "range [0, 12]"),
     ({'cases': [0], 'sweep': {'points': {'solver.start.mu_init': [1e-3, 1e-2]}}},
      'sweep.points.solver.start.mu_init: solver.start.mu_init is an option of the case-0 '
      'solve that the robust cases 1-3 start from, but this campaign has cases [0]'),
@@ -382,6 +387,29 @@ def test_accepted_neighbours_of_the_refused_specs():
     spec = spec_from_dict(spec_dict(loop={'rate_hz': 100, 'hold_compensation': False}))
     assert spec.loop.rate_hz == 100 and not spec.loop.hold_compensation
     assert spec_from_dict(spec_dict(name='a' * 255)).name == 'a' * 255
+
+
+def test_robust_jobs_share_the_start_and_case_0_jobs_ignore_robust_solver_options():
+    """With start. options the robust jobs start from a shared start job (case 0 solved
+    with them), one per distinct start problem; sweeps of robust-only options (a case-3
+    or a start option, gain_regularization) share one case-0 job."""
+    from robust_traj_ros.campaign.runner import plan_jobs
+    for path, vals in (('solver.case3.mu_init', [1e-3, 1e-2]),
+                       ('ocp.gain_regularization', [0.0, 1e-6])):
+        jobs, of = plan_jobs(spec_from_dict(spec_dict(sweep={'points': {path: vals}})))
+        assert sorted(j for j in jobs if j[0] in 'gs') == ['g0', 's0'], (path, jobs)
+        assert jobs['s0'].start and jobs['p0c3'].guess == jobs['p1c3'].guess == 's0'
+        assert of[(0, 0)] == of[(1, 0)] == 'g0'
+    jobs, _ = plan_jobs(spec_from_dict(spec_dict(
+        sweep={'points': {'solver.start.mu_init': [1e-3, 1e-2]}})))
+    assert sorted(j for j in jobs if j[0] in 'gs') == ['g0', 's0', 's1']
+    assert jobs['p1c3'].guess == 's1'
+    jobs, of = plan_jobs(spec_from_dict(spec_dict(cases=[3])))
+    assert sorted(jobs) == ['p0c3', 's0']          # no case-0 job nobody flies or starts from
+
+
+def test_a_sweep_of_case_0s_options_is_a_sweep_of_the_start_too():
+    spec_from_dict(spec_dict(cases=[3], sweep={'points': {'solver.case0.tol': [1e-8, 1e-7]}}))
 
 
 def test_a_sweep_sets_solver_options_by_their_dotted_names():

@@ -153,8 +153,9 @@ def summarize(spec, store, table: pa.Table, stats: dict, figures: list) -> dict:
         "batches": {"total": len(store.batches), "done": len(store.done_batches()),
                     "failed": len(store.failed())},
         "failed_batches": store.failed(),
-        "plans": [{"job": k, **{kk: e.get(kk) for kk in ("case", "ok", "status", "iterations",
-                                                          "solve_time_s", "error", "worker")}}
+        "plans": [{"job": k, **{kk: e.get(kk) for kk in ("case", "start", "ok", "status",
+                                                          "iterations", "solve_time_s", "error",
+                                                          "worker")}}
                   for k, e in sorted(plans.items())],
         "groups": groups, "pareto": pareto,
         "timing": {"this_invocation": {

@@ -43,12 +43,13 @@ from robust_traj_ros.campaign.worker import (
 )
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, check_int, check_number
+from robust_traj_ros.core.ocp.solve import START, per_case, start_options
 from robust_traj_ros.version import __version__
 
 #: test hook (like fault_injection): raise KeyboardInterrupt after this many batches
 ABORT_ENV = "ROBUST_TRAJ_CAMPAIGN_ABORT_AFTER"
 _ROBUST_ONLY_OCP = ("sensitivity_weights", "gain_bounds", "bounded_updates", "gain_rate_limit",
-                    "update_delay")
+                    "update_delay", "gain_hold", "gain_regularization")
 
 
 class CampaignInterrupted(KeyboardInterrupt):
@@ -66,30 +67,48 @@ def default_out_dir(spec: CampaignSpec) -> Path:
 # ------------------------------------------------------------------ jobs
 def _case0_key(raw: dict) -> str:
     """What a case-0 solve depends on: the problem file without the robust-only settings
-    (weights, gain bounds, update options, the flight section, validation)."""
+    (weights, gain bounds, update options, the flight section, validation, the solver
+    options of cases 1-3 and of the robust cases' start)."""
     r = {k: v for k, v in raw.items() if k not in ("flight", "validation")}
     r["ocp"] = {k: v for k, v in (raw.get("ocp") or {}).items() if k not in _ROBUST_ONLY_OCP}
+    r["solver"] = {k: v for k, v in (raw.get("solver") or {}).items()
+                   if k.partition(".")[0] != START and (per_case(k) or (0,))[0] == 0}
     return _canonical(r)
+
+
+def _has_start(raw: dict) -> bool:
+    """The problem's solver section has ``start.`` options: the robust cases start from
+    a case-0 solve of their own (core.ocp.robust_ocp.start_plan)."""
+    return any(k.partition(".")[0] == START for k in (raw.get("solver") or {}))
 
 
 def plan_jobs(spec: CampaignSpec) -> tuple[dict, dict]:
     """(jobs by id, job id of each (point, case)). Case-0 solves are shared by the sweep
-    points whose case-0 problem is the same (``g<k>``); robust cases are ``p<point>c<case>``."""
-    jobs, of, guesses = {}, {}, {}
+    points whose case-0 problem is the same (``g<k>``); robust cases are ``p<point>c<case>``,
+    warm-started from that case-0 plan, or, where the problem has ``start.`` solver
+    options, from a shared start job (``s<k>``: case 0 solved with them, as compare does)."""
+    jobs, of, guesses, starts = {}, {}, {}, {}
+
+    def shared(table, key, prefix, raw_json, start=False):
+        if key not in table:
+            jid = table[key] = f"{prefix}{len(table)}"
+            jobs[jid] = PlanJob(jid, 0, raw_json, spec.plan_options, start=start)
+        return table[key]
+
+    robust = [c for c in spec.cases if c != 0]
     for p in spec.points:
-        key = _case0_key(p.raw)
-        if key not in guesses:
-            gid = f"g{len(guesses)}"
-            guesses[key] = gid
-            jobs[gid] = PlanJob(gid, 0, p.raw_json, spec.plan_options)
-        gid = guesses[key]
-        for c in spec.cases:
-            if c == 0:
+        gid = sid = None
+        if 0 in spec.cases or (robust and not _has_start(p.raw)):
+            gid = shared(guesses, _case0_key(p.raw), "g", p.raw_json)
+            if 0 in spec.cases:
                 of[(p.index, 0)] = gid
-            else:
-                jid = f"p{p.index}c{c}"
-                jobs[jid] = PlanJob(jid, c, p.raw_json, spec.plan_options, guess=gid)
-                of[(p.index, c)] = jid
+        if robust and _has_start(p.raw):
+            first = dict(p.raw, solver=start_options(p.raw.get("solver") or {}))
+            sid = shared(starts, _case0_key(first), "s", p.raw_json, start=True)
+        for c in robust:
+            jid = f"p{p.index}c{c}"
+            jobs[jid] = PlanJob(jid, c, p.raw_json, spec.plan_options, guess=sid or gid)
+            of[(p.index, c)] = jid
     return jobs, of
 
 

@@ -113,11 +113,11 @@ def _canonical(obj) -> str:
 
 def _same_value(obj):
     """``obj`` with every number as a float, so that values a problem file reads alike
-    (0 and 0.0, 100 and 100.0) compare equal; booleans and text as they are."""
+    (0, 0.0 and -0.0; 100 and 100.0) compare equal; booleans and text as they are."""
     if isinstance(obj, bool) or not isinstance(obj, (int, float, list, tuple, dict)):
         return obj
     if isinstance(obj, (int, float)):
-        return float(obj)
+        return float(obj) + 0.0             # (-0.0 reads as 0.0)
     if isinstance(obj, dict):
         return {k: _same_value(v) for k, v in obj.items()}
     return [_same_value(v) for v in obj]
@@ -336,7 +336,7 @@ def point_label(values: Mapping) -> str:
     if not values:
         return "base"
     def short(k):
-        parts = k.split(".")
+        parts = _path_keys(k)             # (a solver option by its whole name)
         return ".".join(parts[-2:]) if len(parts) >= 3 else parts[-1]
     return ", ".join(f"{short(k)}={_fmt_value(v)}" for k, v in values.items())
 
@@ -689,7 +689,9 @@ def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str
     keys = path.split(".")
     if keys[0] == "solver" and len(keys) >= 3:
         pc = per_case(".".join(keys[1:]))
-        seen = (pc[0],) if pc is not None else (1, 2, 3) if keys[1] == START else None
+        # (case0.<option> is also the start's, unless a start.<option> replaces it)
+        seen = ((pc[0],) if pc[0] else None) if pc is not None else (
+            (1, 2, 3) if keys[1] == START else None)
         if seen is not None and not set(cases) & set(seen):
             what = (f"case {pc[0]}'s own solve" if pc is not None
                     else "the case-0 solve that the robust cases 1-3 start from")

@@ -33,7 +33,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.model.uav import build_fixed_wing_model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
-from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_plan
+from robust_traj_ros.core.ocp.robust_ocp import RobustOCP, start_settings
 from robust_traj_ros.core.ocp.solve import SolveError
 from robust_traj_ros.core.problem import Problem, problem_from_dict
 from robust_traj_ros.core.sim.simulate import simulate
@@ -71,13 +71,16 @@ def software_versions() -> dict:
 # -------------------------------------------------------------------- plans
 @dataclass(frozen=True)
 class PlanJob:
-    """One OCP solve. ``guess``: id of the case-0 job it is warm-started from."""
+    """One OCP solve. ``guess``: id of the case-0 job it is warm-started from. ``start``:
+    case 0 solved with the problem's ``start.`` solver options, the robust cases' start
+    (core.ocp.robust_ocp.start_settings), not a case-0 result."""
 
     id: str
     case: int
     raw_json: str
     options: str                 # "flight" | "article"
     guess: Optional[str] = None
+    start: bool = False
 
 
 def plan_settings(problem: Problem, case: int, options: str):
@@ -112,13 +115,13 @@ def solve_plan(job: PlanJob, guess: Optional[dict] = None) -> dict:
     """Solve ``job``; the result dict carries the plan (or None), status and metrics."""
     problem = problem_of(job.raw_json)
     settings = plan_settings(problem, job.case, job.options)
+    if job.start:
+        settings = start_settings(settings)
     guess_plan = guess.get("plan") if guess else None
     t0, c0 = time.perf_counter(), time.process_time()
-    res = {"job": job.id, "case": job.case, "plan": None, **worker_identity()}
+    res = {"job": job.id, "case": job.case, "start": job.start, "plan": None,
+           **worker_identity()}
     try:
-        if guess_plan is not None and job.case != 0:   # the robust cases' start (start_plan)
-            guess_plan = start_plan(problem.model, plan_settings(problem, 0, job.options),
-                                    guess_plan)
         plan = RobustOCP(problem.model, settings, job.case).solve(guess_plan)
         res.update(plan=plan, ok=True, status=plan.stats.status,
                    iterations=plan.stats.iterations, solve_time_s=plan.stats.solve_time_s,

@@ -270,7 +270,7 @@ def _creation_error(opts: dict) -> Optional[str]:
 
 @functools.lru_cache(maxsize=256)
 def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
-    solver = dict(items)
+    solver = {k: v for k, _, v in items}
     for key, val in solver.items():
         pc = per_case(key)
         if pc is not None and (pc[0] not in (0, 1, 2, 3) or not pc[1]):
@@ -320,7 +320,9 @@ def check_solver_options(solver_options: Mapping, where: str = "solver") -> None
     a one-variable NLP with them, a few ms, cached). ``case<N>.<option>`` needs N in 0-3;
     ``start.<option>`` is checked as an option of case 0 (:func:`start_options`)."""
     try:
-        items = tuple(sorted(dict(solver_options).items()))
+        # (with each value's type: True == 1 hashes alike, but IPOPT refuses a boolean
+        # where it takes an integer)
+        items = tuple(sorted((k, type(v).__name__, v) for k, v in dict(solver_options).items()))
         hash(items)
     except TypeError as e:
         raise ConfigError(f"{where}: expected option names mapped to numbers or strings "
