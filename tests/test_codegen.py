@@ -76,17 +76,22 @@ def test_the_cache_keeps_the_most_recently_used_libraries(fresh, problem, monkey
     monkeypatch.setattr(codegen, "MAX_LIBRARIES", 3)
     fresh.mkdir(parents=True)
     for i in range(5):                                   # older and older
-        old = fresh / f"old{i}.so"
+        old = fresh / f"old_{i:020x}.so"
         old.write_bytes(b"")
         os.utime(old, (1e9 - i, 1e9 - i))
+    foreign = fresh / "libother.so"                      # not a name compiled() gives
+    foreign.write_bytes(b"")
+    os.utime(foreign, (1.0, 1.0))
     codegen.compiled(_step(problem.model))
-    assert sorted(p.name for p in fresh.glob("old*.so")) == ["old0.so", "old1.so"]
+    assert sorted(p.name for p in fresh.glob("old_*.so")) == [f"old_{0:020x}.so",
+                                                              f"old_{1:020x}.so"]
+    assert foreign.exists()
     (lib,) = fresh.glob("certificate_rk4_*.so")
     os.utime(lib, (1.0, 1.0))                            # as if long unused
     monkeypatch.setattr(codegen, "_loaded", {})          # another process: loads it
     codegen.compiled(_step(problem.model))
     assert lib.stat().st_mtime > 1e9                     # marked used
-    assert len(list(fresh.glob("*.so"))) == 3
+    assert len([p for p in fresh.glob("*.so") if p != foreign]) == 3
 
 
 def test_a_library_that_does_not_load_is_built_again(fresh, problem, monkeypatch):

@@ -35,6 +35,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -141,10 +142,17 @@ def _mark_used(library: Path) -> None:
         pass
 
 
+#: the names :func:`compiled` gives its libraries (only those are pruned: the cache
+#: directory may be one the user shares with other files)
+_LIBRARY_NAME = re.compile(r"^.+_[0-9a-f]{20}\.so$")
+
+
 def _prune(directory: Path, keep: int) -> None:
-    """Remove the libraries of ``directory`` beyond the ``keep`` most recently used."""
+    """Remove our libraries of ``directory`` beyond the ``keep`` most recently used."""
     used = []
     for lib in directory.glob("*.so"):
+        if not _LIBRARY_NAME.match(lib.name):
+            continue
         try:
             used.append((lib.stat().st_mtime, lib.name, lib))
         except OSError:         # (removed by another process meanwhile)
