@@ -43,7 +43,7 @@ from robust_traj_ros.campaign.worker import (
 )
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, check_int, check_number
-from robust_traj_ros.core.ocp.solve import START, per_case, start_options
+from robust_traj_ros.core.ocp.solve import is_start_key, per_case, start_options
 from robust_traj_ros.version import __version__
 
 #: test hook (like fault_injection): raise KeyboardInterrupt after this many batches
@@ -72,14 +72,14 @@ def _case0_key(raw: dict) -> str:
     r = {k: v for k, v in raw.items() if k not in ("flight", "validation")}
     r["ocp"] = {k: v for k, v in (raw.get("ocp") or {}).items() if k not in _ROBUST_ONLY_OCP}
     r["solver"] = {k: v for k, v in (raw.get("solver") or {}).items()
-                   if k.partition(".")[0] != START and (per_case(k) or (0,))[0] == 0}
+                   if not is_start_key(k) and (per_case(k) or (0,))[0] == 0}
     return _canonical(r)
 
 
 def _has_start(raw: dict) -> bool:
     """The problem's solver section has ``start.`` options: the robust cases start from
     a case-0 solve of their own (core.ocp.robust_ocp.start_plan)."""
-    return any(k.partition(".")[0] == START for k in (raw.get("solver") or {}))
+    return any(is_start_key(k) for k in (raw.get("solver") or {}))
 
 
 def plan_jobs(spec: CampaignSpec) -> tuple[dict, dict]:
@@ -98,11 +98,12 @@ def plan_jobs(spec: CampaignSpec) -> tuple[dict, dict]:
     robust = [c for c in spec.cases if c != 0]
     for p in spec.points:
         gid = sid = None
-        if 0 in spec.cases or (robust and not _has_start(p.raw)):
+        has_start = _has_start(p.raw)
+        if 0 in spec.cases or (robust and not has_start):
             gid = shared(guesses, _case0_key(p.raw), "g", p.raw_json)
             if 0 in spec.cases:
                 of[(p.index, 0)] = gid
-        if robust and _has_start(p.raw):
+        if robust and has_start:
             first = dict(p.raw, solver=start_options(p.raw.get("solver") or {}))
             sid = shared(starts, _case0_key(first), "s", p.raw_json, start=True)
         for c in robust:

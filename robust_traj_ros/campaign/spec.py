@@ -47,7 +47,7 @@ from robust_traj_ros.core.checks import (
 )
 from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
-from robust_traj_ros.core.ocp.solve import START, per_case
+from robust_traj_ros.core.ocp.solve import is_start_key, per_case
 from robust_traj_ros.core.problem import Problem, find_config, problem_from_dict
 from robust_traj_ros.core.sim.simulate import Actuators
 from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options
@@ -676,8 +676,9 @@ def _resolve_config(name: str, spec_dir: Optional[Path]) -> Path:
         raise ConfigError(f"problem.config: {e}") from e
 
 
-def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str) -> None:
-    """A sweep of the problem file's ``flight`` section must change what is flown.
+def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options: str) -> None:
+    """A sweep must change what is flown (``flight``, robust-only ``ocp`` and per-case or
+    start ``solver`` options are checked).
 
     ``flight.rate_hz``, ``hold_compensation`` and ``estimate_weighting`` are loop settings:
     the loop takes them once, from ``loop.*`` (default: the base problem's ``flight``), so a
@@ -688,15 +689,16 @@ def _check_flight_sweep(path: str, values: list, cases: tuple, plan_options: str
     cases' start only."""
     keys = path.split(".")
     if keys[0] == "solver" and len(keys) >= 3:
-        pc = per_case(".".join(keys[1:]))
+        option = ".".join(keys[1:])
+        pc = per_case(option)
         # (case0.<option> is also the start's, unless a start.<option> replaces it)
         seen = ((pc[0],) if pc[0] else None) if pc is not None else (
-            (1, 2, 3) if keys[1] == START else None)
+            (1, 2, 3) if is_start_key(option) else None)
         if seen is not None and not set(cases) & set(seen):
             what = (f"case {pc[0]}'s own solve" if pc is not None
                     else "the case-0 solve that the robust cases 1-3 start from")
             raise ConfigError(
-                f"sweep.points.{path}: solver.{'.'.join(keys[1:])} is an option of {what}, "
+                f"sweep.points.{path}: solver.{option} is an option of {what}, "
                 f"but this campaign has cases {list(cases)}, so every sweep point would fly "
                 f"the same plans")
         return
@@ -810,7 +812,7 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
             lists.append((k, vals))
         sweep_paths = tuple(k for k, _ in lists)
         for k, vals in lists:
-            _check_flight_sweep(k, vals, cases, plan_options)
+            _check_sweep_has_effect(k, vals, cases, plan_options)
         if sweep_mode == "zip":
             n = {len(v) for _, v in lists}
             if len(n) != 1:

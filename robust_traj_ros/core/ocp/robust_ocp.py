@@ -54,13 +54,13 @@ from robust_traj_ros.core.ocp.nlp import (
 from robust_traj_ros.core.ocp.plan import Plan, SolverStats
 from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
-    START,
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
     check_solver_options,
     instance_options,
     ipopt_options,
+    is_start_key,
     make_plan,
     run_ipopt,
     start_options,
@@ -216,7 +216,7 @@ class RobustOCP:
         #: the ``start.`` keys of ``solver_options``: they override the settings' for the
         #: default start (:meth:`_default_start`); the other keys are this OCP's own
         self._start_options = {k: v for k, v in (solver_options or {}).items()
-                               if k.partition(".")[0] == START}
+                               if is_start_key(k)}
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
         # the NLP and its IPOPT instance are built in a thread of their own (CasADi's
         # wheels release the GIL; the automatic differentiation of whole NLPs runs one at

@@ -57,16 +57,20 @@ class SolveError(RuntimeError):
 START = "start"
 
 
+def is_start_key(key: str) -> bool:
+    """``key`` is a ``start.<option>`` key of the ``solver`` section (:func:`start_options`)."""
+    return key.partition(".")[0] == START
+
+
 def start_options(solver_options: Mapping) -> dict:
     """The ``solver`` section of the case-0 solve that a robust case starts from (its
     default start, and the start ``compare`` and ``stress`` give cases 1-3): every
     ``start.<name>`` in place of ``case0.<name>``. Without ``start.`` keys this is the
     section itself, and the robust cases start from case 0's own plan."""
-    out = {k: v for k, v in solver_options.items() if k.partition(".")[0] != START}
+    out = {k: v for k, v in solver_options.items() if not is_start_key(k)}
     for key, val in solver_options.items():
-        head, _, rest = key.partition(".")
-        if head == START:
-            out[f"case0.{rest}"] = val
+        if is_start_key(key):
+            out[f"case0.{key.partition('.')[2]}"] = val
     return out
 
 
@@ -75,7 +79,7 @@ def ipopt_options(case: int, solver_options: dict) -> dict:
     ``ipopt.<name>``, or another plugin's ``<plugin>.<name>``); ``case<N>.<name>``
     applies to case N only, after the common ones. ``start.<name>`` keys are not
     options of any case's own solve (:func:`start_options`)."""
-    sopts = {k: v for k, v in solver_options.items() if k.partition(".")[0] != START}
+    sopts = {k: v for k, v in solver_options.items() if not is_start_key(k)}
     opts = {
         "ipopt.print_level": int(sopts.pop("print_level", 0)),
         "print_time": False,
@@ -275,12 +279,11 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
         pc = per_case(key)
         if pc is not None and (pc[0] not in (0, 1, 2, 3) or not pc[1]):
             return key, "per-case options are case0.<option> ... case3.<option>"
-        head, _, rest = key.partition(".")
-        if head == START and (not rest or per_case(rest) is not None
-                              or rest.partition(".")[0] == START):
+        start, rest = is_start_key(key), key.partition(".")[2]
+        if start and (not rest or per_case(rest) is not None or is_start_key(rest)):
             return key, ("start options are start.<option>, an option of the case-0 solve "
                          "the robust cases start from")
-        name = pc[1] if pc is not None else (rest if head == START else key)
+        name = pc[1] if pc is not None else (rest if start else key)
         if isinstance(val, int) and not isinstance(val, bool) and not (
                 -2 ** 31 <= val < 2 ** 31):       # IPOPT's Index: it would wrap around
             return key, f"{val!r} is outside IPOPT's integer range [-2^31, 2^31 - 1]"
