@@ -343,13 +343,19 @@ class BridgeSession:
             self._closed_reason = None
             self._log('info', 'MAVLink connection open again')
         if not self._active:
-            self._link_text = self.INACTIVE_TEXT + self._closed_note()
-            self.out.publish_link_state(self._link_text)
+            self._publish_inactive()
         elif self._decision is not None:
             self._publish_link_text(self._decision, now)
 
     def _closed_note(self) -> str:
         return '' if self._closed_reason is None else f'; {self._closed_reason}'
+
+    def _inactive_text(self) -> str:
+        return self.INACTIVE_TEXT + self._closed_note()
+
+    def _publish_inactive(self) -> None:
+        self._link_text = self._inactive_text()
+        self.out.publish_link_state(self._link_text)
 
     def _vehicle_time(self, boot_ms: int) -> None:
         now = self._clock()
@@ -740,8 +746,7 @@ class BridgeSession:
             self._active = False
             self._decision = None
             self._was_streaming = False         # the rate limiter restarts on activation
-            self._link_text = self.INACTIVE_TEXT + self._closed_note()
-            self.out.publish_link_state(self._link_text)
+            self._publish_inactive()
 
     # ----------------------------------------------------------- reporting
     @property
@@ -753,7 +758,7 @@ class BridgeSession:
         """``state: reason`` as last published (with the notes on conflicting senders and
         on a closed connection)."""
         if not self._active:
-            return self.INACTIVE_TEXT + self._closed_note()
+            return self._inactive_text()
         if self._decision is None:
             return None
         return self._link_text or self._decision.text

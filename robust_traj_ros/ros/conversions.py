@@ -634,24 +634,20 @@ def joint_state_to_estimate(msg, names: Sequence[str], partial: bool = False
     (an estimator of a subset: the drag EKF estimates CD0 alone); the others come back as
     NaN, value and variance. At least one must be there, and a value without its variance,
     or a variance without its value, is an error."""
-    names = list(names)
+    names = carried = list(names)
     if partial:
         got = set(msg.name)
         carried = [n for n in names if n in got or n + VARIANCE_SUFFIX in got]
         if not carried:
             raise MessageError(f'estimate: none of the parameters {names} '
                                f'(got {list(msg.name)})')
-        t, vals = _read_joint_state(msg, estimate_names(carried), 'estimate')
-        p, var = np.full(len(names), np.nan), np.full(len(names), np.nan)
-        idx = [names.index(n) for n in carried]
-        p[idx], var[idx] = vals[:len(carried)], vals[len(carried):]
-        if np.any(var[idx] < 0):
-            raise MessageError(f'estimate: variance must be >= 0, got {var[idx].tolist()}')
-        return t, p, var
-    t, vals = _read_joint_state(msg, estimate_names(names), 'estimate')
-    p, var = vals[:len(names)], vals[len(names):]
-    if np.any(var < 0):
-        raise MessageError(f'estimate: variance must be >= 0, got {var.tolist()}')
+    t, vals = _read_joint_state(msg, estimate_names(carried), 'estimate')
+    if np.any(vals[len(carried):] < 0):
+        raise MessageError(f'estimate: variance must be >= 0, got '
+                           f'{vals[len(carried):].tolist()}')
+    p, var = np.full(len(names), np.nan), np.full(len(names), np.nan)
+    idx = [names.index(n) for n in carried]
+    p[idx], var[idx] = vals[:len(carried)], vals[len(carried):]
     return t, p, var
 
 
