@@ -38,9 +38,8 @@ from robust_traj_ros.apps.common import (
     stderr,
 )
 from robust_traj_ros.core.checks import ConfigError, check_number
-from robust_traj_ros.core.estimation.drag_estimator import ESTIMATED
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
-from robust_traj_ros.core.evaluation.metrics import run_metrics
+from robust_traj_ros.core.evaluation.metrics import error_parameter, run_metrics
 from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
@@ -325,7 +324,7 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
     parameters (``Model.parameter_names``; the estimate error is that of the one the EKF
     estimates, CD0)."""
     names = ", ".join(parameter_names)
-    estimated = ESTIMATED if ESTIMATED in parameter_names else parameter_names[0]
+    estimated = parameter_names[error_parameter(parameter_names)]
     replan = _replan_note(summary)
     head = (f"{'case':>10} {'law':>10} {'x dev':>7} {'x final':>8} {'h dev':>7} {'h(tf)':>7} "
             f"{'V(tf)':>7} {'sat [s]':>7} {estimated + ' err%':>8} {'diverged':>8} "

@@ -11,6 +11,13 @@ from robust_traj_ros.core.problem import Problem
 
 DIVERGED_X_M = 10.0          # a run whose x leaves the plan by more than this has diverged
 
+
+def error_parameter(parameter_names) -> int:
+    """The index of the uncertain parameter whose estimate error :func:`run_metrics`
+    reports: the one the EKF estimates (:data:`ESTIMATED`), else the first."""
+    names = list(parameter_names)
+    return estimated_index(names) if ESTIMATED in names else 0
+
 def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     m = problem.model
     ref = r.reference_state()          # the active plan (the original one unless re-planned)
@@ -26,7 +33,7 @@ def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     rate_exc = float(np.max(np.maximum(rate - m.rate_ub, 0) + np.maximum(m.rate_lb - rate, 0)))
     sat = ((r.u_law < m.u_lb - 1e-9) | (r.u_law > m.u_ub + 1e-9)).sum(axis=0) * r.hold_period
     # the error of the parameter the EKF estimates (the others are held at p0)
-    j = estimated_index(m.parameter_names) if ESTIMATED in m.parameter_names else 0
+    j = error_parameter(m.parameter_names)
     pe = r.p_est[:kf, j]
     pe = pe[np.isfinite(pe)]
     est_err = float(100 * abs(pe[-1] - r.p_true[j]) / r.p_true[j]) if pe.size and plan.case == 3 \
