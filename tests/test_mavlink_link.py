@@ -268,3 +268,39 @@ def test_load_signing_key(tmp_path):
         assert bad.hex() not in str(ei.value) and '0101' not in str(ei.value)
     with pytest.raises(SigningKeyError, match='cannot read'):
         load_signing_key(tmp_path / 'missing')
+
+
+def test_a_configured_peer_binds_without_the_source_filter():
+    """``peer`` (the bridge's ``vehicle_address``) binds the link with or without a source
+    filter (``filter_source:=false``): messages from another address are dropped and
+    counted as a conflicting sender, and nothing is sent to it."""
+    port = free_port()
+    vehicle, other = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    for sock in (vehicle, other):
+        sock.bind(('127.0.0.1', 0))
+        sock.settimeout(0.3)
+    v_addr = vehicle.getsockname()
+    rx = MavlinkLink(f'udpin:127.0.0.1:{port}', 1, 191, allowed_sources=None,
+                     peer=f'{v_addr[0]}:{v_addr[1]}')
+    try:
+        vehicle.sendto(_vehicle_bytes(_hb), ('127.0.0.1', port))
+        other.sendto(_vehicle_bytes(_hb), ('127.0.0.1', port))
+        got = drain(rx, lambda m: rx.counters['conflicting_sender'] >= 1 and len(m) >= 1)
+        assert len(got) == 1 and rx.counters['conflicting_sender'] == 1
+        assert rx.peers == [v_addr]
+        rx.send(rx.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        assert vehicle.recvfrom(2048)[0]               # the vehicle gets our packets
+        with pytest.raises(socket.timeout):
+            other.recvfrom(2048)                       # the other sender does not
+    finally:
+        rx.close()
+        vehicle.close()
+        other.close()
+
+
+@pytest.mark.parametrize('connection', ['udpout:127.0.0.1:99999', 'tcp:127.0.0.1:0',
+                                        'udpin:127.0.0.1:abc'])
+def test_a_connection_without_a_valid_port_is_refused_by_name(connection):
+    from robust_traj_ros.mavlink.link import LinkError  # noqa: PLC0415
+    with pytest.raises(LinkError, match=r"connection: .*the port .* not a number in \[1, 65535\]"):
+        MavlinkLink(connection, 1, 191)

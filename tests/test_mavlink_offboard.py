@@ -196,6 +196,24 @@ def test_arming_only_when_allowed_and_only_once_per_engagement():
     assert len(r.actions('arm')) == 1 and 'not re-arming' in d.reason
 
 
+def test_a_vehicle_armed_before_offboard_and_disarmed_is_not_re_armed():
+    """Armed while the bridge only streams (the vehicle in POSCTL), disarmed by the pilot,
+    then switched to OFFBOARD: it was armed during this engagement, so it is not re-armed
+    (the supervisor saw it armed outside OFFBOARD, too)."""
+    r = Rig(allow_arming=True)
+    r.base, r.mode = ARMED, POSCTL
+    assert r.run(1.5).state is State.STREAMING
+    r.base = DISARMED                                    # the pilot disarms
+    r.run(1.0)
+    r.mode = OFFBOARD                                    # ... and engages OFFBOARD
+    d = r.run(3.0)
+    assert d.state is State.ACTIVE and 'not re-arming' in d.reason
+    assert r.actions('arm') == []
+    r.sup.engage(r.t)                                    # a new engagement may arm it
+    r.run(0.1)
+    assert len(r.actions('arm')) == 1
+
+
 def test_pilot_mode_change_yields_until_engage():
     r = Rig(allow_mode_change=True, offboard_lead=0.1)
     r.mode = OFFBOARD

@@ -14,6 +14,7 @@ pytest.importorskip('pymavlink')
 
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
 from robust_traj_ros.mavlink.link import mavlink  # noqa: E402
+from robust_traj_ros.mavlink.mapping import quaternion_to_euler  # noqa: E402
 from robust_traj_ros.mavlink.offboard import SupervisorConfig, custom_mode_for  # noqa: E402
 from robust_traj_ros.mavlink.session import (  # noqa: E402
     BridgeSession,
@@ -232,7 +233,7 @@ def test_out_of_bounds_and_extreme_setpoints_are_not_sent():
     r.s.controls(100.0, [np.nan, 0.0, 0.4])
     assert r.s.counters['controls_out_of_bounds'] == 2
     # a valid control while the vehicle climbs at 60 deg: pitch > 45 deg, refused
-    r.position(1000, vn=17.0, vd=-17.0 * math.tan(math.radians(60)))
+    r.position(1020, vn=17.0, vd=-17.0 * math.tan(math.radians(60)))
     r.s.controls(100.0, [0.5, 0.0, 0.4])
     # (refused controls count as refused setpoints too)
     assert r.link.setpoints() == [] and r.s.counters['setpoints_rejected'] == 3
@@ -303,7 +304,11 @@ def test_an_impossible_local_position_is_refused():
     r.position(1040, vn=1e5)
     assert len(r.out.states) == n
     assert r.s.counters['position_out_of_range'] == 2
-    assert 'vx = 100000' in r.s.diagnostics_values()['last_telemetry_refusal']
+    assert '|(vx, vy, vz)| = 100000' in r.s.diagnostics_values()['last_telemetry_refusal']
+    # the bounds are on the norms: components of 900 m/s, 9e5 m each are beyond them
+    r.position(1060, vn=900.0, ve=900.0, vd=-900.0)
+    r.position(1080, n=9e5, e=9e5)
+    assert len(r.out.states) == n and r.s.counters['position_out_of_range'] == 4
     r.position(1060, n=2000.0)
     assert len(r.out.states) == n + 1
 
@@ -330,3 +335,70 @@ def test_impossible_attitude_and_airspeed_are_refused():
     r.position(1060)
     assert r.out.states[-1][2] == pytest.approx(-math.pi, abs=1e-6)
     assert c['attitude_out_of_range'] == 2 and c['airspeed_out_of_range'] == 2
+
+
+def _roll_steps(r, k0, k1, boot0, inject=None):
+    """50 Hz telemetry at 1x and a controller bang-banging mu +-30 deg, vehicle in OFFBOARD,
+    from tick k0 to k1; ``inject(k)`` may deliver a message after tick k's position. The
+    largest roll step between consecutive setpoints [deg]."""
+    n0 = len(r.link.setpoints())
+    for k in range(k0, k1):
+        r.t = 0.02 * k
+        if k % 50 == 0:
+            r.heartbeat('OFFBOARD')
+        r.position(boot0 + 20 * k)
+        if inject is not None:
+            inject(k)
+        r.s.controls(r.out.ros_t, [0.475, math.radians(30 if k % 2 else -30), 0.04])
+    rolls = np.degrees([quaternion_to_euler(m.q)[0] for m in r.link.setpoints()[n0:]])
+    return float(np.abs(np.diff(rolls)).max())
+
+
+@pytest.mark.parametrize('offset_ms', [100_000, -1500])
+def test_one_message_with_a_wrong_time_is_dropped(offset_ms):
+    """One ATTITUDE stamped 100 s ahead, or 1.5 s behind (late, out of order, or a reboot
+    that the next message does not confirm), among 50 Hz telemetry: it is dropped. The
+    clock goes on as before, its rate stays 1, and the setpoints' rate limit holds (mu
+    1.2 deg per 20 ms; it was 60 deg steps for 1.3 s, the clock 100 s ahead for good)."""
+    r = Rig(publish_clock=True, clock_offset_s=1.0, rate_lower=tuple(MODEL.rate_lb),
+            rate_upper=tuple(MODEL.rate_ub))
+    boot0 = 600_000
+    limit = math.degrees(math.radians(30) * 0.02) * 2 + 1e-6    # one step, and the jitter
+    assert _roll_steps(r, 0, 100, boot0) <= limit
+
+    def inject(k):
+        if k == 100:
+            r.deliver(VEHICLE.attitude_encode(boot0 + 20 * k + offset_ms, 0, 0, 0, 0, 0, 0))
+    assert _roll_steps(r, 100, 200, boot0, inject) <= limit
+    assert r.s.counters['vehicle_time_refused'] == 1 and r.s.counters['vehicle_time_jumps'] == 0
+    assert r.out.clocks[-1] == pytest.approx(1.0 + (boot0 + 20 * 199) / 1000, abs=1e-9)
+    assert all(b > a for a, b in zip(r.out.clocks, r.out.clocks[1:]))
+    assert r.s.vehicle_time_rate() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_a_vehicle_clock_that_stays_ahead_is_taken():
+    """The vehicle clock jumps 30 s ahead and stays there (the next message confirms it):
+    it is taken as it is, once, and the rate is measured afresh (so never from the jump)."""
+    r = Rig(publish_clock=True, clock_offset_s=1.0)
+    boot0 = 600_000
+    for k in range(60):
+        r.t = 0.02 * k
+        r.position(boot0 + 20 * k + (30_000 if k >= 40 else 0))
+    assert r.s.counters['vehicle_time_jumps'] == 1 and r.s.counters['vehicle_time_refused'] == 0
+    assert r.out.clocks[-1] == pytest.approx(1.0 + (boot0 + 20 * 59 + 30_000) / 1000)
+    assert r.s.vehicle_time_rate() == pytest.approx(1.0, abs=1e-6)
+    assert r.s.counters['vehicle_time_held'] == 1          # the first message ahead
+
+
+def test_a_position_not_newer_than_the_last_is_no_state():
+    """A LOCAL_POSITION_NED older than the last (late) or with the same time_boot_ms
+    (repeated, a frozen vehicle clock) is not published and does not feed the telemetry
+    watchdog: state stamps only advance."""
+    r = Rig(publish_clock=True)
+    for boot in (1000, 1020, 1040):
+        r.position(boot)
+    r.position(980)                                # 60 ms older than the last
+    r.position(1040)                               # repeated
+    stamps = [st[0] for st in r.out.states]
+    assert len(stamps) == 3 and all(b > a for a, b in zip(stamps, stamps[1:]))
+    assert r.s.counters['position_not_newer'] == 2

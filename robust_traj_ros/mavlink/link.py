@@ -167,6 +167,21 @@ def network_host(connection: str) -> Optional[str]:
     return None
 
 
+def port_problem(connection: str) -> Optional[str]:
+    """Why the port of the network connection string ``connection`` is none (not a number
+    in [1, 65535]), or None (a good port, or no network socket)."""
+    if network_host(connection) is None:
+        return None
+    rest = next((connection[len(p):] for p in NETWORK_PREFIXES if connection.startswith(p)),
+                connection)
+    if ':' not in rest:
+        return None                    # (mcast: with its default group and port)
+    port = rest.rsplit(':', 1)[1]
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        return f'{connection!r}: the port {port!r} is not a number in [1, 65535]'
+    return None
+
+
 def non_loopback_reason(connection: str) -> Optional[str]:
     """Why ``connection`` would reach beyond this host (a non-loopback, wildcard, broadcast
     or multicast address), or None if it stays on loopback or opens no network socket."""
@@ -254,8 +269,8 @@ class MavlinkLink:
     component of that system); None = accept any source. ``signing_key``: 32
     bytes; outgoing packets are signed and unsigned or badly signed incoming
     packets refused. ``bind_peer`` (UDP): bind to one address (default: with
-    ``allowed_sources``); ``peer``: that address (``"host:port"``), else the ``udpout``
-    destination or the first sender of an accepted message.
+    ``allowed_sources`` or a ``peer``); ``peer``: that address (``"host:port"``), else the
+    ``udpout`` destination or the first sender of an accepted message.
     """
 
     def __init__(self, connection: str, source_system: int = 255, source_component: int = 0,
@@ -271,6 +286,9 @@ class MavlinkLink:
                 raise LinkError(f'{name}: expected an integer 0..255, got {v!r}')
         if source_system == 0:
             raise LinkError('source_system: 0 is the broadcast id, not a valid sender')
+        why = port_problem(connection)
+        if why:
+            raise LinkError(f'connection: {why}')
         mu = mavutil()
         self._mavlink = mu.mavlink
         try:
@@ -298,8 +316,9 @@ class MavlinkLink:
         self._trusted: collections.OrderedDict = collections.OrderedDict()
         self.allowed_sources = None if allowed_sources is None else {
             (int(s), None if c is None else int(c)) for s, c in allowed_sources}
-        self._bind = self._udp and (allowed_sources is not None if bind_peer is None
-                                    else bool(bind_peer) or peer is not None)
+        # bind with a source filter or a configured peer, unless told otherwise
+        self._bind = self._udp and (bool(bind_peer) if bind_peer is not None else
+                                    allowed_sources is not None or peer is not None)
         self.peer: Optional[tuple] = None            # the bound address (UDP)
         self.peer_configured = peer is not None
         #: senders of messages with an allowed source from another address than the peer:

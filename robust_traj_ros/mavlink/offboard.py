@@ -251,6 +251,8 @@ class OffboardSupervisor:
         v.heartbeat_t, v.base_mode, v.custom_mode = t, int(base_mode), int(custom_mode)
         v.armed = bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
         v.system_status = int(system_status)
+        if v.armed:         # in whatever state: a vehicle disarmed after it is not re-armed
+            self._armed_this_engagement = True
 
     def telemetry(self, t: float) -> None:
         self.vehicle.telemetry_t = t
@@ -381,9 +383,7 @@ class OffboardSupervisor:
             self._denied_reason = None
             actions = ()
             reason = f'vehicle in {mode}: commanding'
-            if v.armed:
-                self._armed_this_engagement = True
-            elif not v.armed:
+            if not v.armed:
                 if c.allow_arming and not self._armed_this_engagement:
                     if self._arm_pending is not None and t - self._arm_pending > c.command_timeout:
                         self._arm_pending = None

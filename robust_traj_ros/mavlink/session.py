@@ -91,18 +91,25 @@ MAX_LOCAL_SPEED = MAX_AIRSPEED
 _ANGLE_TOL = 1e-6                             # float32 rounding of +-pi, +-pi/2
 
 
+#: s: a ``time_boot_ms`` this far behind the last one (a reboot) or ahead of the vehicle
+#: clock's estimate is a jump, taken only when the next message confirms it
+TIME_JUMP_S = 1.0
+
+
 def telemetry_problem(msg) -> Optional[tuple]:
     """(counter, reason) if the finite values ``msg`` carries are physically impossible:
     ATTITUDE |roll| > pi, |pitch| > pi/2, |yaw| > 2 pi; VFR_HUD airspeed outside
-    [0, :data:`MAX_AIRSPEED`]; LOCAL_POSITION_NED a position beyond
-    :data:`MAX_LOCAL_POSITION` or a speed beyond :data:`MAX_LOCAL_SPEED`. None if ``msg``
-    is fine (or of another type)."""
+    [0, :data:`MAX_AIRSPEED`]; LOCAL_POSITION_NED a position (its distance from the
+    origin) beyond :data:`MAX_LOCAL_POSITION` or a speed (the norm of the velocity) beyond
+    :data:`MAX_LOCAL_SPEED`. None if ``msg`` is fine (or of another type)."""
     t = msg.get_type()
     if t == 'LOCAL_POSITION_NED':
-        bad = [f'{n} = {getattr(msg, n):.6g}' for n, lim in
-               (('x', MAX_LOCAL_POSITION), ('y', MAX_LOCAL_POSITION),
-                ('z', MAX_LOCAL_POSITION), ('vx', MAX_LOCAL_SPEED), ('vy', MAX_LOCAL_SPEED),
-                ('vz', MAX_LOCAL_SPEED)) if not abs(getattr(msg, n)) <= lim]
+        dist = math.sqrt(msg.x ** 2 + msg.y ** 2 + msg.z ** 2)
+        speed = math.sqrt(msg.vx ** 2 + msg.vy ** 2 + msg.vz ** 2)
+        bad = [f'{n} = {v:.6g}' for n, v, lim in
+               (('|(x, y, z)|', dist, MAX_LOCAL_POSITION), ('|(vx, vy, vz)|', speed,
+                                                            MAX_LOCAL_SPEED))
+               if not v <= lim]
         return ('position_out_of_range', f'LOCAL_POSITION_NED: {"; ".join(bad)} beyond '
                 f'{MAX_LOCAL_POSITION:g} m / {MAX_LOCAL_SPEED:g} m/s') if bad else None
     if t == 'ATTITUDE':
@@ -272,6 +279,8 @@ class BridgeSession:
         self._boot_base = 0.0            # s added to time_boot_ms (re-anchored on a reboot)
         self._last_boot_ms: Optional[int] = None
         self._last_boot_wall = 0.0
+        #: a time_boot_ms that jumped, held until the next message: (ms, wall t, back)
+        self._time_jump: Optional[tuple] = None
         self._applied_stamp = -math.inf
         self._last_text: Optional[str] = None
         self._last_refusal: Optional[str] = None       # the last telemetry refused
@@ -357,26 +366,70 @@ class BridgeSession:
         self._link_text = self._inactive_text()
         self.out.publish_link_state(self._link_text)
 
-    def _vehicle_time(self, boot_ms: int) -> None:
+    def _vehicle_time(self, boot_ms: int) -> bool:
+        """Take the ``time_boot_ms`` of a message into the vehicle clock; False if the
+        message is to be dropped: its time jumped (more than :data:`TIME_JUMP_S` behind
+        the last one, or ahead of the extrapolated clock) and is held until the next
+        message confirms it (then a reboot re-anchors the clock; a clock really ahead is
+        taken as it is). One message with a wrong time is dropped, and the clock, its
+        measured rate and the setpoints' rate limit never see it."""
         now = self._clock()
-        if self._last_boot_ms is not None and boot_ms + 1000 < self._last_boot_ms:
-            # the vehicle rebooted (or its clock jumped back): the new time_boot_ms continues
-            # from the old clock as extrapolated to now, so vehicle time (and ROS time) stays
-            # monotone and keeps its rate; the samples already in _vt_hist and _gamma are
-            # continuous vehicle times and stay valid
-            anchor = self.vehicle_time(now)
-            self._boot_base = anchor - boot_ms / 1000.0
-            self.counters['vehicle_time_jumps'] += 1
-            self._log('warning', f'vehicle time_boot_ms jumped back to {boot_ms} ms: vehicle '
-                      f'clock re-anchored at {anchor:.3f} s')
+        if self._last_boot_ms is not None:
+            back = boot_ms + 1000.0 * TIME_JUMP_S < self._last_boot_ms
+            ahead = not back and \
+                self._continuous(boot_ms) > self.vehicle_time(now) + TIME_JUMP_S
+            held = self._time_jump
+            if held is not None and not (back or ahead):
+                self._refuse_jump(held)              # the clock went on as before
+            elif back or ahead:
+                if held is None or not self._confirms(held, boot_ms, back, now):
+                    if held is not None:
+                        self._refuse_jump(held)
+                    self._time_jump = (boot_ms, now, back)
+                    self.counters['vehicle_time_held'] += 1
+                    return False
+                self._time_jump = None
+                self.counters['vehicle_time_jumps'] += 1
+                if back:
+                    # the vehicle rebooted (or its clock was set back): time_boot_ms
+                    # continues from the old clock as extrapolated to the first message
+                    # after it, so vehicle time (and ROS time) stays monotone and keeps
+                    # its rate; the samples in _vt_hist and _gamma are continuous vehicle
+                    # times and stay valid
+                    anchor = self.vehicle_time(held[1])
+                    self._boot_base = anchor - held[0] / 1000.0
+                    self._log('warning', f'vehicle time_boot_ms jumped back to {held[0]} ms: '
+                              f'vehicle clock re-anchored at {anchor:.3f} s')
+                else:
+                    # the vehicle's clock is ahead of the estimate (a simulation that
+                    # sped up): taken; the rate is measured afresh from here
+                    self._vt_hist.clear()
+                    self._log('warning', f'vehicle time_boot_ms jumped ahead to {held[0]} '
+                              'ms: vehicle clock taken as it is, its rate measured afresh')
         self._last_boot_ms = boot_ms
         self._last_boot_wall = now
-        if not self.config.publish_clock:
-            return
-        t = self._continuous(boot_ms) + self._clock_offset
-        if t > self._clock_t:
-            self._clock_t = t
-            self.out.publish_clock(t)
+        if self.config.publish_clock:
+            t = self._continuous(boot_ms) + self._clock_offset
+            if t > self._clock_t:
+                self._clock_t = t
+                self.out.publish_clock(t)
+        return True
+
+    def _confirms(self, held: tuple, boot_ms: int, back: bool, now: float) -> bool:
+        """``boot_ms`` continues the held jump's time ``held`` = (its time_boot_ms, wall
+        time, back): in the same direction, and no further from it than the wall time
+        since, at up to 100 vehicle seconds per wall second (the measured rate's bound),
+        plus :data:`TIME_JUMP_S`."""
+        ms, wall, was_back = held
+        reach = 1000.0 * (TIME_JUMP_S + 100.0 * max(now - wall, 0.0))
+        return back == was_back and ms - 1000.0 * TIME_JUMP_S <= boot_ms <= ms + reach
+
+    def _refuse_jump(self, held: tuple) -> None:
+        self._time_jump = None
+        self.counters['vehicle_time_refused'] += 1
+        self._log('warning', f'a message with time_boot_ms {held[0]} ms (a jump '
+                  f'{"back" if held[2] else "ahead"} of the vehicle clock) was not confirmed '
+                  'by the next: dropped', 'vehicle_time_refused', _LOG_THROTTLE_S)
 
     def _handle(self, msg, now: float) -> None:
         t = msg.get_type()
@@ -396,7 +449,8 @@ class BridgeSession:
         boot_ms = getattr(msg, 'time_boot_ms', None)
         if boot_ms is not None and t in ('ATTITUDE', 'LOCAL_POSITION_NED',
                                          'GLOBAL_POSITION_INT', 'ATTITUDE_TARGET'):
-            self._vehicle_time(int(boot_ms))
+            if not self._vehicle_time(int(boot_ms)):
+                return                      # its time jumped: held until confirmed
         if t == 'HEARTBEAT':
             if not self._vehicle_seen:
                 self._vehicle_seen = True
@@ -452,6 +506,11 @@ class BridgeSession:
         yaw = att[2] if att is not None else math.atan2(msg.vy, msg.vx)
         mu = -att[0] if att is not None else None
         tv = self._continuous(msg.time_boot_ms)
+        if self._gamma is not None and tv <= self._gamma[3]:
+            # not newer than the last position (out of order, or repeated): not a state,
+            # and no sign of live telemetry for the watchdog
+            self.counters['position_not_newer'] += 1
+            return
         rate = 0.0
         if self._gamma is not None:
             dtv = tv - self._gamma[3]
