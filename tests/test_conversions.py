@@ -541,3 +541,14 @@ def test_the_manoeuvre_frame_in_enu_map_agrees_with_the_mavlink_ned_mapping(cour
         c, s = math.cos(yaw), math.sin(yaw)
         mine = np.array([c * p[0] - s * p[1] + tx, s * p[0] + c * p[1] + ty, p[2] + tz])
         assert np.allclose(mine, enu, atol=1e-9), (p, mine, enu)
+
+
+def test_only_a_zero_stamp_is_unset():
+    """A zero stamp is replaced by the receipt time; a stamp before the epoch is not unset
+    (it was taken for "now", so the controller flew feedback on it): it stays as old as it
+    says, and the freshness checks see it."""
+    from robust_traj_ros.ros.conversions import stamp_or_receipt
+    assert stamp_or_receipt(0.0, 12.5) == 12.5
+    assert stamp_or_receipt(-1e6 + 12.0, 12.5) == -1e6 + 12.0
+    assert stamp_or_receipt(12.4, 12.5) == 12.4
+    assert stamp_or_receipt(0.0, None) == 0.0

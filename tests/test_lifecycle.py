@@ -486,6 +486,51 @@ def test_a_signal_ends_every_node_within_a_second_without_a_traceback(sig, want)
             pr.close()
 
 
+LIFECYCLE_SHUTDOWN_CLIENT = """
+import sys
+import rclpy
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+rclpy.init()
+n = rclpy.create_node('lifecycle_client')
+cli = n.create_client(ChangeState, f'/{sys.argv[1]}/change_state')
+assert cli.wait_for_service(timeout_sec=30), 'no change_state service'
+f = cli.call_async(ChangeState.Request(
+    transition=Transition(id=Transition.TRANSITION_ACTIVE_SHUTDOWN)))
+rclpy.spin_until_future_complete(n, f, timeout_sec=10)
+print('answered', f.result() is not None and f.result().success)
+n.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+@pytest.mark.parametrize('module', ['controller', 'mavlink_bridge'])
+def test_a_lifecycle_shutdown_ends_the_node_process_with_0(module):
+    """``ros2 lifecycle set /<node> shutdown`` on an active managed node: the transition is
+    answered (success), and the process ends with status 0 (it used to stay up, finalized,
+    until killed)."""
+    pytest.importorskip('pymavlink')
+    pr = _NodeProcess(module, NODE_EXECUTABLES[module])
+    try:
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end and not (pr.ready() or pr.p.poll() is not None):
+            time.sleep(0.1)
+        assert pr.ready(), ''.join(pr.lines)[-2000:]
+        env = dict(os.environ, ROS_DOMAIN_ID=str(pr.lock.domain),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+        c = subprocess.run([sys.executable, '-c', LIFECYCLE_SHUTDOWN_CLIENT, module],
+                           cwd=str(REPO_DIR), env=env, capture_output=True, text=True,
+                           timeout=60)
+        assert 'answered True' in c.stdout, c.stdout + c.stderr[-2000:]
+        rc = pr.p.wait(timeout=10.0)
+        pr.reader.join(timeout=2.0)
+        text = ''.join(pr.lines)
+        assert rc == 0, (rc, text[-2000:])
+        assert 'Traceback' not in text, text[-3000:]
+    finally:
+        pr.close()
+
+
 # a node whose teardown hangs: with the GIL released (a sleep, like a wait inside DDS) or held
 # (a C call through ctypes.PyDLL, which keeps the GIL)
 HANGING_NODE = """

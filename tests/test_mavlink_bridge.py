@@ -287,6 +287,8 @@ def body_invalid_params(tmp):
         'key_missing': [('signing_key_file', os.path.join(tmp, 'nope.key'))],
         'key_short': [('signing_key_file', short)],
         'rate': [('setpoint_rate_hz', 1.0)],
+        'address': [('vehicle_address', 'garbage')],
+        'address_port': [('vehicle_address', '127.0.0.1:99999')],
     }
     for name, params in cases.items():
         over = [Parameter('connection', value=f'udpin:127.0.0.1:{free_port()}'),
@@ -319,10 +321,15 @@ def body_invalid_params(tmp):
 def test_invalid_parameters_are_refused(tmp_path):
     r = run_ros('test_mavlink_bridge:body_invalid_params', {'tmp': str(tmp_path)}, timeout=90)
     for name in ('autopilot', 'connection', 'alpha', 'pitch', 'hold_controls', 'hold_len',
-                 'clock', 'key_missing', 'key_short', 'rate'):
+                 'clock', 'key_missing', 'key_short', 'rate', 'address', 'address_port'):
         assert r[name] is not None, f'{name}: accepted'
     assert "'inav' is not one of" in r['autopilot'][1]
-    assert 'alpha' in r['alpha'][1] and 'pitch' in r['pitch'][1]
+    # each refusal names the parameters, at construction (not 'autostart: ...' at configure)
+    assert 'connection: ' in r['connection'][1] and 'autostart' not in r['connection'][1]
+    assert 'alpha_min_deg = 10 must be below alpha_max_deg = 5' in r['alpha'][1]
+    assert 'min_pitch_deg = 30 must be below max_pitch_deg = 20' in r['pitch'][1]
+    for name in ('address', 'address_port'):
+        assert 'vehicle_address: ' in r[name][1] and 'autostart' not in r[name][1]
     assert 'C_L = 1.5 outside' in r['hold_controls'][1]
     assert 'use_sim_time' in r['clock'][1]
     assert 'cannot read' in r['key_missing'][1] and '32 raw bytes' in r['key_short'][1]

@@ -102,7 +102,7 @@ from trajectory_msgs.msg import JointTrajectory
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.control.tracking import PlanMismatchError, TrackingController
 from robust_traj_ros.core.problem import Problem, load_problem
-from robust_traj_ros.nodes.runner import autostart, destroy_entities, run_node
+from robust_traj_ros.nodes.runner import autostart, destroy_entities, finished, run_node
 from robust_traj_ros.ros import topics
 from robust_traj_ros.ros.conversions import (
     MAX_REFERENCE_BYTES,
@@ -345,6 +345,7 @@ class ControllerNode(LifecycleNode):
 
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         self._teardown()
+        finished(self)                 # the node's process ends (nodes/runner.py)
         return TransitionCallbackReturn.SUCCESS
 
     def _stop_timer(self) -> None:

@@ -183,7 +183,14 @@ from trajectory_msgs.msg import JointTrajectory
 
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.problem import Problem, load_problem
-from robust_traj_ros.mavlink.link import LinkError, MavlinkLink, SigningKeyError, load_signing_key
+from robust_traj_ros.mavlink.link import (
+    LinkError,
+    MavlinkLink,
+    SigningKeyError,
+    load_signing_key,
+    port_problem,
+    udp_address,
+)
 from robust_traj_ros.mavlink.mapping import AttitudeLimits, FrameConfig, LiftCurve
 from robust_traj_ros.mavlink.offboard import Autopilot, State, SupervisorConfig
 from robust_traj_ros.mavlink.session import (
@@ -193,7 +200,7 @@ from robust_traj_ros.mavlink.session import (
     SessionConfig,
     SessionOutputs,
 )
-from robust_traj_ros.nodes.runner import autostart, destroy_entities, run_node
+from robust_traj_ros.nodes.runner import autostart, destroy_entities, finished, run_node
 from robust_traj_ros.ros import topics
 from robust_traj_ros.ros.conversions import (
     MessageError,
@@ -325,8 +332,21 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
 
 
 def session_config(p: dict, problem: Problem) -> SessionConfig:
-    """The :class:`SessionConfig` of the bridge's parameter values ``p``."""
+    """The :class:`SessionConfig` of the bridge's parameter values ``p``; ValueError naming
+    the parameter(s) if they do not fit together (an address that is not ``host:port``,
+    a lower limit not below its upper one)."""
     m = problem.model
+    why = port_problem(p['connection'])
+    if why:
+        raise ValueError(f'connection: {why}')
+    if p['vehicle_address']:
+        try:
+            udp_address(p['vehicle_address'])
+        except LinkError as e:
+            raise ValueError(f"vehicle_address: {e}") from None
+    for lo, hi in (('alpha_min_deg', 'alpha_max_deg'), ('min_pitch_deg', 'max_pitch_deg')):
+        if not p[lo] < p[hi]:
+            raise ValueError(f'{lo} = {p[lo]:g} must be below {hi} = {p[hi]:g}')
     hold = [float(v) for v in p['hold_controls']]
     return SessionConfig(
         control_names=tuple(m.control_names), u_lower=tuple(m.u_lb), u_upper=tuple(m.u_ub),
@@ -529,6 +549,7 @@ class MavlinkBridgeNode(LifecycleNode):
 
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         self._teardown()
+        finished(self)                 # the node's process ends (nodes/runner.py)
         return TransitionCallbackReturn.SUCCESS
 
     def _teardown(self) -> None:

@@ -34,7 +34,8 @@ from rclpy.node import Node
 
 from robust_traj_ros.core.checks import ConfigError
 
-__all__ = ["run_node", "autostart", "destroy_entities", "SIGNAL_EXIT_STATUS", "TEARDOWN_S"]
+__all__ = ["run_node", "autostart", "destroy_entities", "finished", "SIGNAL_EXIT_STATUS",
+           "TEARDOWN_S"]
 
 #: The exit status after each handled signal.
 SIGNAL_EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -44,6 +45,20 @@ SIGNAL_EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 TEARDOWN_S = 3.0
 #: faulthandler's exit (status 1), for a teardown stuck in a C call holding the GIL
 LAST_RESORT_S = TEARDOWN_S + 2.0
+
+
+#: the attribute a managed node sets at its lifecycle ``shutdown`` (:func:`finished`)
+FINISHED = "lifecycle_finished"
+#: seconds between two checks of it when nothing else wakes the executor (a shutdown
+#: triggered from another thread; one through the node's ``change_state`` service ends the
+#: spin at once)
+FINISHED_POLL_S = 0.5
+
+
+def finished(node) -> None:
+    """Mark a managed ``node`` finalized (its ``on_shutdown``): :func:`run_node` then stops
+    spinning it and the process exits with status 0 (module docstring)."""
+    setattr(node, FINISHED, True)
 
 
 def autostart(node, enabled: bool, error: type = ConfigError) -> None:
@@ -155,7 +170,11 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
-            executor.spin()
+            # until a signal, an external shutdown, or a lifecycle shutdown of a managed
+            # node (its on_shutdown calls finished(): the change_state answer is sent in
+            # the spin_once that ran it, then the process ends with 0)
+            while executor.context.ok() and not getattr(node, FINISHED, False):
+                executor.spin_once(timeout_sec=FINISHED_POLL_S)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except Exception:

@@ -115,9 +115,10 @@ def from_time_msg(msg) -> float:
 
 def stamp_or_receipt(t: float, now: Optional[float]) -> float:
     """A message's stamp ``t`` [s], or the receipt time ``now`` where the stamp is unset
-    (0; ros_interfaces.md, "The state message"); ``t`` as it is while there is no clock
-    (``now`` None)."""
-    return now if t <= 0.0 and now is not None else t
+    (exactly 0; ros_interfaces.md, "The state message"); ``t`` as it is while there is no
+    clock (``now`` None). A stamp before the epoch is not unset: it stays what it is, as
+    old as it says, so the freshness checks see it."""
+    return now if t == 0.0 and now is not None else t
 
 
 def stamp_of_serialized(data: bytes) -> float:
