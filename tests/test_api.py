@@ -330,6 +330,18 @@ def test_model_misuse_gives_a_clear_error():
         Model.from_expressions('m', x, u, p, u - other * x, **meta)
     with pytest.raises(ModelError, match=r'states: expected a column vector of CasADi symbols'):
         Model.from_expressions('m', 2 * x, u, p, u - p * x, **meta)
+    # a scale divides the variable in the NLP: > 0 and finite (IPOPT died on LBX = nan);
+    # P is a box with finite corners
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ModelError, match=r'states\.s\.scale = .* outside \[1e-12, 1e12\]'):
+            Model.from_expressions('m', x, u, p, u - p * x,
+                                   **{**meta, 'states': [State('s', scale=bad)]})
+    with pytest.raises(ModelError, match=r'controls\.a\.scale = 0 outside'):
+        Model.from_expressions('m', x, u, p, u - p * x,
+                               **{**meta, 'controls': [Control('a', scale=0)]})
+    with pytest.raises(ModelError, match=r'parameters\.c: interval \[0\.0, inf\] must be finite'):
+        Model.from_expressions('m', x, u, p, u - p * x,
+                               **{**meta, 'parameters': [Parameter('c', 0.0, 0.0, math.inf)]})
 
 
 # ----------------------------------------------------------------------- problem files

@@ -114,6 +114,25 @@ BAD = [
     (('model',), 'quadrotor', r"model: 'quadrotor' is not one of"),
     (('format',), 'robust_traj_ros/problem/9', r'format: .* is not supported'),
     (('uncertain',), {}, r'uncertain: at least one uncertain parameter'),
+    # an uncertain constant keeps the constant's physical range, and one nominal value
+    (('uncertain', 'm'), {'nominal': 6.0, 'lower': 0.0, 'upper': 7.0},
+     r'uncertain\.m\.lower: must be > 0'),
+    (('uncertain', 'CD0', 'lower'), -0.0105,
+     r'uncertain\.CD0\.lower: -0\.0105 is outside the allowed range \[0\.0'),
+    (('constants', 'k'), -0.01, r'constants\.k: -0\.01 is outside the allowed range \[0\.0'),
+    (('constants', 'CD0'), 0.5,
+     r'constants\.CD0 = 0\.5 differs from uncertain\.CD0\.nominal = 0\.015'),
+    # units: a variable's SI unit, or deg for an angle; nothing else is converted
+    (('controls', 'mu', 'unit'), 'degrees',
+     r"controls\.mu\.unit: 'degrees' is not one of \['rad', 'deg'\]"),
+    (('states', 'V', 'unit'), 'km/h', r"states\.V\.unit: 'km/h' is not one of \['m/s'\]"),
+    (('uncertain', 'CD0', 'unit'), 5, r'uncertain\.CD0\.unit: expected a string'),
+    (('uncertain', 'CD0', 'unit'), 'kg', r"uncertain\.CD0\.unit: 'kg' is not one of \['-'\]"),
+    # IPOPT's integer options: CasADi would cut a float (inf -> 0 iterations, 2.5 -> 2)
+    (('solver', 'max_iter'), float('inf'), r'solver\.max_iter: inf is not an integer'),
+    (('solver', 'max_iter'), 2.5, r'solver\.max_iter: 2\.5 is not an integer'),
+    (('solver', 'case3.max_iter'), 1e20,
+     r"solver\.case3\.max_iter: 1e\+20 is outside IPOPT's integer range"),
 ]
 
 
@@ -150,6 +169,32 @@ def test_uncertain_mass_and_thrust(raw):
     pb = problem_from_dict(d)
     assert pb.model.parameter_names == ['CD0', 'm', 'Tmax']
     assert pb.ocp.weights.shape == (6, 3) and pb.ocp.weights[0, 1] == 1e-3
+
+
+def test_an_uncertain_constant_is_one_value_and_the_estimator_takes_it():
+    """A constant that is uncertain may be left out of ``constants``: the model's constants
+    then hold its nominal value (p0), and so do the EKF's (method.md section 10: m and Tmax
+    at their nominal values; it read ``constants`` and failed with KeyError 'm')."""
+    from robust_traj_ros.core.estimation.drag_estimator import estimator_config
+    d = yaml.safe_load((CONFIG / 'uav_climb_np3.yaml').read_text())
+    for name in ('m', 'Tmax', 'CD0'):
+        del d['constants'][name]
+    d['uncertain']['m'].update(nominal=6.2)
+    pb = problem_from_dict(d)
+    assert pb.model.constants['m'] == 6.2 and pb.model.constants['CD0'] == 0.015
+    cfg = estimator_config(pb.model)
+    assert cfg.m == 6.2 and cfg.Tmax == 70.632
+    assert list(pb.model.p0) == [6.2, 70.632, 0.015]
+
+
+def test_units_default_to_si_and_degrees_convert(raw):
+    d = copy.deepcopy(raw)
+    del d['states']['V']['unit'], d['states']['x']['unit']
+    pb = problem_from_dict(d)
+    assert [s.unit for s in pb.model.states] == ['m', 'm', 'm', 'rad', 'rad', 'm/s']
+    d['controls']['mu'].update(unit='rad', lower=-0.5, upper=0.5, rate=[-0.5, 0.5], scale=0.5)
+    mu = problem_from_dict(d).model.controls[1]
+    assert (mu.lower, mu.upper, mu.rate_upper) == (-0.5, 0.5, 0.5)
 
 
 def test_a_file_that_is_not_text_is_a_config_error(tmp_path):

@@ -346,3 +346,22 @@ def test_fly_plan_refuses_a_rate_whose_period_is_not_whole_steps(model):
         fly_plan(plan, model, model.p0, rate_hz=300.0)
     r = fly_plan(plan, model, model.p0, rate_hz=200.0)
     assert r.failure is None
+
+
+def test_a_fitted_problem_moves_every_uncertain_constant_with_its_fit():
+    """With a template whose m and Tmax are uncertain (uav_climb_np3.yaml), the fitted
+    problem's intervals of m and Tmax are the template's fractions of the fitted values
+    (they kept the template's 6 kg and 70.6 N, a problem whose constants and nominals
+    disagree, which the loader refuses)."""
+    from types import SimpleNamespace
+
+    from robust_traj_ros.core.problem import problem_from_dict
+    from robust_traj_ros.jsbsim.fit import problem_dict
+    fit = SimpleNamespace(mass=2.5, rho=1.2, Tmax=30.0, S=0.5, CD0=0.03, k=0.05,
+                          C_L_max=1.2, aircraft='toy')
+    raw = problem_dict(fit, 'uav_climb_np3.yaml')
+    pb = problem_from_dict(raw)
+    q = {p.name: p for p in pb.model.parameters}
+    assert (q['m'].nominal, q['m'].lower, q['m'].upper) == pytest.approx((2.5, 2.375, 2.625))
+    assert (q['Tmax'].nominal, q['Tmax'].lower) == pytest.approx((30.0, 30.0 * 67.1 / 70.632))
+    assert q['CD0'].nominal == 0.03 and pb.model.constants['m'] == 2.5

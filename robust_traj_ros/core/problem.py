@@ -31,7 +31,7 @@ from robust_traj_ros.core.checks import (
     load_yaml_file,
 )
 from robust_traj_ros.core.model.model import Control, Model, ModelError, Parameter, State
-from robust_traj_ros.core.model.uav import CONSTANT_NAMES, build_fixed_wing_model
+from robust_traj_ros.core.model.uav import CONSTANT_NAMES, SI_UNITS, build_fixed_wing_model
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.description import RobustProblem
 from robust_traj_ros.core.ocp.expressions import (
@@ -148,24 +148,28 @@ class Problem:
                               terminal_trim=f.terminal_trim)
 
 
+def _units_of(name: str) -> Optional[tuple]:
+    """The units a problem file may give variable or constant ``name``: its SI unit, and
+    ``deg`` for an angle; None for a name the model does not have (refused later)."""
+    si = SI_UNITS.get(name)
+    return None if si is None else (si, "deg") if si == "rad" else (si,)
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-def _factor(path: str, unit: str) -> float:
+def _unit(path: str, spec: Mapping, name: str) -> str:
+    """The ``unit`` of ``spec`` (default: the SI unit), one of :func:`_units_of`."""
+    allowed = _units_of(name)
+    unit = spec.get("unit", allowed[0] if allowed else "-")
     if not isinstance(unit, str):
         raise ConfigError(f"{path}.unit: expected a string, got {unit!r}")
-    return _ANGLE_UNITS.get(unit, 1.0)
+    if allowed is not None and unit not in allowed:
+        raise ConfigError(f"{path}.unit: {unit!r} is not one of {list(allowed)}")
+    return unit
+
+
+def _factor(path: str, spec: Mapping, name: str) -> tuple[str, float]:
+    """(unit, factor to SI) of a state's or control's ``spec``."""
+    unit = _unit(path, spec, name)
+    return unit, _ANGLE_UNITS.get(unit, 1.0)
 
 
 def _si_unit(unit: str) -> str:
@@ -183,8 +187,7 @@ def _parse_states(d: Mapping) -> list[State]:
         path = f"states.{name}"
         spec = _mapping(path, spec)
         _unknown_keys(spec, {"unit", "lower", "upper", "initial", "final", "scale"}, path)
-        unit = spec.get("unit", "-")
-        fac = _factor(path, unit)
+        unit, fac = _factor(path, spec, name)
         lo = _bound(f"{path}.lower", _require(spec, "lower", path), -1)
         hi = _bound(f"{path}.upper", _require(spec, "upper", path), +1)
         if lo > hi:
@@ -209,8 +212,7 @@ def _parse_controls(d: Mapping) -> list[Control]:
         path = f"controls.{name}"
         spec = _mapping(path, spec)
         _unknown_keys(spec, {"unit", "lower", "upper", "rate", "scale", "fixed"}, path)
-        unit = spec.get("unit", "-")
-        fac = _factor(path, unit)
+        unit, fac = _factor(path, spec, name)
         lo = check_number(f"{path}.lower", _require(spec, "lower", path))
         hi = check_number(f"{path}.upper", _require(spec, "upper", path))
         if lo > hi:
@@ -229,6 +231,19 @@ def _parse_controls(d: Mapping) -> list[Control]:
     return controls
 
 
+#: the constants that must be > 0 (the others, CD0 and k, >= 0)
+POSITIVE_CONSTANTS = ("m", "g", "rho", "S", "Tmax")
+
+
+def _check_constant(path: str, name: str, val) -> float:
+    """A model constant's value (also an uncertain constant's bounds): m, g, rho, S and
+    Tmax > 0, CD0 and k >= 0, all up to 1e9."""
+    val = check_number(path, val, 0.0, 1e9)
+    if name in POSITIVE_CONSTANTS and val <= 0:
+        raise ConfigError(f"{path}: must be > 0 (up to 1e9), got {val}")
+    return val
+
+
 def _parse_uncertain(d: Mapping) -> list[Parameter]:
     params = []
     d = _mapping("uncertain", d)
@@ -243,7 +258,7 @@ def _parse_uncertain(d: Mapping) -> list[Parameter]:
         if not lo < hi:
             raise ConfigError(f"{path}: lower {lo} must be < upper {hi}")
         nom = check_number(f"{path}.nominal", _require(spec, "nominal", path), lo, hi)
-        params.append(Parameter(name, nom, lo, hi, spec.get("unit", "-")))
+        params.append(Parameter(name, nom, lo, hi, _unit(path, spec, name)))
     return params
 
 
@@ -357,11 +372,12 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         if cname not in CONSTANT_NAMES:
             raise ConfigError(f"constants.{cname}: unknown constant; allowed "
                               f"{list(CONSTANT_NAMES)}")
-        lo = -math.inf if cname == "k" else 0.0
-        constants[cname] = check_number(f"constants.{cname}", val, lo, 1e9)
-        if cname in ("m", "g", "rho", "S", "Tmax") and constants[cname] <= 0:
-            raise ConfigError(f"constants.{cname}: must be > 0, got {constants[cname]}")
+        constants[cname] = _check_constant(f"constants.{cname}", cname, val)
     params = _parse_uncertain(_require(raw, "uncertain", ""))
+    for q in params:           # an uncertain constant keeps the constant's physical range
+        if q.name in CONSTANT_NAMES:
+            for key in ("lower", "upper"):
+                _check_constant(f"uncertain.{q.name}.{key}", q.name, getattr(q, key))
     states = _parse_states(_require(raw, "states", ""))
     controls = _parse_controls(_require(raw, "controls", ""))
     try:

@@ -72,10 +72,11 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
     """Trim ``aircraft`` over ``speeds`` [m/s] x ``gammas_deg`` and fit CD0, k, Tmax and
     the C_L range (see the module docstring). ``rho``: the air density held constant
     (None: the standard atmosphere at ``alt``)."""
-    speeds = sorted(float(v) for v in speeds)
-    gammas = [math.radians(float(g)) for g in gammas_deg]
+    speeds = sorted({float(v) for v in speeds})
+    gammas = [math.radians(g) for g in sorted({float(g) for g in gammas_deg})]
     if len(speeds) < 1 or len(speeds) * len(gammas) < 3:
-        raise JSBSimError("fit: need at least 3 trim points (speeds x gammas)")
+        raise JSBSimError("fit: need at least 3 distinct trim points (distinct speeds x "
+                          f"distinct gammas), got {len(speeds)} x {len(gammas)}")
     t0 = time.perf_counter()
     fdm = open_fdm(aircraft, rho=rho)
     lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
@@ -162,12 +163,13 @@ def problem_dict(fit: FitResult, template: str | Path = "uav_climb.yaml") -> dic
     c = raw["constants"]
     c.update(m=round(fit.mass, 6), rho=round(fit.rho, 6), Tmax=round(fit.Tmax, 4),
              S=round(fit.S, 6), CD0=round(fit.CD0, 7), k=round(fit.k, 7))
-    unc = raw.get("uncertain", {})
-    if "CD0" in unc:
-        u = unc["CD0"]
-        lo, hi = u["lower"] / u["nominal"], u["upper"] / u["nominal"]
-        unc["CD0"] = {**u, "nominal": round(fit.CD0, 7), "lower": round(fit.CD0 * lo, 7),
-                      "upper": round(fit.CD0 * hi, 7)}
+    unc = raw.get("uncertain") or {}
+    for name, u in unc.items():       # an uncertain constant: its interval moves with it,
+        if name in c and u.get("nominal"):     # the same fractions of the fitted nominal
+            lo, hi = u["lower"] / u["nominal"], u["upper"] / u["nominal"]
+            digits = 7 if name in ("CD0", "k") else 6
+            unc[name] = {**u, "nominal": c[name], "lower": round(c[name] * lo, digits),
+                         "upper": round(c[name] * hi, digits)}
     cl = raw["controls"]["C_L"]
     if math.isfinite(fit.C_L_max):
         cl["upper"] = float(min(cl["upper"], round(0.9 * fit.C_L_max, 4)))

@@ -495,10 +495,12 @@ class DragEstimator:
 
 
 def estimator_config(model: Model, **overrides) -> EstimatorConfig:
-    """EKF settings from a UAV model: Table 1 constants, prior = p0 with sigma = P's half
-    width, clamp range P widened by its width on each side, 0.5 s energy blocks."""
+    """EKF settings from a UAV model: Table 1 constants (an uncertain one at its nominal
+    value, p0: the energy balance takes m and Tmax at their nominal values, docs/method.md
+    section 10), prior = p0 with sigma = P's half width, clamp range P widened by its width
+    on each side, 0.5 s energy blocks."""
     q = model.parameters[estimated_index(model.parameter_names)]
-    c = model.constants
+    c = {**model.constants, **{p.name: p.nominal for p in model.parameters}}
     width = q.upper - q.lower
     values = dict(m=c["m"], g=c["g"], rho=c["rho"], S=c["S"], k=c["k"], Tmax=c["Tmax"],
                   cd0_initial=q.nominal, cd0_sigma0=q.half_width,

@@ -83,6 +83,18 @@ def _check_interval(what: str, lower: float, upper: float) -> None:
         raise ModelError(f"{what}: lower bound {lower} > upper bound {upper}")
 
 
+def _check_scale(what: str, scale) -> None:
+    """A variable's scale divides it in the NLP: a finite number > 0 (the problem file's
+    range, [1e-12, 1e12])."""
+    try:
+        ok = 1e-12 <= float(scale) <= 1e12
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ModelError(f"{what}.scale = {scale!r} outside [1e-12, 1e12] (a typical "
+                         "magnitude: the NLP divides the variable by it)")
+
+
 @dataclass(eq=False)  # identity semantics: a model is hashable (caches key on it)
 class Model:
     """``xdot = f(x, u; p)`` with metadata. Build with :meth:`from_expressions`."""
@@ -137,6 +149,7 @@ class Model:
             raise ModelError(f"duplicate variable names: {sorted(dup)}")
         for s in states:
             _check_interval(f"states.{s.name}", s.lower, s.upper)
+            _check_scale(f"states.{s.name}", s.scale)
             for key in ("initial", "final"):
                 val = getattr(s, key)
                 if val is not None and not (s.lower <= val <= s.upper):
@@ -145,11 +158,16 @@ class Model:
         for c in controls:
             _check_interval(f"controls.{c.name}", c.lower, c.upper)
             _check_interval(f"controls.{c.name}.rate", c.rate_lower, c.rate_upper)
+            _check_scale(f"controls.{c.name}", c.scale)
             if c.fixed is not None and not (c.lower <= c.fixed <= c.upper):
                 raise ModelError(f"controls.{c.name}.fixed = {c.fixed} outside "
                                  f"[{c.lower}, {c.upper}]")
         for q in parameters:
             _check_interval(f"parameters.{q.name}", q.lower, q.upper)
+            if not (math.isfinite(q.lower) and math.isfinite(q.upper)):
+                raise ModelError(f"parameters.{q.name}: interval [{q.lower}, {q.upper}] must "
+                                 "be finite (P is a box: its corners are flown and its half "
+                                 "width scales S)")
             if not (q.lower <= q.nominal <= q.upper):
                 raise ModelError(
                     f"parameters.{q.name}.nominal = {q.nominal} outside [{q.lower}, {q.upper}]")

@@ -17,6 +17,12 @@ from robust_traj_ros.core.model.model import Control, Model, ModelError, Paramet
 STATE_NAMES = ("x", "y", "h", "chi", "gamma", "V")
 CONTROL_NAMES = ("C_L", "mu", "delta_T")
 CONSTANT_NAMES = ("m", "g", "rho", "Tmax", "S", "CD0", "k")
+#: the SI unit of every state, control and constant of the model (a problem file may write
+#: angles in degrees instead: ``deg``, rates ``deg/s``)
+SI_UNITS = {"x": "m", "y": "m", "h": "m", "chi": "rad", "gamma": "rad", "V": "m/s",
+            "C_L": "-", "mu": "rad", "delta_T": "-",
+            "m": "kg", "g": "m/s^2", "rho": "kg/m^3", "Tmax": "N", "S": "m^2", "CD0": "-",
+            "k": "-"}
 
 
 def fixed_wing_dynamics(x, u, c: Mapping):
@@ -45,11 +51,20 @@ def build_fixed_wing_model(
     controls: Sequence[Control],
     name: str = "fixed_wing_point_mass",
 ) -> Model:
-    """Assemble the UAV model; ``uncertain`` parameters override ``constants``."""
+    """Assemble the UAV model; ``uncertain`` parameters override ``constants``.
+
+    A constant that is also uncertain may be left out of ``constants``; if it is given, it
+    must be the parameter's nominal value (p0: one value of it everywhere). The model's
+    ``constants`` hold every constant, the uncertain ones at their nominal values."""
     missing = [n for n in CONSTANT_NAMES
                if n not in constants and n not in {q.name for q in uncertain}]
     if missing:
         raise ModelError(f"constants: missing {missing} (required: {list(CONSTANT_NAMES)})")
+    for q in uncertain:
+        if q.name in constants and float(constants[q.name]) != float(q.nominal):
+            raise ModelError(f"constants.{q.name} = {constants[q.name]} differs from "
+                             f"uncertain.{q.name}.nominal = {q.nominal}: the nominal value "
+                             f"is p0; give one value (or leave constants.{q.name} out)")
     unknown = [q.name for q in uncertain if q.name not in CONSTANT_NAMES]
     if unknown:
         raise ModelError(f"uncertain: unknown parameter(s) {unknown}; "
@@ -68,4 +83,6 @@ def build_fixed_wing_model(
     return Model.from_expressions(
         name, x, u, p, xdot, states, controls, uncertain,
         description="Fixed-wing UAV point-mass model, spec eqs. (16)-(24)",
-        constants={n: float(constants[n]) for n in constants})
+        constants={**{n: float(constants[n]) for n in constants},
+                   **{q.name: float(q.nominal) for q in uncertain
+                      if q.name in CONSTANT_NAMES}})

@@ -7,6 +7,7 @@ import contextlib
 import ctypes
 import functools
 import io
+import math
 import os
 import re
 import sys
@@ -273,6 +274,36 @@ def _creation_error(opts: dict) -> Optional[str]:
 
 
 @functools.lru_cache(maxsize=256)
+def _option_type(name: str) -> Optional[str]:
+    """The type nlpsol's IPOPT interface takes for option ``name`` (``ipopt.max_iter``):
+    'int', 'double', 'string' or 'bool', None if unknown. CasADi converts a float given to
+    an integer option (``max_iter: .inf`` becomes 0, ``2.5`` becomes 2), so the type is
+    asked for: a list value fails its type assertion, which names the type."""
+    x = ca.SX.sym("x")
+    with _captured_stdout():
+        try:
+            ca.nlpsol("option_type", "ipopt", {"x": x, "f": x * x},
+                      {name: [0], "print_time": False, "ipopt.sb": "yes",
+                       "ipopt.print_level": 0})
+        except Exception as e:  # noqa: BLE001 - the assertion names the type
+            m = re.search(r'Assertion "is_(int|double|string|bool)\(\)" failed', str(e))
+            return m.group(1) if m else None
+    return None
+
+
+def _integer_value_error(name: str, val) -> Optional[str]:
+    """Why the float ``val`` is no value of IPOPT's integer option ``name``, or None."""
+    if not isinstance(val, float) or _option_type(name if "." in name else
+                                                  f"ipopt.{name}") != "int":
+        return None
+    if not math.isfinite(val) or val != int(val):
+        return f"{val!r} is not an integer (an integer option of IPOPT)"
+    if not -2 ** 31 <= val < 2 ** 31:
+        return f"{val!r} is outside IPOPT's integer range [-2^31, 2^31 - 1]"
+    return None
+
+
+@functools.lru_cache(maxsize=256)
 def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
     solver = {k: v for k, _, v in items}
     for key, val in solver.items():
@@ -287,6 +318,9 @@ def _check_cached(items: tuple) -> Optional[tuple[str, str]]:
         if isinstance(val, int) and not isinstance(val, bool) and not (
                 -2 ** 31 <= val < 2 ** 31):       # IPOPT's Index: it would wrap around
             return key, f"{val!r} is outside IPOPT's integer range [-2^31, 2^31 - 1]"
+        why = _integer_value_error(name, val)
+        if why:
+            return key, why
         if name in ("print_level", "ipopt.print_level") and not (
                 isinstance(val, int) and not isinstance(val, bool) and 0 <= val <= 12):
             return key, f"{val!r} is outside the allowed range [0, 12] (an integer)"
