@@ -356,6 +356,57 @@ def test_sitl_true_cd0_error_names_the_option():
     sitl.check_arguments(parse(['sitl', '--true-cd0', '0.02']))
 
 
+def test_sitl_refuses_a_connection_without_a_valid_port():
+    """``sitl --connect udpout:127.0.0.1:99999`` ran with nothing sent and exited 0; a
+    bad port is now a configuration error naming --connect and the range."""
+    pytest.importorskip('pymavlink')
+    from robust_traj_ros.apps import sitl
+    parse = cli.build_parser(['sitl']).parse_args
+    for bad in ('udpout:127.0.0.1:99999', 'tcp:127.0.0.1:99999', 'udpout:127.0.0.1:abc',
+                'udpin:127.0.0.1:0'):
+        with pytest.raises(ConfigError, match=r"^--connect: .*the port .* not a number in "
+                                              r"\[1, 65535\]"):
+            sitl.check_arguments(parse(['sitl', '--connect', bad]))
+    sitl.check_arguments(parse(['sitl', '--connect', 'udpout:127.0.0.1:14550']))
+
+
+def test_vehicle_options_are_checked_by_their_option_names():
+    """--aircraft without --vehicle jsbsim, an unknown aircraft, --noise-std of the wrong
+    length, and --record in the --out-dir: refused by the option's name before any work
+    (they named the node parameters, or failed after the out-dir lock had made it)."""
+    pytest.importorskip('rclpy')
+    from robust_traj_ros.apps import fly, stress
+    for name, mod in (('fly', fly), ('stress', stress)):
+        parse = cli.build_parser([name]).parse_args
+        with pytest.raises(ConfigError, match=r'^--aircraft: only with --vehicle jsbsim'):
+            mod.check_arguments(parse([name, '--aircraft', 'c172p']))
+        with pytest.raises(ConfigError, match=r"^--aircraft: 'nosuch' not found"):
+            mod.check_arguments(parse([name, '--vehicle', 'jsbsim', '--aircraft', 'nosuch']))
+    parse = cli.build_parser(['fly']).parse_args
+    with pytest.raises(ConfigError, match=r'^--noise-std: 3 values; expected 1 \(all states\) '
+                                          r'or 6'):
+        fly.check_arguments(parse(['fly', '--noise-std', '0.1', '0.1', '0.1', '--out-dir', '']))
+    fly.check_arguments(parse(['fly', '--noise-std', '0.1', '--out-dir', '']))
+    with pytest.raises(ConfigError, match=r'^--record: .* is the --out-dir as well'):
+        fly.check_arguments(parse(['fly', '--out-dir', 'out/x', '--record', 'out/x']))
+
+
+def test_jsbsim_fit_checks_its_grid_before_any_trim(monkeypatch, capsys):
+    """--speeds outside the trim's [1, 500] m/s, --gammas outside +-68.75 deg (it reported
+    the trim's radians), fewer than 3 distinct points: exit 2 naming the option, no trim."""
+    from robust_traj_ros.apps import jsbsim
+    parse = cli.build_parser(['jsbsim']).parse_args
+    for argv, message in ((['--speeds', '-5', '10'], r'^--speeds: -5\.0 is outside the allowed '
+                                                     r'range \[1\.0, 500\.0\]'),
+                          (['--gammas', '95'], r'^--gammas: 95\.0 is outside the allowed range '
+                                               r'\[-68\.75, 68\.75\]'),
+                          (['--speeds', '17', '17', '--gammas', '0', '0'],
+                           r'^--speeds, --gammas: 1 distinct trim point')):
+        with pytest.raises(ConfigError, match=message):
+            jsbsim.check_grid(parse(['jsbsim', 'fit', *argv]))
+    jsbsim.check_grid(parse(['jsbsim', 'fit']))
+
+
 def test_json_safe_makes_plain_json_of_numpy_values():
     """Every --json output goes through json_safe (sitl's and jsbsim fit's too, which used
     json.dumps(default=float) and would print NaN, which is not JSON): numpy booleans and

@@ -9,6 +9,7 @@
   removes the temporary file of a write under way, runs the hooks and lets no write finish.
 """
 
+import errno
 import json
 import subprocess
 import sys
@@ -187,6 +188,57 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
             fh.write(b'x')
             raise RuntimeError('stop')
     assert sorted(p.name for p in tmp_path.iterdir()) == ['plan.npz']
+
+
+def test_a_write_that_fails_at_close_leaves_no_temporary_and_names_the_file(tmp_path,
+                                                                           monkeypatch):
+    """A full disk: the buffered data cannot be flushed, so closing the temporary file
+    raises too. The temporary file is removed all the same (it was left behind), the old
+    file stays, and the error names the target."""
+    target = tmp_path / 'out.bin'
+    target.write_bytes(b'old')
+
+    class Full:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def write(self, data):
+            return len(data)              # buffered
+
+        def fileno(self):
+            return self.fh.fileno()
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, 'No space left on device')
+
+        def close(self):
+            self.fh.close()
+            raise OSError(errno.ENOSPC, 'No space left on device')
+
+    real_open = open
+    monkeypatch.setattr(atomic, 'open', lambda *a, **k: Full(real_open(*a, **k)),
+                        raising=False)
+    with pytest.raises(OSError) as info:
+        atomic.write_bytes(target, b'new data')
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert target.read_bytes() == b'old'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out.bin']
+
+
+def test_a_command_whose_output_the_system_refuses_exits_6_without_a_traceback(
+        tmp_path, monkeypatch, capsys):
+    """``solve --out`` on a full disk: exit 6 and one line naming the file and the system's
+    reason (it was a traceback and exit 1), no temporary file."""
+    from robust_traj_ros.apps.cli import main
+
+    def full(fh, **arrays):
+        raise OSError(errno.ENOSPC, 'No space left on device')
+    monkeypatch.setattr(np, 'savez_compressed', full)
+    out = tmp_path / 'plan.npz'
+    assert main(['solve', '--case', '0', '--nodes', '10', '--out', str(out)]) == 6
+    err = capsys.readouterr().err
+    assert f'cannot write {out}: No space left on device' in err and 'Traceback' not in err
+    assert list(tmp_path.iterdir()) == []
 
 
 DISCARD_CHILD = r'''

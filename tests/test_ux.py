@@ -326,6 +326,29 @@ def test_compare_figures_have_units(problem, plans, tmp_path, monkeypatch):
     assert sens[0] == '|dx/dCD0| x 0.0045 [m]' and sens[4] == '|dgamma/dCD0| x 0.0045 [deg]'
 
 
+def test_compare_prints_its_table_when_the_figures_cannot_be_written(problem, tmp_path,
+                                                                    monkeypatch, capsys):
+    """A full disk under the figures: the validation's table is kept (it was thrown away
+    with a traceback), the summary says why the figures are missing, and ``compare``
+    prints the table and exits 6."""
+    import errno
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, 'No space left on device', str(tmp_path / 'deviation.png'))
+    monkeypatch.setattr(compare, 'write_figures', full)
+    pb = problem.with_ocp(nodes=30)
+    out = compare.run_compare(pb, tmp_path, progress=lambda msg: None,
+                              plans={c: get_plan(c) for c in range(4)})
+    assert set(out['cases']) == {'0', '1', '2', '3'} and 'figures' not in out
+    assert out['figures_error'] == (f'cannot write {tmp_path / "deviation.png"}: No space '
+                                    'left on device')
+    monkeypatch.setattr(compare, 'run_compare', lambda problem, out_dir: out)
+    args = cli.build_parser(['compare']).parse_args(['compare', '--out-dir', str(tmp_path)])
+    assert compare.run(args) == common.EXIT_OUTPUT == 6
+    text = capsys.readouterr().out
+    assert 'worst' in text.lower() and 'figures not written: cannot write' in text
+
+
 # ------------------------------------------------------------------- plan files
 def test_plan_file_is_checked_against_the_problem(problem, tmp_path):
     m, raw = problem.model, problem.raw
@@ -387,6 +410,29 @@ def test_fly_plan_flies_a_saved_plan_without_solving(tmp_path):
                         str(plan_path), '--case', '2', '--out-dir', ''],
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 2 and 'holds case 3' in r.stderr
+    # the figures cannot be written (a full disk): the flight's summary is printed all the
+    # same, says why, and the exit status is 6 (it was a traceback, and no summary)
+    figs = tmp_path / 'figs'
+    r = subprocess.run([sys.executable, '-c', FLY_WITH_A_FULL_DISK, str(plan_path), str(figs)],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 6, r.stderr[-2000:]
+    s = json.loads(r.stdout)
+    assert s['figures'] == [] and s['tf'] == pytest.approx(solved['tf'], abs=1e-9)
+    assert s['figures_error'] == f'cannot write {figs}/states.png: No space left on device'
+    assert 'Traceback' not in r.stderr
+
+
+FLY_WITH_A_FULL_DISK = """
+import errno, sys
+from robust_traj_ros.apps import figure_process, plots
+def full(*args, **kwargs):
+    raise OSError(errno.ENOSPC, 'No space left on device', sys.argv[2] + '/states.png')
+figure_process.FigureProcess.flight_figures = full
+plots.flight_figures = full
+from robust_traj_ros.apps.cli import main
+sys.exit(main(['fly', '--plan', sys.argv[1], '--out-dir', sys.argv[2], '--hold-time', '0',
+               '--json']))
+"""
 
 
 def test_bootstrap_refuses_an_unknown_profile():

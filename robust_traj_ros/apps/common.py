@@ -46,6 +46,9 @@ from robust_traj_ros.core.ocp.solve import SolveError, flush_c_stdio
 from robust_traj_ros.core.problem import Problem, load_problem
 
 EXIT_OK, EXIT_CONFIG, EXIT_SOLVE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 2, 3, 130, 143
+#: an output could not be written (or an input read) by the operating system: a full
+#: disk, a directory turned read-only (the OS's reason and the file on stderr)
+EXIT_OUTPUT = 6
 #: the exit code of each signal the supervisor takes
 EXIT_ON_SIGNAL = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINATED}
 #: the largest N the command line accepts (--nodes): the shipped problem has 100; the
@@ -55,7 +58,8 @@ MAX_NODES = 2000
 # sim_uav node's seed as well
 #: the exit codes every command has (the --help epilogue), and its own before them
 EXIT_CODES_TEXT = ("exit codes: 0 success, 2 configuration error (names the field and its "
-                   "range), {own}130 / 143 interrupted by SIGINT / SIGTERM")
+                   "range), {own}6 a file could not be written (the system's reason), 130 / "
+                   "143 interrupted by SIGINT / SIGTERM")
 
 #: seconds between the progress lines of a long step (the issue's bound: 2 s)
 TICK_S = 1.5
@@ -184,6 +188,20 @@ def check_output_file(option: str, path) -> Path:
     return p
 
 
+def check_vehicle(args) -> dict:
+    """The vehicle options of ``--vehicle`` / ``--aircraft`` (``fly``, ``stress``, ``sitl``),
+    checked before any work: ConfigError naming the option (``--aircraft`` only with
+    ``--vehicle jsbsim``; an aircraft that cannot be opened or cannot fly a given CD0)."""
+    if args.vehicle != "jsbsim":
+        if args.aircraft is not None:
+            raise ConfigError("--aircraft: only with --vehicle jsbsim")
+        return {}
+    import robust_traj_ros.jsbsim  # noqa: F401, PLC0415 (registers the vehicle)
+    from robust_traj_ros.core.sim.vehicles import vehicle_options  # noqa: PLC0415
+
+    return vehicle_options("jsbsim", {"aircraft": args.aircraft}, prefix="--")
+
+
 def check_output_dir(option: str, path) -> Path:
     """A directory the command will write into (created with its parents if missing): not
     a file, and writable (or its nearest existing ancestor is a writable directory)."""
@@ -253,6 +271,11 @@ def _call(args: argparse.Namespace) -> int:
     except SolveError as e:
         print(f"robust-traj: solver failed: {e}", file=sys.stderr)
         return EXIT_SOLVE
+    except OSError as e:        # the system refused a file (outputs are complete or absent)
+        where = f" {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"robust-traj: cannot write{where}: {e.strerror or e}; outputs are complete or "
+              "absent", file=sys.stderr)
+        return EXIT_OUTPUT
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
 

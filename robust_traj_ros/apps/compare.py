@@ -29,6 +29,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from robust_traj_ros.apps.common import (
+    EXIT_OUTPUT,
     Ticker,
     add_problem_options,
     check_output_dir,
@@ -68,7 +69,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """``robust-traj compare``: 0 on success (2 configuration error, 3 solver failure)."""
+    """``robust-traj compare``: 0 on success (2 configuration error, 3 solver failure, 6
+    figures not written: the table is printed)."""
     if args.out_dir:
         check_output_dir("--out-dir", args.out_dir)     # before the solves, not after them
     problem = problem_from_args(args)
@@ -84,8 +86,10 @@ def run(args) -> int:
         if summary.get("figures"):
             text += f"\nfigures in {args.out_dir}: " + ", ".join(Path(p).name
                                                               for p in summary["figures"])
+        if summary.get("figures_error"):
+            text += f"\nfigures not written: {summary['figures_error']}"
         print_output(text)
-    return 0
+    return EXIT_OUTPUT if summary.get("figures_error") else 0
 
 
 def solve_all(problem: Problem, progress: Callable[[str], None] = stderr,
@@ -183,8 +187,14 @@ def run_compare(problem: Problem, out_dir: Optional[Path] = None,
                  f"{summary['worst_case']['x_dev_max_m']:.3f} m")
     if out_dir is not None:
         progress(f"figures to {out_dir} ...")
-        with Ticker(progress, "drawing the figures"):
-            out["figures"] = [str(p) for p in write_figures(problem, plans, Path(out_dir))]
+        try:
+            with Ticker(progress, "drawing the figures"):
+                out["figures"] = [str(p) for p in write_figures(problem, plans, Path(out_dir))]
+        except OSError as e:          # the table is not lost with them
+            where = f" {e.filename}" if e.filename else ""
+            out["figures_error"] = f"cannot write{where}: {e.strerror or e}"
+            progress(f"figures not written: {out['figures_error']} (the ones written are "
+                     "complete)")
     return out
 
 

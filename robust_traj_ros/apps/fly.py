@@ -64,11 +64,13 @@ from typing import Optional, Sequence
 import numpy as np
 
 from robust_traj_ros.apps.common import (
+    EXIT_OUTPUT,
     MAX_SEED,
     Ticker,
     check_output_dir,
     check_positive,
     check_seed,
+    check_vehicle,
     exit_codes,
     print_json,
     print_output,
@@ -78,6 +80,7 @@ from robust_traj_ros.apps.common import (
 from robust_traj_ros.apps.figure_process import FigureProcess
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, check_number
+from robust_traj_ros.core.model.uav import STATE_NAMES
 
 LAW_CHOICES = ("open_loop", "feedback", "predicted")
 VEHICLE_CHOICES = ("point_mass", "jsbsim")
@@ -205,8 +208,14 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std, seed,
     paths = []
     if figures is not None:               # after the nodes are gone (a fallback forks here)
         say(f"fly: figures to {figures.out_dir} ...")
-        with Ticker(say, "fly: drawing the figures"):
-            paths = figures.flight_figures(b.model, b.plan, flight_data(b))
+        try:
+            with Ticker(say, "fly: drawing the figures"):
+                paths = figures.flight_figures(b.model, b.plan, flight_data(b))
+        except OSError as e:              # the flight's summary is not lost with them
+            where = f" {e.filename}" if e.filename else ""
+            summary["figures_error"] = f"cannot write{where}: {e.strerror or e}"
+            say(f"fly: figures not written: {summary['figures_error']} (the ones written "
+                "are complete)")
     summary["figures"] = [str(p) for p in paths]
     ph.mark("plots")
     summary["wall_time_phases"] = ph.phases
@@ -367,6 +376,8 @@ def format_summary(s: dict) -> str:
                 ("flight", "flight"), ("plots", "figures")) if key in ph))
     if s.get("figures"):
         lines.append("  figures: " + ", ".join(s["figures"]))
+    if s.get("figures_error"):
+        lines.append(f"  figures not written: {s['figures_error']}")
     if s.get("recording"):
         r = s["recording"]
         lines.append(f"  recording: {r['file']} ({r['messages']} messages, "
@@ -379,7 +390,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     the flight imports)."""
     p = subparsers.add_parser(
         "fly",
-        epilog=exit_codes("3 no plan, 4 simulation failure, "),
+        epilog=exit_codes("3 no plan, 4 simulation failure, 6 figures not written (the "
+                          "summary is printed), "),
         description="Plan, estimate, control and simulate one flight in one process on "
                     "simulated time, then hold the final altitude, course and speed for "
                     "--hold-time s; print a summary and write the figures.")
@@ -437,10 +449,18 @@ def check_arguments(args) -> None:
     check_seed("--seed", args.seed)
     for v in args.noise_std or ():
         check_number("--noise-std", v, 0.0, MAX_NOISE_STD)
+    if args.noise_std is not None and len(args.noise_std) not in (1, len(STATE_NAMES)):
+        raise ConfigError(f"--noise-std: {len(args.noise_std)} values; expected 1 (all "
+                          f"states) or {len(STATE_NAMES)} (one per state: "
+                          f"{', '.join(STATE_NAMES)})")
+    check_vehicle(args)
     if args.out_dir:
         check_output_dir("--out-dir", args.out_dir)
     if args.record is not None:
         rec = check_output_dir("--record", args.record)
+        if args.out_dir and rec.resolve() == Path(args.out_dir).resolve():
+            raise ConfigError(f"--record: {str(rec)!r} is the --out-dir as well; a bag takes a "
+                              "directory of its own")
         if rec.exists() and not args.overwrite:       # as ros2 bag record (ros/recording)
             raise ConfigError(f"--record: {str(rec)!r} exists; pass --overwrite to replace "
                               "its bag, or choose a new directory")
@@ -471,8 +491,8 @@ def _recording_removed_on_interrupt(record_dir: Optional[str]):
 
 def run(args) -> int:
     """``robust-traj fly``: 0 on success, 2 invalid arguments (an --out-dir in use by another
-    run included), 3 no plan, 4 sim failure (130 / 143 interrupted: see
-    :mod:`robust_traj_ros.apps.common`)."""
+    run included), 3 no plan, 4 sim failure, 6 figures not written (the summary is printed;
+    130 / 143 interrupted: see :mod:`robust_traj_ros.apps.common`)."""
     check_arguments(args)
     from robust_traj_ros.apps.bringup import BringupError  # noqa: PLC0415 (rclpy: extra 'ros')
     from robust_traj_ros.ros.isolation import DirectoryInUseError  # noqa: PLC0415 (as above)
@@ -502,7 +522,9 @@ def run(args) -> int:
         print_json(summary)
     else:
         print_output(format_summary(summary))
-    return 4 if summary.get("sim_failure") else 0
+    if summary.get("sim_failure"):
+        return 4
+    return EXIT_OUTPUT if summary.get("figures_error") else 0
 
 
 def main(argv=None) -> int:

@@ -57,6 +57,9 @@ def fork(body: Callable[[], None], what: str, own_group: bool = False) -> int:
             os.setpgid(0, 0)
         body()
         status = 0
+    except OSError as e:                        # the system's refusal (a full disk): its
+        print(f"process {os.getpid()}: {what} failed: {e}", file=sys.stderr,  # reason only
+              flush=True)
     except BaseException:                       # noqa: BLE001 (reported; the parent acts)
         print(f"process {os.getpid()}: {what} failed:\n{traceback.format_exc()}",
               file=sys.stderr, flush=True)

@@ -14,6 +14,7 @@ included).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -24,6 +25,11 @@ from robust_traj_ros.apps.common import (
     print_json,
     standalone,
 )
+from robust_traj_ros.core.checks import ConfigError, check_number
+from robust_traj_ros.jsbsim.fdm import GAMMA_RANGE, V_RANGE
+
+#: the largest |--gammas| [deg]: the trim's range
+GAMMA_MAX_DEG = round(math.degrees(GAMMA_RANGE[1]), 2)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -51,10 +57,13 @@ def register(subparsers) -> argparse.ArgumentParser:
     f.add_argument("--template", default="uav_climb.yaml",
                    help="problem file whose states, controls and settings are kept")
     f.add_argument("--speeds", type=float, nargs="+", default=[14.0, 15.5, 17.0, 18.5, 20.0],
-                   metavar="V", help="trim airspeeds [m/s]")
+                   metavar="V", help=f"trim airspeeds [m/s], each in [{V_RANGE[0]:g}, "
+                                     f"{V_RANGE[1]:g}]")
     f.add_argument("--gammas", type=float, nargs="+", default=[0.0, 5.0, 10.0, 15.0, 20.0,
                                                                 25.0],
-                   metavar="DEG", help="trim flight-path angles [deg]")
+                   metavar="DEG", help=f"trim flight-path angles [deg], each in "
+                                       f"[{-GAMMA_MAX_DEG:g}, {GAMMA_MAX_DEG:g}]; at least "
+                                       "3 distinct points in all (speeds x angles)")
     f.add_argument("--standard-atmosphere", action="store_true",
                    help="JSBSim's standard atmosphere instead of the template's rho")
     f.add_argument("--json", action="store_true", help="print the fit as JSON on stdout")
@@ -81,11 +90,25 @@ def output_path(args) -> Path:
     return out
 
 
+def check_grid(args) -> None:
+    """--speeds and --gammas within the trim's ranges, with 3 distinct points at least
+    (ConfigError naming the option: exit 2, before any trim)."""
+    for v in args.speeds:
+        check_number("--speeds", v, *V_RANGE)
+    for g in args.gammas:
+        check_number("--gammas", g, -GAMMA_MAX_DEG, GAMMA_MAX_DEG)
+    n = len(set(args.speeds)) * len(set(args.gammas))
+    if n < 3:
+        raise ConfigError(f"--speeds, --gammas: {n} distinct trim point(s); the fit needs 3 "
+                          "at least (distinct speeds x distinct angles)")
+
+
 def cmd_fit(args) -> int:
     from robust_traj_ros.core.problem import find_config, load_problem  # noqa: PLC0415
     from robust_traj_ros.jsbsim.fdm import JSBSimError  # noqa: PLC0415 (needs jsbsim)
     from robust_traj_ros.jsbsim.fit import fit_aircraft, write_problem  # noqa: PLC0415
 
+    check_grid(args)
     out = output_path(args)                     # before the fit (seconds), not after it
     try:
         rho = None if args.standard_atmosphere else \

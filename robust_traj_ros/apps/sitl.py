@@ -24,6 +24,7 @@ from robust_traj_ros.apps.common import (
     STOP,
     check_output_file,
     check_positive,
+    check_vehicle,
     exit_codes,
     print_json,
     print_output,
@@ -37,6 +38,7 @@ from robust_traj_ros.mavlink.link import (
     SigningKeyError,
     load_signing_key,
     non_loopback_reason,
+    port_problem,
 )
 from robust_traj_ros.mavlink.mapping import FrameConfig
 from robust_traj_ros.mavlink.vehicle import DEFAULT_CONNECT, DEFAULT_HOME, SimVehicle, SitlConfig
@@ -104,6 +106,9 @@ def check_arguments(args) -> list:
     for c in conns:
         if not isinstance(c, str) or not c.strip():
             raise ConfigError('--connect: an empty connection string')
+        why = port_problem(c)
+        if why:
+            raise ConfigError(f'--connect: {why}')
         why = non_loopback_reason(c)
         if why and not args.allow_remote:
             raise ConfigError(f'--connect: {why}; only loopback (127.0.0.0/8, ::1, localhost) '
@@ -121,6 +126,7 @@ def check_arguments(args) -> list:
     check_number('--course-origin-deg', args.course_origin_deg, -360.0, 360.0)
     if args.log:
         check_output_file('--log', args.log)
+    check_vehicle(args)
     return conns
 
 
@@ -138,13 +144,7 @@ def run(args) -> int:
         cfg = SitlConfig(autopilot=args.autopilot, system_id=args.sysid, speed=args.speed,
                          home=tuple(args.home), attitude_hold=args.attitude_hold,
                          frame=FrameConfig(course_origin_deg=args.course_origin_deg))
-        if args.vehicle == 'jsbsim':
-            import robust_traj_ros.jsbsim  # noqa: F401, PLC0415 (registers the vehicle)
-            options = {'aircraft': args.aircraft}
-        elif args.aircraft is not None:
-            raise ConfigError('--aircraft: only with --vehicle jsbsim')
-        else:
-            options = {}
+        options = {'aircraft': args.aircraft} if args.vehicle == 'jsbsim' else {}
         sim = SimVehicle(conns, problem=problem, true_cd0=args.true_cd0, config=cfg,
                          signing_key=key, vehicle=args.vehicle, vehicle_options=options)
     except ConfigError:

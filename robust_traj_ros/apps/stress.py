@@ -30,6 +30,7 @@ from robust_traj_ros.apps.common import (
     Ticker,
     add_problem_options,
     check_seed,
+    check_vehicle,
     exit_codes,
     print_json,
     print_output,
@@ -111,8 +112,6 @@ def run(args) -> int:
         else:
             print(format_stress_jsbsim(summary))
         return 0
-    if args.aircraft is not None:
-        raise ConfigError("--aircraft: only with --vehicle jsbsim")
     summary = run_stress(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                          estimator=not args.no_estimator,
                          hold_compensation=not args.no_hold_compensation,
@@ -142,6 +141,7 @@ def check_arguments(args) -> None:
             raise ConfigError("--replan-margin: only with --replan zero_order (the margin is "
                               "the zero-order solve's)")
         check_number("--replan-margin", args.replan_margin, 0.0, 0.1)
+    check_vehicle(args)
 
 
 def solve_flown_plans(problem: Problem, progress: Callable = stderr) -> dict[str, Plan]:

@@ -97,11 +97,17 @@ def atomic_open(path, mode: str = "wb", **kwargs) -> Iterator:
         with _lock:
             os.replace(tmp, path)
             _temps.discard(tmp)
-    except BaseException:
-        fh.close()
-        with _lock:
-            tmp.unlink(missing_ok=True)
-            _temps.discard(tmp)
+    except BaseException as e:
+        try:
+            fh.close()          # (raises again when its buffer cannot be written: a full disk)
+        except OSError:
+            pass
+        finally:
+            with _lock:
+                tmp.unlink(missing_ok=True)
+                _temps.discard(tmp)
+        if isinstance(e, OSError) and e.filename is None and e.errno is not None:
+            raise OSError(e.errno, e.strerror, str(path)) from e     # name the target
         raise
 
 

@@ -60,6 +60,11 @@ INTEGRATORS = {"simulation/integrator/rate/rotational": 1,       # rectangular E
                "simulation/integrator/position/rotational": 1,
                "simulation/integrator/position/translational": 4}  # Adams-Bashforth 3
 
+#: the airspeeds [m/s] and flight-path angles [rad] a trim takes
+#: (:func:`robust_traj_ros.jsbsim.trim.trim`; ``robust-traj jsbsim fit`` checks them first)
+V_RANGE = (1.0, 500.0)
+GAMMA_RANGE = (-1.2, 1.2)
+
 
 class JSBSimError(RuntimeError):
     """JSBSim is missing, an aircraft is unknown or does not load, or a trim fails."""

@@ -32,7 +32,16 @@ from typing import Optional
 import numpy as np
 from scipy.optimize import least_squares
 
-from robust_traj_ros.jsbsim.fdm import FT, OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
+from robust_traj_ros.jsbsim.fdm import (
+    FT,
+    GAMMA_RANGE,
+    OWN_AIRCRAFT,
+    V_RANGE,
+    JSBSimError,
+    open_fdm,
+    read,
+    set_frozen,
+)
 
 CONTROLS = ("fcs/elevator-cmd-norm", "fcs/aileron-cmd-norm", "fcs/rudder-cmd-norm")
 RESIDUALS = ("udot", "vdot", "wdot", "pdot", "qdot", "rdot")
@@ -270,7 +279,7 @@ def trim(aircraft: str | object = OWN_AIRCRAFT, V: float = 17.0, gamma: float = 
     (None: standard atmosphere; ignored when an fdm is passed). Raises
     :class:`~.fdm.JSBSimError` when no trim with residuals below ``tol`` x (1 m/s^2,
     1 rad/s^2) is found."""
-    for name, v, lo, hi in (("V", V, 1.0, 500.0), ("gamma", gamma, -1.2, 1.2),
+    for name, v, lo, hi in (("V", V, *V_RANGE), ("gamma", gamma, *GAMMA_RANGE),
                             ("bank", bank, -1.3, 1.3), ("alt", alt, -100.0, 3e4)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             raise JSBSimError(f"trim {name}: expected a value in [{lo}, {hi}], got {v!r}")

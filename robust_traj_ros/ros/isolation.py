@@ -140,8 +140,12 @@ class DirectoryLock:
                 holder = "unknown"
             raise DirectoryInUseError(f"{what}: {str(self.directory)!r} is in use by another "
                                       f"run (process {holder}); choose another directory")
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        except OSError as e:                    # a full disk: name the file
+            os.close(fd)
+            raise OSError(e.errno, e.strerror, str(self.path)) from e
         self._fd: Optional[int] = fd
 
     def release(self) -> None:
