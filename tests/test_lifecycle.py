@@ -687,6 +687,41 @@ def test_a_solve_parameter_changed_during_a_solve_stops_it_and_solves_anew():
     assert r['published'] == 1 and not r['busy'], r
 
 
+def body_planner_superseded_after_its_solve():
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    node = PlannerNode(parameter_overrides=[Parameter('case', value=0),
+                                            Parameter('nodes', value=10)])
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    end = time.monotonic() + 60.0
+    while not node._results and time.monotonic() < end:     # solved, not yet handled
+        time.sleep(0.01)
+    assert node._results, 'the first solve never finished'
+    res = node.set_parameters([Parameter('nodes', value=12)])
+    assert res[0].successful, res[0].reason
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    out = {'N': None if node.plan is None else node.plan.N, 'solves': node.solves,
+           'published': node.plans_published, 'busy': node.busy}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_solve_parameter_changed_after_a_solve_finished_is_not_published_stale():
+    """``nodes`` set after the N = 10 solve has finished but before the executor handled its
+    result: that plan solved for a parameter that no longer holds, so it is not published;
+    the N = 12 plan is the only one (the stale plan was published first)."""
+    r = run_ros('test_lifecycle:body_planner_superseded_after_its_solve', timeout=TIMEOUT)
+    assert r['N'] == 12 and r['solves'] == 1 and r['published'] == 1 and not r['busy'], r
+
+
 def body_planner_solve_raises():
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

@@ -330,7 +330,6 @@ class PlannerNode(Node):
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._stop_solve = threading.Event()      # the running solve's: set, it ends
-        self._superseded_by: Optional[str] = None  # the request that stopped it
         self._pending: Optional[SolveRequest] = None
         self._in_flight = 0       # solves taken by the worker whose result is not handled
         self._shutdown = False
@@ -441,7 +440,9 @@ class PlannerNode(Node):
                 return False
             self._pending = req
             if self._in_flight > 0 and not self._stop_solve.is_set():
-                self._superseded_by = reason
+                # (also when that solve has just finished and its result waits for the
+                # executor: it is then not published, :meth:`_handle_result`)
+                self._stop_solve.reason = reason      # the request that stopped it
                 self._stop_solve.set()
             self._wake.notify_all()
         return True
@@ -477,7 +478,6 @@ class PlannerNode(Node):
                 req, self._pending = self._pending, None
                 self._in_flight += 1
                 self._stop_solve = stop = threading.Event()
-                self._superseded_by = None
                 guess = self.plan
             self.get_logger().info(f"solving case {req.case} ({req.reason})")
             self._publish_diag_solving(req)
@@ -496,8 +496,7 @@ class PlannerNode(Node):
                 outcome = SolveException(e, time.perf_counter() - t0)
                 self.get_logger().error("solver raised:\n" + traceback.format_exc())
             with self._lock:
-                self._results.append((req, outcome, time.perf_counter() - t0,
-                                      self._superseded_by))
+                self._results.append((req, outcome, time.perf_counter() - t0, stop))
             try:
                 self._done_gc.trigger()
             except Exception:  # noqa: BLE001 - node destroyed during a solve
@@ -509,7 +508,10 @@ class PlannerNode(Node):
         for res in results:
             self._handle_result(*res)
 
-    def _handle_result(self, req, outcome, wall: float, superseded: Optional[str]) -> None:
+    def _handle_result(self, req, outcome, wall: float, stop: threading.Event) -> None:
+        # superseded by a request made while it ran, or after it finished but before this
+        # result was handled: solved for parameters that no longer hold
+        superseded = getattr(stop, "reason", None) if stop.is_set() else None
         if superseded is not None and (not isinstance(outcome, SolveError) or
                                        outcome.status == STOPPED):
             # solved for parameters that no longer hold: the next solve's plan is the one
