@@ -483,3 +483,30 @@ def test_the_sim_refuses_an_initial_state_without_trim_and_takes_every_seed():
     assert r['V=0'].startswith('sim_uav: invalid configuration: initial_state: no trim '), r
     assert 'initial_state: V = 25 m/s is outside' in r['V=25'] and '[0, 20]' in r['V=25'], r
     assert 'initial_state: h = -1 m is outside' in r['h=-1'], r
+
+
+def body_sim_speed_factor_live():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+
+    rclpy.init()
+    node = SimUavNode(parameter_overrides=[Parameter('speed_factor', value=0.01)])
+    periods = [node._wall_timer.timer_period_ns]
+    for speed in (100.0, 1.0):
+        assert node.set_parameters([Parameter('speed_factor', value=speed)])[0].successful
+        periods.append(node._wall_timer.timer_period_ns)
+    timers = len(list(node.timers))
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return {'periods_ms': [p / 1e6 for p in periods], 'timers': timers}
+
+
+def test_the_standalone_sim_ticks_at_its_speed_after_a_live_change():
+    """speed_factor 0.01 -> 100 -> 1 set live: the wall timer's period follows (one 20 ms
+    state period of simulated time per tick, within [2, 50] ms of wall time). It kept the
+    start-up period, so at 100x each 50 ms tick advanced 5 s of simulated time in one burst
+    of 250 states."""
+    r = run_ros('test_params:body_sim_speed_factor_live', timeout=60)
+    assert r['periods_ms'] == pytest.approx([50.0, 2.0, 20.0]) and r['timers'] == 1, r

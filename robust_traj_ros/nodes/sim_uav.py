@@ -274,10 +274,16 @@ class SimUavNode(Node):
         self._publish_state()
         self._wall_timer = None
         if not self.lockstep:
-            self._anchor()
-            period = min(max(self.publish_every * self.dt / float(g["speed_factor"]), 0.002),
-                         0.05)
-            self._wall_timer = self.create_timer(period, self._on_wall_timer)
+            self._start_wall_timer(float(g["speed_factor"]))
+
+    def _start_wall_timer(self, speed: float) -> None:
+        """The standalone mode's wall timer: one state period of simulated time per tick at
+        ``speed`` (within [2, 50] ms of wall time), from the current time on."""
+        if self._wall_timer is not None:
+            self.destroy_timer(self._wall_timer)
+        self._anchor()
+        period = min(max(self.publish_every * self.dt / speed, 0.002), 0.05)
+        self._wall_timer = self.create_timer(period, self._on_wall_timer)
 
     # ------------------------------------------------------------ parameters
     def _apply_parameters(self, params) -> None:
@@ -288,7 +294,7 @@ class SimUavNode(Node):
                 self.get_logger().info(f"true {self.model.parameter_names[i]} set to "
                                        f"{float(p.value):.6g}")
             elif p.name == "speed_factor" and not self.lockstep:
-                self._anchor()
+                self._start_wall_timer(float(p.value))   # (its period follows the speed)
 
     # ------------------------------------------------------------------ I/O
     @property
