@@ -402,3 +402,27 @@ def test_a_position_not_newer_than_the_last_is_no_state():
     stamps = [st[0] for st in r.out.states]
     assert len(stamps) == 3 and all(b > a for a, b in zip(stamps, stamps[1:]))
     assert r.s.counters['position_not_newer'] == 2
+
+
+def test_a_command_ack_to_another_component_is_not_our_answer():
+    """With ``allow_mode_change`` our DO_SET_MODE (from 1/191) waits for its COMMAND_ACK; an
+    ACK to another component of our system (1/192, a second companion) answers that
+    component's command, not ours (it sent the bridge to mode_denied); ours (1/191) is."""
+    r = Rig(supervisor=SupervisorConfig(allow_mode_change=True, max_mode_attempts=1))
+    k = 0
+    while r.s.decision is None or r.s.decision.state.value != 'mode_requested':
+        r.t = 0.02 * k
+        if k % 50 == 0:
+            r.heartbeat('POSCTL')
+        r.position(1000 + 20 * k)
+        r.s.controls(100.0, [0.475, 0.0, 0.04])
+        k += 1
+        assert k < 200, 'no mode request'
+    r.deliver(VEHICLE.command_ack_encode(176, 2, 0, 0, 1, 192))    # DENIED, for 1/192
+    r.t += 0.02
+    r.s.tick()
+    assert r.s.decision.state.value == 'mode_requested', r.s.decision.text
+    r.deliver(VEHICLE.command_ack_encode(176, 2, 0, 0, 1, 191))    # DENIED, for us
+    r.t += 0.02
+    r.s.tick()
+    assert r.s.decision.state.value == 'mode_denied', r.s.decision.text

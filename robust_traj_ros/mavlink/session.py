@@ -154,6 +154,7 @@ class SessionConfig:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     target: tuple = (1, 1)
     source_system: int = 1
+    source_component: int = 191
     altitude_source: str = 'local'
     airspeed_source: str = 'vfr_hud'
     telemetry_rate_hz: float = 50.0
@@ -471,7 +472,10 @@ class BridgeSession:
         elif t == 'LOCAL_POSITION_NED':
             self._on_position(msg, now)
         elif t == 'COMMAND_ACK':
-            if msg.target_system in (0, self.config.source_system):
+            # the answer to our command: addressed to us, system and component (an ACK
+            # to another component of our system answers its command, not ours)
+            if msg.target_system in (0, self.config.source_system) and \
+                    getattr(msg, 'target_component', 0) in (0, self.config.source_component):
                 self.counters[f'ack_{msg.command}_{msg.result}'] += 1
                 self.supervisor.command_ack(now, msg.command, msg.result)
                 if msg.result != 0:

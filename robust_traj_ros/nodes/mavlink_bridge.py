@@ -363,6 +363,7 @@ def session_config(p: dict, problem: Problem) -> SessionConfig:
             offboard_lead=p['offboard_lead_s'], command_timeout=p['command_timeout_s'],
             retry_interval=p['retry_interval_s'], max_mode_attempts=p['max_mode_attempts']),
         target=(p['target_system'], p['target_component']), source_system=p['source_system'],
+        source_component=p['source_component'],
         altitude_source=p['altitude_source'], airspeed_source=p['airspeed_source'],
         telemetry_rate_hz=p['telemetry_rate_hz'], setpoint_rate_hz=p['setpoint_rate_hz'],
         gamma_prediction=p['gamma_prediction'], gamma_lead_s=p['gamma_lead_s'],
