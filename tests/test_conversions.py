@@ -552,3 +552,16 @@ def test_only_a_zero_stamp_is_unset():
     assert stamp_or_receipt(-1e6 + 12.0, 12.5) == -1e6 + 12.0
     assert stamp_or_receipt(12.4, 12.5) == 12.4
     assert stamp_or_receipt(0.0, None) == 0.0
+
+
+def test_a_state_of_another_child_frame_is_refused():
+    """The state is the vehicle's (child frame ``base_link``); an odometry of another body
+    (child ``wrong_child``, or none) is refused like one in another frame (it was used)."""
+    x = np.array([0.0, 0.0, 30.0, 0.0, 0.0, 17.0])
+    for child in ('wrong_child', ''):
+        msg = state_to_odometry(1.0, x)
+        msg.child_frame_id = child
+        with pytest.raises(MessageError, match=r"state: child_frame_id is '.*', expected "
+                                               r"'base_link'"):
+            odometry_to_state(msg)
+        assert odometry_to_state(msg, child_frame_id=None)[0] == 1.0

@@ -552,9 +552,14 @@ def state_to_odometry(t: float, x, mu: Optional[float] = None, frame_id: str = M
     return msg
 
 
-def odometry_to_state(msg, frame_id: Optional[str] = MANOEUVRE_FRAME) -> tuple[float, np.ndarray]:
-    """``nav_msgs/Odometry`` -> (t, x) with x = (x, y, h, chi, gamma, V)."""
+def odometry_to_state(msg, frame_id: Optional[str] = MANOEUVRE_FRAME,
+                      child_frame_id: Optional[str] = BASE_FRAME) -> tuple[float, np.ndarray]:
+    """``nav_msgs/Odometry`` -> (t, x) with x = (x, y, h, chi, gamma, V); MessageError for
+    another ``header.frame_id`` or ``child_frame_id`` (None: either taken as it is)."""
     _check_frame(msg.header, frame_id, 'state')
+    if child_frame_id is not None and msg.child_frame_id != child_frame_id:
+        raise MessageError(f'state: child_frame_id is {msg.child_frame_id!r}, expected '
+                           f'{child_frame_id!r} (the vehicle)')
     t = from_time_msg(msg.header.stamp)
     p = msg.pose.pose.position
     pos = _finite_vector([p.x, p.y, p.z], 3, 'state: position')
