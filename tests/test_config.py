@@ -158,6 +158,14 @@ def test_bad_files(tmp_path):
     lst.write_text('- 1\n- 2\n')
     with pytest.raises(ConfigError, match='expected a mapping'):
         load_problem(lst)
+    # a key given twice: PyYAML kept the last silently (a second CD0 replaced the first)
+    text = (CONFIG / 'uav_climb.yaml').read_text()
+    twice = tmp_path / 'twice.yaml'
+    twice.write_text(text.replace('  CD0: 0.015 ', '  CD0: 0.015\n  CD0: 0.5 ', 1))
+    line = text[:text.index('  CD0: 0.015 ')].count('\n') + 1
+    with pytest.raises(ConfigError, match=rf"(?s)invalid YAML: duplicate key 'CD0' \(first at "
+                                          rf"line {line}\).*line {line + 1}"):
+        load_problem(twice)
 
 
 def test_uncertain_mass_and_thrust(raw):

@@ -44,6 +44,7 @@ from robust_traj_ros.core.checks import (
     check_int,
     check_number,
     load_yaml_file,
+    yaml_load,
 )
 from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
@@ -756,7 +757,7 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
     cfg_path = _resolve_config(_string("problem.config", pr.get("config")), spec_dir)
     try:
         text = cfg_path.read_text()
-        cfg = yaml.safe_load(text)
+        cfg = yaml_load(text)
     except (OSError, yaml.YAMLError) as e:
         raise ConfigError(f"problem.config: cannot read {cfg_path}: {e}") from e
     if not isinstance(cfg, dict):

@@ -20,6 +20,36 @@ class ConfigError(ValueError):
     """A configuration value is missing, mistyped or out of range."""
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a mapping that names a key twice (PyYAML keeps the
+    last one silently: a second ``CD0:`` would replace the first unseen)."""
+
+
+def _mapping_of_unique_keys(loader, node, deep=False):
+    seen = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            first = seen.setdefault(key, key_node.start_mark.line)
+        except TypeError:             # (an unhashable key: the constructor refuses it)
+            continue
+        if first != key_node.start_mark.line:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first at line {first + 1})",
+                key_node.start_mark)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+                                 _mapping_of_unique_keys)
+
+
+def yaml_load(text: str):
+    """``yaml.safe_load`` that refuses duplicate keys (``yaml.YAMLError`` naming the key and
+    both lines): every problem file and campaign spec is read with it."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 #: the largest noise seed anywhere (command line, campaign spec, problem file, the sim_uav
 #: node): 2**32 - 1 (numpy's default_rng takes any integer >= 0)
 MAX_SEED = 2**32 - 1
@@ -85,7 +115,7 @@ def load_yaml_file(path: os.PathLike | str, parse, what: str = "config file"):
     except ValueError as e:         # e.g. an embedded NUL in the path
         raise ConfigError(f"cannot read {what} {path!r}: {e}") from e
     try:
-        raw = yaml.safe_load(text)
+        raw = yaml_load(text)
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: invalid YAML: {e}") from e
     if raw is None:

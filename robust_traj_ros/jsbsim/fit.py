@@ -35,7 +35,7 @@ import numpy as np
 import yaml
 
 from robust_traj_ros.core import atomic
-from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.checks import ConfigError, yaml_load
 from robust_traj_ros.core.problem import find_config, problem_from_dict
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
 from robust_traj_ros.jsbsim.trim import set_state, set_throttle, spin_up, trim
@@ -159,7 +159,7 @@ def problem_dict(fit: FitResult, template: str | Path = "uav_climb.yaml") -> dic
     path = Path(template)
     if not path.is_file():
         path = find_config(str(template))
-    raw = yaml.safe_load(path.read_text())
+    raw = yaml_load(path.read_text())
     c = raw["constants"]
     c.update(m=round(fit.mass, 6), rho=round(fit.rho, 6), Tmax=round(fit.Tmax, 4),
              S=round(fit.S, 6), CD0=round(fit.CD0, 7), k=round(fit.k, 7))
