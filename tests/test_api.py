@@ -303,6 +303,8 @@ def _cases():
          r'ocp.feedback_states: state index 2 is outside \[0, 1\]'),
         ('feedback duplicate', {'settings': {'feedback_states': ['s', 's']}},
          r'ocp.feedback_states: duplicate'),
+        ('feedback name and index of one state', {'settings': {'feedback_states': ['s', 0]}},
+         r"ocp.feedback_states: \['s', 0\] names the state 's' twice"),
         ('feedback a string', {'settings': {'feedback_states': 's'}},
          r'ocp.feedback_states: expected a list of state names'),
         ('weight units', {'settings': {'weight_units': 'percent'}},
@@ -319,6 +321,13 @@ def test_every_misuse_gives_a_clear_error(what, kw, message):
     with pytest.raises(ConfigError, match=message):
         st = OCPSettings(nodes=6, tf_upper=20, **kw.pop('settings', {}))
         RobustOCP(MODEL, st, Case.PREDICTED, **kw)
+
+
+def test_a_case_that_is_none_of_the_four_is_a_config_error():
+    for bad in (4, -1, 2.5, 'three', True, None):
+        with pytest.raises(ConfigError, match=r"^case: .* is not one of 0, 1, 2, 3"):
+            RobustOCP(MODEL, OCPSettings(nodes=6, tf_upper=20), bad)
+    assert RobustOCP(MODEL, OCPSettings(nodes=6, tf_upper=20), 2.0).case == Case.CLOSED_LOOP
 
 
 def test_model_misuse_gives_a_clear_error():

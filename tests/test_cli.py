@@ -389,6 +389,8 @@ def test_vehicle_options_are_checked_by_their_option_names():
     fly.check_arguments(parse(['fly', '--noise-std', '0.1', '--out-dir', '']))
     with pytest.raises(ConfigError, match=r'^--record: .* is the --out-dir as well'):
         fly.check_arguments(parse(['fly', '--out-dir', 'out/x', '--record', 'out/x']))
+    with pytest.raises(ConfigError, match=r'^--overwrite: only with --record'):
+        fly.check_arguments(parse(['fly', '--overwrite', '--out-dir', '']))
 
 
 def test_jsbsim_fit_checks_its_grid_before_any_trim(monkeypatch, capsys):

@@ -146,8 +146,10 @@ def test_files_that_are_not_plans_raise_plan_file_error(plan_file, tmp_path):
     for name, content in cases.items():
         p = tmp_path / f'{name}.npz'
         p.write_bytes(content)
-        with pytest.raises(PlanFileError):
+        with pytest.raises(PlanFileError) as info:
             Plan.load(p)
+        # (numpy's advice to load such a file "unsafely" as a pickle is not passed on)
+        assert 'pickle' not in str(info.value), str(info.value)
     with pytest.raises(PlanFileError):
         Plan.load(tmp_path / 'missing.npz')
     with pytest.raises(PlanFileError):

@@ -217,7 +217,7 @@ def check_output_dir(option: str, path) -> Path:
     if not anc.is_dir():
         raise ConfigError(f"{option}: {str(p)!r} cannot be created: {str(anc)!r} is not a "
                           f"directory")
-    _writable_dir(option, anc, "cannot create it in")
+    _writable_dir(option, anc, f"{str(p)!r} cannot be created: its ancestor")
     return p
 
 

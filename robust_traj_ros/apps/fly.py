@@ -456,6 +456,8 @@ def check_arguments(args) -> None:
     check_vehicle(args)
     if args.out_dir:
         check_output_dir("--out-dir", args.out_dir)
+    if args.overwrite and args.record is None:
+        raise ConfigError("--overwrite: only with --record (it replaces the bag there)")
     if args.record is not None:
         rec = check_output_dir("--record", args.record)
         if args.out_dir and rec.resolve() == Path(args.out_dir).resolve():

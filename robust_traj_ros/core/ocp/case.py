@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+from robust_traj_ros.core.checks import ConfigError
+
 
 class Case(IntEnum):
     """The four cases of spec Table 3: which sensitivity ODE, which cost, which update.
@@ -38,3 +40,15 @@ class Case(IntEnum):
     def control_law(self) -> str:
         """The control update flown with the plan: open loop, (8) or (13)."""
         return {0: "open_loop", 1: "open_loop", 2: "feedback", 3: "predicted"}[int(self)]
+
+
+def case_of(case) -> Case:
+    """``case`` (a :class:`Case` or 0-3) as a Case; ConfigError naming ``case`` and the
+    allowed values otherwise."""
+    try:
+        if isinstance(case, bool) or int(case) != case:
+            raise ValueError
+        return Case(int(case))
+    except (TypeError, ValueError):
+        raise ConfigError(f"case: {case!r} is not one of 0, 1, 2, 3 (the cases of the "
+                          "method: nominal, open-loop, closed-loop, predicted)") from None

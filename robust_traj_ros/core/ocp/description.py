@@ -43,7 +43,7 @@ import numpy as np
 
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.model.model import Model
-from robust_traj_ros.core.ocp.case import Case
+from robust_traj_ros.core.ocp.case import Case, case_of
 from robust_traj_ros.core.ocp.settings import OCPSettings
 
 #: Mayer term J(x(t0), x(tf), tf) of cost (1): a scalar expression of CasADi symbols
@@ -205,7 +205,7 @@ class RobustProblem:
                  boundary_conditions: Optional[BoundaryFn] = None):
         self.model = model
         self.settings = settings
-        self.case = Case(case)
+        self.case = case_of(case)
         given = settings.expressions.functions(model) if settings.expressions else {}
         mayer = mayer if mayer is not None else given.get("mayer")
         self.mayer = mayer or minimum_time
@@ -335,12 +335,16 @@ class RobustProblem:
                 if s not in m.state_names:
                     raise ConfigError(f"ocp.feedback_states: unknown state {s!r}; allowed "
                                       f"{m.state_names}")
-                mask[m.state_names.index(s)] = True
+                i = m.state_names.index(s)
             elif not 0 <= s < m.nx:
                 raise ConfigError(f"ocp.feedback_states: state index {s} is outside "
                                   f"[0, {m.nx - 1}]")
             else:
-                mask[s] = True
+                i = int(s)
+            if mask[i]:          # (a name and an index of the same state, say)
+                raise ConfigError(f"ocp.feedback_states: {list(fs)} names the state "
+                                  f"{m.state_names[i]!r} twice")
+            mask[i] = True
         return mask
 
     # ------------------------------------------------------------ the case's terms

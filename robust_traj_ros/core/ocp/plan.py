@@ -257,7 +257,10 @@ class Plan:
         try:
             data = np.load(path, allow_pickle=False)
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise PlanFileError(f"{path}: not a readable plan file ({e})") from e
+            # numpy takes what is neither .npz nor .npy for a pickle, and says to load it
+            # "unsafely": a plan file is never a pickle, so that is not worth repeating
+            why = "neither a .npz archive nor a .npy array" if "pickle" in str(e) else e
+            raise PlanFileError(f"{path}: not a readable plan file ({why})") from e
         if not isinstance(data, np.lib.npyio.NpzFile):     # a .npy file: one bare array
             raise PlanFileError(f"{path}: not a plan archive (.npz); the file holds a single "
                                 f"array of shape {getattr(data, 'shape', '?')}")
