@@ -187,7 +187,8 @@ def test_every_node_declares_exactly_its_table():
 def test_the_params_file_is_the_table(name):
     """config/params/<node>.yaml holds every parameter of the node's table with its default
     (and is what the generator writes: run ``python -m robust_traj_ros.nodes.params_files``
-    after changing a table)."""
+    after changing a table); those whose default comes from the problem file commented out
+    with the shipped problem's value, so that another config_file gives its own defaults."""
     import yaml
 
     from robust_traj_ros.core.problem import load_problem
@@ -196,12 +197,20 @@ def test_the_params_file_is_the_table(name):
     path = DEFAULT_DIR / f'{name}.yaml'
     assert path.read_text() == render(name), f'{path} is stale: regenerate it'
     mod = importlib.import_module(f'robust_traj_ros.nodes.{name}')
-    want = yaml_defaults(name, mod.parameters(load_problem()))[name]['ros__parameters']
-    got = yaml.safe_load(path.read_text())[params_file_key(name)]['ros__parameters']
-    assert got == want
-    lines = path.read_text().splitlines()
-    for p in mod.parameters(load_problem()):      # every parameter has its comment
-        k = next(i for i, ln in enumerate(lines) if ln.startswith(f'    {p.name}: '))
+    table = mod.parameters(load_problem())
+    want = yaml_defaults(name, table)[name]['ros__parameters']
+    from_problem = {p.name for p in table if p.doc_default is not None}
+    text = path.read_text()
+    got = yaml.safe_load(text)[params_file_key(name)]['ros__parameters']
+    assert got == {k: v for k, v in want.items() if k not in from_problem}
+    commented = yaml.safe_load('\n'.join(ln.replace('    # ', '', 1) for ln in text.splitlines()
+                                         if any(ln.startswith(f'    # {k}: ')
+                                                for k in from_problem)))
+    assert (commented or {}) == {k: want[k] for k in from_problem}
+    lines = text.splitlines()
+    for p in table:                                 # every parameter has its comment
+        k = next(i for i, ln in enumerate(lines)
+                 if ln.startswith((f'    {p.name}: ', f'    # {p.name}: ')))
         assert lines[k - 1].lstrip().startswith('#'), (p.name, lines[k - 1])
 
 
@@ -510,3 +519,39 @@ def test_the_standalone_sim_ticks_at_its_speed_after_a_live_change():
     of 250 states."""
     r = run_ros('test_params:body_sim_speed_factor_live', timeout=60)
     assert r['periods_ms'] == pytest.approx([50.0, 2.0, 20.0]) and r['timers'] == 1, r
+
+
+def body_params_file_with_another_problem():
+    import rclpy
+
+    from robust_traj_ros.core.problem import find_config
+    from robust_traj_ros.nodes.controller import ControllerNode
+    from robust_traj_ros.nodes.params_files import DEFAULT_DIR
+    from robust_traj_ros.nodes.planner import PlannerNode
+    out = {}
+    for node_cls, name, config, keys in (
+            (ControllerNode, 'controller', 'uav_climb_np3.yaml', ('fixed_parameter',)),
+            (PlannerNode, 'planner', 'article.yaml', ('final_time_upper', 'sensitivity_weight'))):
+        rclpy.init(args=['--ros-args', '--params-file', str(DEFAULT_DIR / f'{name}.yaml'),
+                         '-p', f'config_file:={find_config(config)}', '-p', 'case:=0',
+                         '-p', 'nodes:=10', '-p', 'formulation:=article'])
+        try:
+            node = node_cls()
+        except Exception as e:  # noqa: BLE001 - the finding
+            out[name] = f'{type(e).__name__}: {e}'
+        else:
+            out[name] = {k: node.get_parameter(k).value for k in keys}
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return out
+
+
+def test_a_params_file_leaves_the_problem_defaults_to_the_config_file():
+    """The launch files give every node its params file, then ``config_file``. With the
+    problem defaults fixed in the files, the controller refused the np = 3 problem (p0 of
+    one value) and the planner solved the article with the shipped flight's tf bound and
+    weight; now each takes its problem file's defaults."""
+    r = run_ros('test_params:body_params_file_with_another_problem', timeout=90)
+    assert isinstance(r['controller'], dict), r
+    assert list(r['controller']['fixed_parameter']) == [6.0, 70.632, 0.015], r
+    assert r['planner'] == {'final_time_upper': 10.0, 'sensitivity_weight': 0.002}, r

@@ -1,5 +1,7 @@
 # Parameters of the controller node and their defaults for the shipped problem
 # (config/uav_climb.yaml), one comment each: description (type; range or choices).
+# Those whose default comes from the problem file are commented out (the node takes
+# the default of its config_file); uncomment one to fix it.
 # Generated from the node's parameter table by
 # `python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test compares).
 # Use: <node>_node --ros-args --params-file <this file>, or parameters=[<this file>]
@@ -25,15 +27,15 @@
     use_fixed_parameter: false
     # fixed parameter value(s) for ['CD0'], within P (double[]; 1 finite value(s) for ['CD0']
     #   within P: CD0 in [0.0105, 0.0195]; default: p0)
-    fixed_parameter: [0.015]
+    # fixed_parameter: [0.015]
     # take the reference and the update at the middle of the hold interval (lead = 0.5 /
     #   rate_hz): a sample-and-hold command then acts centred on the plan (bool; default:
     #   flight.hold_compensation of the problem)
-    hold_compensation: true
+    # hold_compensation: true
     # none: use the estimate as it is; shrink: weight it by its confidence (posterior mean
     #   under a uniform prior on P) (string; none | shrink; default: flight.estimate_weighting
     #   of the problem)
-    estimate_weighting: none
+    # estimate_weighting: none
     # QoS profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
     #   effort, depth 5: a radio link); the same value for every node of a loop (string;
     #   read-only; reliable | sensor_data)

@@ -1,5 +1,7 @@
 # Parameters of the drag_estimator node and their defaults for the shipped problem
 # (config/uav_climb.yaml), one comment each: description (type; range or choices).
+# Those whose default comes from the problem file are commented out (the node takes
+# the default of its config_file); uncomment one to fix it.
 # Generated from the node's parameter table by
 # `python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test compares).
 # Use: <node>_node --ros-args --params-file <this file>, or parameters=[<this file>]
@@ -9,14 +11,14 @@
     # problem YAML file ('' = the shipped uav_climb.yaml) (string; read-only)
     config_file: ''
     # prior mean of CD0 (double; read-only; [0, 1e+06]; default: p0)
-    cd0_initial: 0.015
+    # cd0_initial: 0.015
     # prior standard deviation of CD0 (double; read-only; (0, 1e+06]; default: half width of P)
-    cd0_sigma0: 0.0045
+    # cd0_sigma0: 0.0045
     # clamp range lower end (double; read-only; [0, 1e+06]; default: P widened by its width, >=
     #   0)
-    cd0_min: 0.0015000000000000013
+    # cd0_min: 0.0015000000000000013
     # clamp range upper end (double; read-only; [0, 1e+06]; default: P widened by its width)
-    cd0_max: 0.028499999999999998
+    # cd0_max: 0.028499999999999998
     # no learning below this airspeed [m/s] (double; read-only; (0, 1e+06])
     v_floor: 8.0
     # a longer gap between samples restarts the energy differencing [s] (double; read-only; (0,

@@ -1,5 +1,7 @@
 # Parameters of the mavlink_bridge node and their defaults for the shipped problem
 # (config/uav_climb.yaml), one comment each: description (type; range or choices).
+# Those whose default comes from the problem file are commented out (the node takes
+# the default of its config_file); uncomment one to fix it.
 # Generated from the node's parameter table by
 # `python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test compares).
 # Use: <node>_node --ros-args --params-file <this file>, or parameters=[<this file>]

@@ -1,5 +1,7 @@
 # Parameters of the planner node and their defaults for the shipped problem
 # (config/uav_climb.yaml), one comment each: description (type; range or choices).
+# Those whose default comes from the problem file are commented out (the node takes
+# the default of its config_file); uncomment one to fix it.
 # Generated from the node's parameter table by
 # `python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test compares).
 # Use: <node>_node --ros-args --params-file <this file>, or parameters=[<this file>]
@@ -19,25 +21,25 @@
     case: 3
     # number N of collocation intervals (>= ocp.gain_hold of the problem) (integer; [10, 2000];
     #   default: ocp.nodes of the problem)
-    nodes: 100
+    # nodes: 100
     # transcription (string; trapezoidal | hermite-simpson; default: ocp.method of the problem)
-    method: trapezoidal
+    # method: trapezoidal
     # w_i0 of cost (1) for (state sensitivity_state, parameter CD0); the other weights come
     #   from the config (double; [0, 1e+12]; default: the config's weight of that pair)
-    sensitivity_weight: 2.0e-06
+    # sensitivity_weight: 2.0e-06
     # element-wise lower gain bound K_lb of (11)/(30) (double; [-1e+06, 0]; default:
     #   ocp.gain_bounds of the problem)
-    gain_lower: -0.5
+    # gain_lower: -0.5
     # element-wise upper gain bound K_ub of (11)/(30) (double; [0, 1e+06]; default:
     #   ocp.gain_bounds of the problem)
-    gain_upper: 0.5
+    # gain_upper: 0.5
     # upper bound of the free final time tf [s] (double; [1, 1e+09]; default: the
     #   formulation's: flight.final_time_upper (flight) or final_time.upper (article) of the
     #   problem (range from its lower bound))
-    final_time_upper: 12.0
+    # final_time_upper: 12.0
     # IPOPT iteration limit (integer; [1, 2147483647]; default: solver.max_iter of the problem
     #   or 3000)
-    max_iter: 3000
+    # max_iter: 3000
     # time [s, ROS clock] of t = 0 of the plan; < 0: the time of the first publication +
     #   start_delay. Re-plans keep it. (double; read-only)
     start_time: -1.0

@@ -1,5 +1,7 @@
 # Parameters of the sim_uav node and their defaults for the shipped problem
 # (config/uav_climb.yaml), one comment each: description (type; range or choices).
+# Those whose default comes from the problem file are commented out (the node takes
+# the default of its config_file); uncomment one to fix it.
 # Generated from the node's parameter table by
 # `python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test compares).
 # Use: <node>_node --ros-args --params-file <this file>, or parameters=[<this file>]
@@ -10,7 +12,7 @@
     config_file: ''
     # true CD0 of the simulated aircraft; may change in flight (double; physical range (0,
     #   0.2]; default: the nominal CD0)
-    true_cd0: 0.015
+    # true_cd0: 0.015
     # physics (RK4) rate [Hz] (double; read-only; [10, 100000])
     rate_hz: 500.0
     # state publication rate [Hz of simulated time], <= rate_hz (double; read-only; [0.1,
@@ -31,7 +33,7 @@
     # initial state ['x', 'y', 'h', 'chi', 'gamma', 'V'] (SI units, radians) (double[];
     #   read-only; 6 finite values within the states' bounds; default: the problem's initial
     #   values)
-    initial_state: [0.0, 0.0, 30.0, 0.0, 0.0, 17.0]
+    # initial_state: [0.0, 0.0, 30.0, 0.0, 0.0, 17.0]
     # what flies: the point mass or a 6-DOF JSBSim aircraft (string; read-only; point_mass |
     #   jsbsim)
     vehicle: point_mass

@@ -2,7 +2,9 @@
 
 Each file holds every parameter a node declares, with its default for the shipped problem
 (``config/uav_climb.yaml``) and a comment (description, type, range or choices), under the
-key ``/**/<node>`` (any namespace). The launch files pass them with ``parameters=[file]``;
+key ``/**/<node>`` (any namespace). The parameters whose default comes from the problem
+file (N, the gain bounds, p0, the initial state, ...) are commented out, so that a node
+given the file with another ``config_file`` takes that problem's defaults. The launch files pass them with ``parameters=[file]``;
 by hand: ``<node>_node --ros-args --params-file config/params/<node>.yaml``.
 
 Regenerate after changing a table: ``python -m robust_traj_ros.nodes.params_files`` (writes
@@ -39,7 +41,9 @@ def render(node: str, problem=None) -> str:
     table = importlib.import_module(NODES[node]).parameters(pb)
     header = (f"Parameters of the {node} node and their defaults for the shipped problem\n"
               "(config/uav_climb.yaml), one comment each: description (type; range or "
-              "choices).\nGenerated from the node's parameter table by\n"
+              "choices).\nThose whose default comes from the problem file are commented "
+              "out (the node takes\nthe default of its config_file); uncomment one to fix "
+              "it.\nGenerated from the node's parameter table by\n"
               "`python -m robust_traj_ros.nodes.params_files`; do not edit by hand (a test "
               "compares).\nUse: <node>_node --ros-args --params-file <this file>, or "
               "parameters=[<this file>]\nin a launch file. The key /**/<node> matches any "

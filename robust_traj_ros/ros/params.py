@@ -338,7 +338,10 @@ def params_file_key(node_name: str) -> str:
 def params_file_text(node_name: str, table: Sequence[Param], header: str = "") -> str:
     """A params YAML of ``table``'s defaults, ``ros__parameters`` under
     :func:`params_file_key`, every parameter with its description, type, range or choices
-    as a comment (``ros2 run ... --ros-args --params-file FILE``)."""
+    as a comment (``ros2 run ... --ros-args --params-file FILE``). A parameter whose default
+    comes from the problem file (one with ``doc_default``) is written commented out, with
+    the shipped problem's value: a node given the file and another ``config_file`` then
+    takes that problem's default, not the shipped one's (uncomment it to fix the value)."""
     lines = [f"# {ln}".rstrip() for ln in header.splitlines()]
     lines += [f"{params_file_key(node_name)}:", "  ros__parameters:"]
     for p, d in _resolved(table):
@@ -358,5 +361,5 @@ def params_file_text(node_name: str, table: Sequence[Param], header: str = "") -
         lines.extend(textwrap.wrap(comment, 95, initial_indent="    # ",
                                    subsequent_indent="    #   ", break_on_hyphens=False))
         value = yaml.safe_dump({p.name: d}, default_flow_style=True, width=1000).strip()
-        lines.append(f"    {value[1:-1]}")
+        lines.append(f"    {'# ' if p.doc_default is not None else ''}{value[1:-1]}")
     return "\n".join(lines) + "\n"
