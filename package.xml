@@ -35,6 +35,8 @@
   <exec_depend>python3-filterpy-pip</exec_depend>
   <exec_depend>python3-pymavlink-pip</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- jsbsim (the JSBSim vehicle: sim_uav vehicle:=jsbsim, robust-traj jsbsim) has no rosdep
+       key in rosdistro: pip install jsbsim (setup.py's install_requires has it) -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

@@ -486,6 +486,31 @@ def test_a_signal_ends_every_node_within_a_second_without_a_traceback(sig, want)
             pr.close()
 
 
+@pytest.mark.parametrize('module', ['controller', 'planner', 'drag_estimator'])
+def test_a_signal_while_a_node_imports_ends_it_without_a_traceback(module):
+    """SIGINT 0.15 s after the start, while the node's module still imports rclpy, CasADi
+    and scipy (before ``run_node`` takes the signals): status 130 and one line, no
+    ``KeyboardInterrupt`` traceback (there was one)."""
+    lock = domain_lock()
+    try:
+        env = dict(os.environ, ROS_DOMAIN_ID=str(lock.domain), PYTHONUNBUFFERED='1',
+                   ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+        p = subprocess.Popen([sys.executable, '-m', f'robust_traj_ros.nodes.{module}'],
+                             cwd=str(REPO_DIR), env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        time.sleep(0.15)
+        p.send_signal(signal.SIGINT)
+        try:
+            out, _ = p.communicate(timeout=20)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        assert p.returncode == 130, (p.returncode, out[-2000:])
+        assert 'Traceback' not in out, out[-2000:]
+    finally:
+        lock.release()
+
+
 LIFECYCLE_SHUTDOWN_CLIENT = """
 import sys
 import rclpy
