@@ -422,6 +422,45 @@ def test_a_sweep_sets_solver_options_by_their_dotted_names():
     assert all(s['start.mu_init'] == 1e-3 and 'case3' not in s for s in solvers)
 
 
+def test_sizes_beyond_the_limits_are_refused_not_wrapped_around():
+    """Four truth grids of 60 000 points: 1.3e19 draws, which numpy's product wrapped to a
+    negative number (a "complete" campaign of no runs); a product sweep beyond MAX_POINTS
+    went on building its points into a MemoryError; a zip sweep had no limit."""
+    from robust_traj_ros.campaign.spec import MAX_POINTS
+    grids = {n: {'dist': 'grid', 'points': 60000, 'lower': lo, 'upper': hi}
+             for n, lo, hi in (('m', 5.5, 6.5), ('g', 9.7, 9.9), ('rho', 1.1, 1.3),
+                               ('Tmax', 65.0, 75.0))}
+    with pytest.raises(ConfigError, match=r'^samples: 25920000000000000000 runs \(1 sweep '
+                                          r'point\(s\) x 2 case\(s\) x 12960000000000000000 '
+                                          r'draws, the draws 12960000000000000000 grid node'):
+        spec_from_dict(spec_dict(dispersions=grids, samples=1))
+    paths = [f'ocp.sensitivity_weights.{s}.CD0' for s in ('y', 'h', 'V')]
+    big = {p: [1e-6 * (i + 1) for i in range(60)] for p in paths}
+    with pytest.raises(ConfigError, match=rf'^sweep.points: 216000 points exceed the limit '
+                                          rf'{MAX_POINTS}'):
+        spec_from_dict(spec_dict(sweep={'points': big}))
+    with pytest.raises(ConfigError, match=rf'^sweep.points: {MAX_POINTS + 1} points exceed'):
+        spec_from_dict(spec_dict(sweep={'mode': 'zip', 'points': {
+            'ocp.sensitivity_weights.x.CD0': [1e-6 * (i + 1) for i in range(MAX_POINTS + 1)]}}))
+
+
+def test_a_swept_path_inside_another_is_refused():
+    """``ocp.gain_bounds`` and ``ocp.gain_bounds.upper`` both swept: the mapping overwrote
+    the inner values, so the two points flew the same problem under two labels."""
+    with pytest.raises(ConfigError, match=r"^sweep.points: 'ocp.gain_bounds.upper' is inside "
+                                          r"the swept 'ocp.gain_bounds'"):
+        spec_from_dict(spec_dict(sweep={'points': {
+            'ocp.gain_bounds.upper': [1.0, 2.0],
+            'ocp.gain_bounds': [{'lower': -1.0, 'upper': 5.0}]}}))
+    with pytest.raises(ConfigError, match=r"'solver.case3.mu_init' is inside the swept "
+                                          r"'solver'"):
+        spec_from_dict(spec_dict(sweep={'points': {
+            'solver': [{'case3.mu_init': 0.1}], 'solver.case3.mu_init': [0.1, 0.01]}}))
+    # siblings, and a path that only starts with the same letters, are fine
+    spec_from_dict(spec_dict(sweep={'points': {'ocp.gain_bounds.upper': [1.0, 2.0],
+                                               'ocp.gain_bounds.lower': [-1.0]}}))
+
+
 def test_terminal_columns_cover_every_sweep_point(cluster, tmp_path):
     """A sweep point that adds a final-state constraint (x.final = 150 m) gets its
     terminal_x column and summary entry; the point without it has nulls there."""

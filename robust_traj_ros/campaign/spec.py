@@ -575,7 +575,9 @@ class CampaignSpec:
 
     @property
     def grid_nodes(self) -> int:
-        return int(np.prod([len(d.values) for d in self.grid])) if self.grid else 1
+        # (Python integers: numpy's product wraps around past 2^63, and a spec of four
+        # 60 000-point grids passed the run limit as a negative campaign)
+        return math.prod(len(d.values) for d in self.grid)
 
     @property
     def draws(self) -> int:
@@ -635,7 +637,7 @@ class DrawPlan:
 
     @property
     def draws(self) -> int:
-        return int(np.prod([len(d.values) for d in self.grid])) * self.samples
+        return math.prod(len(d.values) for d in self.grid) * self.samples
 
 
 def draw_values(spec, d: int) -> tuple[dict, int, int]:
@@ -814,14 +816,24 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
         sweep_paths = tuple(k for k, _ in lists)
         for k, vals in lists:
             _check_sweep_has_effect(k, vals, cases, plan_options)
+        for a in sweep_paths:             # one path inside another: set in key order, the
+            for b in sweep_paths:         # outer one would overwrite the inner one's values
+                ka, kb = _path_keys(a), _path_keys(b)
+                if a != b and kb[:len(ka)] == ka:
+                    raise ConfigError(f"sweep.points: {b!r} is inside the swept {a!r}; sweep "
+                                      "one of them (its values would be overwritten, and the "
+                                      "labels name values that are not flown)")
         if sweep_mode == "zip":
             n = {len(v) for _, v in lists}
             if len(n) != 1:
                 raise ConfigError(f"sweep.points: mode zip needs lists of equal length, got "
                                   f"{ {k: len(v) for k, v in lists} }")
+            if n.pop() > MAX_POINTS:
+                raise ConfigError(f"sweep.points: {len(lists[0][1])} points exceed the limit "
+                                  f"{MAX_POINTS}")
             combos = [dict(zip(sweep_paths, row)) for row in zip(*[v for _, v in lists])]
         else:
-            n = int(np.prod([len(v) for _, v in lists]))
+            n = math.prod(len(v) for _, v in lists)
             if n > MAX_POINTS:
                 raise ConfigError(f"sweep.points: {n} points exceed the limit {MAX_POINTS}")
             combos = [dict(zip(sweep_paths, row)) for row in
@@ -891,7 +903,10 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
         state_names=tuple(base.model.state_names), description=desc,
         raw=copy.deepcopy(dict(raw)))
     if spec.total_runs > MAX_RUNS:
-        raise ConfigError(f"samples: {spec.total_runs} runs exceed the limit {MAX_RUNS}")
+        raise ConfigError(f"samples: {spec.total_runs} runs ({len(spec.points)} sweep "
+                          f"point(s) x {len(spec.cases)} case(s) x {spec.draws} draws, the "
+                          f"draws {spec.grid_nodes} grid node(s) x {spec.samples} sample(s)) "
+                          f"exceed the limit {MAX_RUNS}")
     spec.fault_injection = _parse_faults(raw.get("fault_injection"), len(spec.batches()))
     return spec
 

@@ -4,8 +4,9 @@ Each file holds every parameter a node declares, with its default for the shippe
 (``config/uav_climb.yaml``) and a comment (description, type, range or choices), under the
 key ``/**/<node>`` (any namespace). The parameters whose default comes from the problem
 file (N, the gain bounds, p0, the initial state, ...) are commented out, so that a node
-given the file with another ``config_file`` takes that problem's defaults. The launch files pass them with ``parameters=[file]``;
-by hand: ``<node>_node --ros-args --params-file config/params/<node>.yaml``.
+given the file with another ``config_file`` takes that problem's defaults. The launch
+files pass them with ``parameters=[file]``; by hand: ``<node>_node --ros-args
+--params-file config/params/<node>.yaml``.
 
 Regenerate after changing a table: ``python -m robust_traj_ros.nodes.params_files`` (writes
 ``config/params``; ``--check`` only compares, status 1 if a file differs).
