@@ -5,8 +5,9 @@ executable, node name, whether it is managed (lifecycle), its params file under
 ``config/params``, fixed parameter values and parameters taken from launch arguments, and
 remappings. :func:`launch_description` turns a table into a ``LaunchDescription``: every node
 in the ``namespace`` argument with ``/clock`` remapped into it, its params file first and the
-overrides after it, and for every managed node a ``configure`` at start and an ``activate``
-when it reaches ``inactive`` (with the ``activate`` argument true).
+overrides after it (each launch argument as the type of its parameter,
+:data:`ARGUMENT_TYPES`), and for every managed node a ``configure`` at start and an
+``activate`` when it reaches ``inactive`` (with the ``activate`` argument true).
 
 Nothing here imports ``launch`` or ``launch_ros`` at module level: the tables can be read
 and checked where those are not installed (``tests/test_launch.py``).
@@ -65,6 +66,17 @@ COMMON_ARGUMENTS = (
              'them inactive for `ros2 lifecycle set ... activate`)'),
     Argument('log_level', 'info', 'log level of every node'),
 )
+#: The type a launch argument's value is given to its parameter as (every other argument:
+#: a string). launch_ros reads an argument as YAML, so ``speed:=2`` would reach the node as
+#: an integer and ``true_cd0:=1e-2`` as a string, which the double parameters refuse.
+ARGUMENT_TYPES = {'true_cd0': float, 'speed': float, 'case': int, 'allow_mode_change': bool}
+
+
+def argument_type(name: str) -> type:
+    """The type launch argument ``name`` is passed to a node's parameter as."""
+    return ARGUMENT_TYPES.get(name, str)
+
+
 #: Every node of a loop remaps the global clock into the loop's namespace (no-op without one).
 CLOCK_REMAPPING = ('/clock', 'clock')
 
@@ -102,6 +114,7 @@ def launch_description(arguments, nodes, processes=()):
     from launch_ros.actions import LifecycleNode, Node  # noqa: PLC0415
     from launch_ros.event_handlers import OnStateTransition  # noqa: PLC0415
     from launch_ros.events.lifecycle import ChangeState  # noqa: PLC0415
+    from launch_ros.parameter_descriptions import ParameterValue  # noqa: PLC0415
 
     from launch import LaunchDescription  # noqa: PLC0415
 
@@ -118,7 +131,8 @@ def launch_description(arguments, nodes, processes=()):
                                            proc.condition))))
     for spec in nodes:
         overrides = dict(spec.parameters)
-        overrides.update({p: LaunchConfiguration(a) for p, a in spec.from_arguments.items()})
+        overrides.update({p: ParameterValue(LaunchConfiguration(a), value_type=argument_type(a))
+                          for p, a in spec.from_arguments.items()})
         kw = dict(package=PACKAGE, executable=spec.executable, name=spec.name, namespace=ns,
                   parameters=[os.path.join(params_dir, spec.params_file), overrides],
                   remappings=[CLOCK_REMAPPING, *spec.remappings], output='screen',

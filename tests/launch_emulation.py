@@ -49,6 +49,17 @@ def _value(v) -> str:
     return str(v)
 
 
+def _typed(v: str, kind: type) -> str:
+    """A launch argument's text as a ``-p`` value of the parameter type ``kind``."""
+    if kind is float:
+        return repr(float(v))
+    if kind is int:
+        return str(int(v))
+    if kind is bool:
+        return _value(str(v).strip().lower() in ('true', '1', 'yes'))
+    return _value(v)
+
+
 def node_commands(mod, arguments: dict, extra: dict | None = None) -> list:
     """``[(NodeSpec, argv)]`` of a launch module's nodes for the launch ``arguments`` (the
     defaults otherwise); ``extra``: node name -> {parameter: value} appended (a test's own
@@ -69,8 +80,8 @@ def node_commands(mod, arguments: dict, extra: dict | None = None) -> list:
             argv += ['-r', f'{a}:={b}']
         for k, v in spec.parameters.items():
             argv += ['-p', f'{k}:={_value(v)}']
-        for k, a in spec.from_arguments.items():
-            argv += ['-p', f'{k}:={_value(values[a])}']
+        for k, a in spec.from_arguments.items():          # as launch_ros's ParameterValue
+            argv += ['-p', f'{k}:={_typed(values[a], mod._loop.argument_type(a))}']
         for k, v in (extra or {}).get(spec.name, {}).items():
             argv += ['-p', f'{k}:={_value(v)}']
         argv += ['--log-level', values['log_level']]

@@ -38,9 +38,15 @@ def test_the_launch_file_parses_and_names_what_exists(name, problem):
         table = {p.name for p in module.parameters(problem)} | {'use_sim_time'}
         for p in list(spec.parameters) + list(spec.from_arguments):
             assert p in table, f'{name}: {spec.name} has no parameter {p!r}'
-        for a in spec.from_arguments.values():
+        kinds = {p.name: type(p.resolve_default({})) if not callable(p.default) else None
+                 for p in module.parameters(problem)}
+        for p, a in spec.from_arguments.items():
             assert a in declared, f'{name}: launch argument {a!r} not declared'
             used.add(a)
+            # passed as its parameter's type (launch_ros would read speed:=2 as an integer)
+            want = kinds.get(p)
+            if want is not None:
+                assert mod._loop.argument_type(a) is want, (name, p, a, want)
         assert (PARAMS_DIR / spec.params_file).is_file()
         assert spec.managed == (spec.name in MANAGED)
         cls = [v for v in vars(module).values() if isinstance(v, type) and
@@ -75,6 +81,7 @@ def _stand_ins():
         'launch_ros.actions': ['LifecycleNode', 'Node'],
         'launch_ros.event_handlers': ['OnStateTransition'],
         'launch_ros.events.lifecycle': ['ChangeState'],
+        'launch_ros.parameter_descriptions': ['ParameterValue'],
     }
     mods = {}
     for modname, classes in names.items():
@@ -110,6 +117,10 @@ def test_generate_launch_description_with_stand_ins(name, monkeypatch):
         assert params_file.endswith(f"config/params/{k['name']}.yaml")
         assert ('/clock', 'clock') in k['remappings']
         assert type(k['namespace']).__name__ == 'LaunchConfiguration'
+        for value in overrides.values():        # every launch argument typed (ARGUMENT_TYPES)
+            if type(value).__name__ == 'ParameterValue':
+                assert type(value.args[0]).__name__ == 'LaunchConfiguration'
+                assert value.kwargs['value_type'] in (float, int, bool, str)
     managed = len(made['LifecycleNode'])
     assert len(made['EmitEvent']) == 2 * managed          # configure now, activate later
     assert len(made['RegisterEventHandler']) == managed
