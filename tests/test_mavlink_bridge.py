@@ -81,10 +81,17 @@ class ControlsSource:
         if self.on:
             self.publish(self.u)
 
-    def publish(self, u, names=('C_L', 'mu', 'delta_T')):
+    def now(self) -> float:
+        return self.node.get_clock().now().nanoseconds * 1e-9
+
+    def publish(self, u, names=('C_L', 'mu', 'delta_T'), stamp=None):
+        """Publish ``u`` stamped now, or ``stamp`` [s] (0: unset)."""
         from sensor_msgs.msg import JointState
+
+        from robust_traj_ros.ros.conversions import to_time_msg
         msg = JointState()
-        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.header.stamp = self.node.get_clock().now().to_msg() if stamp is None \
+            else to_time_msg(stamp)
         msg.name = list(names)
         msg.position = [float(v) for v in u]
         self.pub.publish(msg)
@@ -206,6 +213,26 @@ def body_bad_traffic():
         spinner.spin(0.02)
     src.publish((0.5, 0.0), names=('C_L', 'mu'))                              # missing name
     spinner.spin(0.3)
+    # ---- controls by their stamps (the source paused; the rest is the source's u): one
+    # fresh, then thrust 0.9 stamped 2 s old, 0.1 s before the fresh one, 1e6 s ahead:
+    # refused; then one with an unset stamp (0): taken at its receipt
+    src.on = False
+    bad = (src.u[0], src.u[1], 0.9)
+    c = bridge.counters
+    kinds = ('controls', 'controls_stale', 'controls_out_of_order', 'controls_future')
+    before = {k: c[k] for k in kinds}
+    fresh = src.now()
+    steps = [(src.u, fresh, 'controls'), (bad, src.now() - 2.0, 'controls_stale'),
+             (bad, fresh - 0.1, 'controls_out_of_order'),
+             (bad, src.now() + 1e6, 'controls_future'), (src.u, 0.0, 'controls')]
+    for u, stamp, counter in steps:
+        n = c[counter]
+        src.publish(u, stamp=stamp)
+        spinner.spin(2.0, lambda: c[counter] > n)
+    src.on = True
+    out['stamp_counts'] = [c[k] - before[k] for k in kinds]
+    out['stamp_refusal'] = bridge.diagnostics_values().get('last_control_refusal', '')
+    spinner.spin(0.3)
     # ---- a finite but extreme climb (gamma 60 deg): pitch = gamma + alpha > 45 deg -> not sent
     climb['vz'] = -17.0 * math.tan(D(60))
     spinner.spin(0.4)
@@ -236,6 +263,7 @@ def body_bad_traffic():
     out['setpoints_received'] = len(got)
     out['setpoints_before_attack'] = n_before
     out['bad_setpoints'] = [why for ok, why in checks if not ok][:5]
+    out['thrusts'] = sorted({round(m.thrust, 6) for m in got})
     out['max_pitch_deg'] = max(float(why.split()[3]) for _, why in checks) if checks else None
     for n in (bridge, src.node, obs):
         n.destroy_node()
@@ -256,6 +284,11 @@ def test_bad_traffic_is_dropped_counted_and_never_reaches_the_vehicle():
     assert c['link_unexpected_source'] >= 300
     assert c['link_non_finite'] >= 200
     assert c['controls_out_of_bounds'] == 3 and c['controls_invalid'] == 3
+    # by their stamps: the stale, out-of-order and future ones refused, the fresh and the
+    # unset one taken; nothing but the source's thrust ever flown
+    assert r['thrusts'] == [0.04]
+    assert r['stamp_counts'] == [2, 1, 1, 1]      # taken, stale, out of order, future
+    assert 'ahead of the bridge' in r['stamp_refusal'] and '(limit 0.25 s)' in r['stamp_refusal']
     assert c['setpoints_rejected'] >= 10 and 'pitch' in c['last_setpoint_rejection']
     assert r['sent_during_climb'] == 0                           # nothing sent while extreme
     assert r['setpoints_received'] > r['setpoints_before_attack'] + 100

@@ -52,13 +52,17 @@ class FakeLink:
 
 
 class Recorder(SessionOutputs):
-    def __init__(self):
+    """The host: its ROS clock runs with the wall clock ``wall`` from 100 s."""
+
+    def __init__(self, wall=lambda: 0.0):
         self.states, self.clocks, self.applied, self.link_states = [], [], [], []
+        self.logs = []
         self.timer = None
         self.ros_t = 100.0
+        self.wall = wall
 
     def ros_time(self):
-        return self.ros_t
+        return self.ros_t + self.wall()
 
     def publish_state(self, stamp, x, mu):
         self.states.append((stamp, np.array(x), mu))
@@ -76,11 +80,14 @@ class Recorder(SessionOutputs):
     def set_release_timer(self, wait):
         self.timer = wait
 
+    def log(self, level, text, key=None, throttle=None):
+        self.logs.append((level, text, key, throttle))
+
 
 class Rig:
     def __init__(self, **config):
         self.t = 0.0
-        self.link, self.out = FakeLink(), Recorder()
+        self.link, self.out = FakeLink(), Recorder(lambda: self.t)
         cfg = SessionConfig(tuple(MODEL.control_names), tuple(MODEL.u_lb), tuple(MODEL.u_ub),
                             **config)
         self.s = BridgeSession(cfg, self.link, self.out, clock=lambda: self.t)
@@ -95,6 +102,13 @@ class Rig:
 
     def position(self, boot_ms, n=0.0, e=0.0, d=-30.0, vn=17.0, ve=0.0, vd=0.0):
         self.deliver(VEHICLE.local_position_ned_encode(boot_ms, n, e, d, vn, ve, vd))
+
+    def stamp(self):
+        """What a controller on the bridge's clock stamps its control with now: the last
+        /clock published (use_sim_time) with publish_clock, else the host's clock."""
+        if self.s.config.publish_clock:
+            return self.out.clocks[-1]
+        return self.out.ros_time()
 
 
 def quaternion(roll, pitch, yaw):
@@ -158,7 +172,7 @@ def test_a_vehicle_reboot_keeps_state_and_applied_stamps_on_the_clock():
             if k % 50 == 0:
                 r.heartbeat()
             r.position(boot0 + 20 * k)
-            r.s.controls(r.out.ros_t, [0.5, 0.0, 0.5])
+            r.s.controls(r.stamp(), [0.5, 0.0, 0.5])
 
     fly(0.0, 1.0, 600_000)                       # vehicle time 600 + wall
     n_applied = len(r.out.applied)
@@ -349,7 +363,7 @@ def _roll_steps(r, k0, k1, boot0, inject=None):
         r.position(boot0 + 20 * k)
         if inject is not None:
             inject(k)
-        r.s.controls(r.out.ros_t, [0.475, math.radians(30 if k % 2 else -30), 0.04])
+        r.s.controls(r.stamp(), [0.475, math.radians(30 if k % 2 else -30), 0.04])
     rolls = np.degrees([quaternion_to_euler(m.q)[0] for m in r.link.setpoints()[n0:]])
     return float(np.abs(np.diff(rolls)).max())
 
@@ -415,7 +429,7 @@ def test_a_command_ack_to_another_component_is_not_our_answer():
         if k % 50 == 0:
             r.heartbeat('POSCTL')
         r.position(1000 + 20 * k)
-        r.s.controls(100.0, [0.475, 0.0, 0.04])
+        r.s.controls(r.stamp(), [0.475, 0.0, 0.04])
         k += 1
         assert k < 200, 'no mode request'
     r.deliver(VEHICLE.command_ack_encode(176, 2, 0, 0, 1, 192))    # DENIED, for 1/192
@@ -426,3 +440,181 @@ def test_a_command_ack_to_another_component_is_not_our_answer():
     r.t += 0.02
     r.s.tick()
     assert r.s.decision.state.value == 'mode_denied', r.s.decision.text
+
+
+# ------------------------------------------------------------------- control stamps
+U = [0.475, 0.0, 0.04]                         # the controller's stream
+BAD = [0.6, 0.1, 0.9]                          # what a refused control carries
+
+
+def _stream(r, k0, k1, boot0=1000, controls=True, mode='OFFBOARD'):
+    """50 Hz of telemetry at 1x (wall t = 0.02 k) and, with ``controls``, the controller's
+    U stamped as a controller on the bridge's clock stamps it."""
+    for k in range(k0, k1):
+        r.t = 0.02 * k
+        if k % 25 == 0:
+            r.heartbeat(mode)
+        r.position(boot0 + 20 * k)
+        if controls:
+            r.s.controls(r.stamp(), U)
+
+
+def _thrusts(r, n0=0):
+    return [round(sp.thrust, 6) for sp in r.link.setpoints()[n0:]]
+
+
+def _refusals(r):
+    return [text for level, text, key, throttle in r.out.logs
+            if key == 'control_refused' and level == 'warning' and throttle == 2.0]
+
+
+def test_a_control_not_newer_than_the_last_accepted_is_refused():
+    """Out of order (a replayed bag, a second publisher): a control stamped 0.1 s before the
+    last accepted one (fresh enough by itself), or with its very stamp, is not sent, not
+    held, counted, named in diagnostics and logged; the stream goes on."""
+    r = Rig()
+    _stream(r, 0, 10)
+    last, n = r.stamp(), len(r.link.setpoints())           # the last accepted stamp
+    assert r.s.counters['controls'] == 10 and n >= 10
+    r.s.controls(last - 0.1, BAD)
+    r.s.controls(last, BAD)
+    r.s.tick()
+    assert 0.9 not in _thrusts(r) and r.s.counters['controls'] == 10
+    assert r.s.counters['controls_out_of_order'] == 2
+    d = r.s.diagnostics_values()
+    assert d['controls_out_of_order'] == 2
+    assert d['last_control_refusal'] == \
+        "stamp 100.180000 s is not after the last accepted control's 100.180000 s"
+    assert _refusals(r)[0] == ("control refused (controls_out_of_order): stamp 100.080000 s "
+                               "is not after the last accepted control's 100.180000 s")
+    _stream(r, 10, 20)                                      # the normal stream: forwarded
+    assert r.s.counters['controls'] == 20 and r.s.decision.state.value == 'active'
+    assert set(_thrusts(r)) == {0.04} and len(r.link.setpoints()) >= n + 10
+
+
+def test_a_control_older_than_the_control_timeout_on_arrival_is_refused():
+    """Delayed transport: a control whose stamp is older than control_timeout_s (0.5 s) when
+    it arrives is refused. Its age is ROS time (the vehicle's clock here) in wall seconds at
+    the vehicle's time rate: at 2x, 1.1 s of vehicle time is 0.55 s (refused), 0.9 s is
+    0.45 s (accepted). An accepted control is input from its stamp on: the stream stops
+    0.5 s after it, not after its arrival."""
+    r = Rig(publish_clock=True, clock_offset_s=1.0)
+    for k in range(81):                          # vehicle at 2x; controls until t = 0.05
+        r.t = 0.01 * k
+        if k % 50 == 0:
+            r.heartbeat('OFFBOARD')
+        r.position(1000 + 20 * k)
+        if k <= 5:
+            r.s.controls(r.stamp(), U)
+    clock = r.out.clocks[-1]
+    assert clock == pytest.approx(1.0 + 2.6) and r.s.vehicle_time_rate() == pytest.approx(2.0)
+    r.s.controls(clock - 1.1, BAD)
+    assert r.s.counters['controls_stale'] == 1 and 0.9 not in _thrusts(r)
+    assert r.s.diagnostics_values()['last_control_refusal'] == \
+        "stamp 2.500000 s is 0.55 s old at the bridge's clock 3.600000 s (limit " \
+        "control_timeout_s = 0.5 s)"
+    late = [0.5, 0.0, 0.3]
+    r.s.controls(clock - 0.9, late)              # 0.45 s old: flown
+    assert r.s.counters['controls'] == 7 and _thrusts(r)[-1] == 0.3
+    r.t = 0.84
+    r.position(2680)
+    r.s.tick()
+    assert r.s.decision.state.value == 'active'
+    r.t = 0.86                                   # 0.51 s after its stamp, 0.06 s after arrival
+    r.position(2720)
+    r.s.tick()
+    assert r.s.decision.state.value == 'no_input'
+
+
+def test_refused_controls_are_no_controller_input():
+    """A stream of stale controls (a delayed link, a replayed bag) does not keep the bridge
+    streaming: it stops control_timeout_s after the last accepted control, as without any
+    input, and sends none of them."""
+    r = Rig()
+    _stream(r, 0, 10)
+    n = len(r.link.setpoints())
+    for k in range(10, 60):                      # 1 s of controls, each 0.8 s old
+        r.t = 0.02 * k
+        r.position(1000 + 20 * k)
+        r.s.controls(r.stamp() - 0.8, BAD)
+        r.s.tick()
+    assert r.s.counters['controls_stale'] == 50 and r.s.counters['controls'] == 10
+    assert r.s.decision.state.value == 'no_input'
+    assert 0.9 not in _thrusts(r, n)
+    assert len(_refusals(r)) == 50               # (the host throttles them: 2 s per key)
+
+
+def test_a_control_stamped_far_ahead_is_refused_and_poisons_nothing():
+    """A control stamped 1e6 s ahead of the bridge's clock (another clock domain) is refused;
+    the stream after it is forwarded as if it had never come (taken as the last accepted
+    stamp, it would make every later control out of order). Within the tolerance (0.25 s,
+    the controller's for its inputs) a stamp ahead is accepted."""
+    r = Rig()
+    _stream(r, 0, 10)
+    r.s.controls(r.stamp() + 1e6, BAD)
+    assert r.s.counters['controls_future'] == 1 and 0.9 not in _thrusts(r)
+    assert r.s.diagnostics_values()['last_control_refusal'] == \
+        "stamp 1000100.180000 s is 1e+06 s ahead of the bridge's clock 100.180000 s " \
+        "(limit 0.25 s)"
+    _stream(r, 10, 20)
+    assert r.s.counters['controls'] == 20 and set(_thrusts(r)) == {0.04}
+    r.s.controls(r.stamp() + 0.2, [0.5, 0.0, 0.3])
+    assert r.s.counters['controls'] == 21 and _thrusts(r)[-1] == 0.3
+
+
+def test_no_control_is_taken_before_the_bridge_has_a_clock():
+    """With publish_clock the controller stamps vehicle time: before the first vehicle time
+    there is nothing to judge a stamp by, and the control is refused
+    (``controls_without_clock``); once the vehicle's clock runs it is taken."""
+    r = Rig(publish_clock=True, clock_offset_s=1.0)
+    r.heartbeat('OFFBOARD')                      # (a HEARTBEAT has no time_boot_ms)
+    r.s.controls(1.5, U)
+    assert r.s.counters['controls_without_clock'] == 1 and r.s.counters['controls'] == 0
+    assert 'publish_clock and no vehicle time yet' in \
+        r.s.diagnostics_values()['last_control_refusal']
+    assert r.s.ros_time() is None
+    r.position(1000)
+    assert r.s.ros_time() == pytest.approx(2.0)
+    r.s.controls(r.stamp(), U)
+    assert r.s.counters['controls'] == 1 and _thrusts(r) == [0.04]
+
+
+def test_a_control_held_for_the_plan_start_is_not_released_stale():
+    """The controller's pre-start output is held until the plan start; if the controller
+    went quiet and that output is older than control_timeout_s when the start comes, it is
+    not released: the hold setpoint flies on, and the next control is forwarded."""
+    hold = (0.47, 0.0, 0.04)
+    r = Rig(hold_controls=hold, publish_clock=True, clock_offset_s=1.0)
+    r.heartbeat()
+    r.position(1000)                             # ROS time 2.0 s
+    r.s.plan_start(2.6)
+    r.s.controls(r.stamp(), [0.6, 0.0, 0.3])     # held; then the controller is quiet
+    assert r.s.counters['controls_before_plan_start'] == 1
+    for k in range(1, 31):
+        r.t = 0.02 * k
+        r.position(1000 + 20 * k)
+        r.s.tick()
+    assert r.out.clocks[-1] == pytest.approx(2.6)
+    assert r.s.counters['released_at_plan_start'] == 0 and r.s.counters['controls_stale'] == 1
+    assert r.s.diagnostics_values()['last_control_refusal'] == \
+        "held for the plan start, stamp 2.000000 s is 0.6 s old at the bridge's clock " \
+        "2.600000 s (limit control_timeout_s = 0.5 s)"
+    assert set(_thrusts(r)) == {0.04}            # the hold throughout
+    r.t = 0.62
+    r.position(1620)
+    r.s.controls(r.stamp(), [0.6, 0.0, 0.31])    # after the start: forwarded at once
+    assert _thrusts(r)[-1] == 0.31 and r.s.counters['controls'] == 1
+
+
+def test_the_order_of_controls_starts_afresh_when_the_clock_goes_back():
+    """The host's clock goes back 60 s (a simulation restarted): the last accepted stamp
+    is of the old run and no longer the one to follow (``controls_stamp_resets``); the new
+    run's controls are taken, a replay of the old run's is refused as ahead of the clock."""
+    r = Rig()
+    _stream(r, 0, 10)
+    old = r.stamp()
+    r.out.ros_t -= 60.0
+    _stream(r, 10, 15)
+    assert r.s.counters['controls'] == 15 and r.s.counters['controls_stamp_resets'] == 1
+    r.s.controls(old + 0.1, BAD)
+    assert r.s.counters['controls_future'] == 1 and 0.9 not in _thrusts(r)

@@ -46,6 +46,9 @@ class Outputs(SessionOutputs):
     def __init__(self):
         self.link_states = []
 
+    def ros_time(self):
+        return time.monotonic()             # the host's clock, the controller's too
+
     def publish_link_state(self, text):
         self.link_states.append(text)
 
@@ -100,7 +103,7 @@ def test_spoofed_heartbeats_neither_steal_nor_redirect_setpoints():
                     next_spoof += 0.004
             session.receive()
             if now >= next_ctl:
-                session.controls(0.0, [0.5, 0.1 * math.sin(now), 0.5])
+                session.controls(time.monotonic(), [0.5, 0.1 * math.sin(now), 0.5])
                 next_ctl = now + 0.02
             session.tick()
             for m in vehicle.poll(0.0):

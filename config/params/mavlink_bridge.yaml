@@ -88,7 +88,8 @@
     # LOCAL_POSITION_NED older than this: telemetry stale [s wall] (double; read-only; [0.02,
     #   60])
     telemetry_timeout_s: 0.5
-    # controller input older than this: stop streaming [s wall] (double; read-only; [0.02, 60])
+    # controller input older than this (from its header stamp): stop streaming; a control
+    #   already older on arrival is refused [s wall] (double; read-only; [0.02, 60])
     control_timeout_s: 0.5
     # PX4: stream this long before requesting OFFBOARD [s wall] (double; read-only; [0, 30])
     offboard_lead_s: 1.2

@@ -258,7 +258,8 @@ class OffboardSupervisor:
         self.vehicle.telemetry_t = t
 
     def control(self, t: float) -> None:
-        """A new, valid controller input arrived."""
+        """A new, valid controller input, as of ``t`` (the bridge: when it was computed, from
+        its stamp, at the latest its arrival)."""
         self._control_t = t
 
     def setpoint_sent(self, t: float) -> None:

@@ -30,11 +30,43 @@
   because they came from another address than the one it is bound to (a spoofer, or a
   second vehicle with the same ids: :class:`~.link.MavlinkLink`, counter
   ``conflicting_sender``), while they last;
+* judges every controller control by its stamp before it counts (section "Control
+  stamps" below) and refuses the late, the out-of-order and the future ones;
 * streams the hold controls until the plan starts and releases the controller's output
   when the vehicle's clock reaches the plan start (``hold_until_plan_start``);
 * follows the supervisor's decisions (stream or not, mode and arming commands) while it is
   active (:meth:`BridgeSession.activate`, the bridge node's lifecycle ``activate``); while
   inactive (:meth:`BridgeSession.deactivate`) it relays telemetry and commands nothing.
+
+Control stamps. A control's stamp is ROS time, judged against the bridge's ROS time
+(:meth:`BridgeSession.ros_time`: the vehicle's clock + ``clock_offset_s`` with
+``publish_clock``, which is the ``/clock`` the controller stamps with; the host's clock
+otherwise). The host gives the session a number: an unset stamp (exactly 0) it replaces by
+:meth:`BridgeSession.ros_time` at receipt first, as every node of the package does. A
+control is refused -- not sent, not held for the plan start, not controller input for
+the supervisor; counted, the reason in ``last_control_refusal`` and a throttled warning
+-- when
+
+* its stamp is not finite: ``controls_invalid``;
+* the bridge has no clock to judge it by (``publish_clock`` and no vehicle time yet, or a
+  host clock at 0): ``controls_without_clock``;
+* it is stamped more than :data:`FUTURE_TOLERANCE_S` (the controller's own tolerance for
+  its inputs) ahead of the bridge's clock (a clock of another domain, or badly off):
+  ``controls_future``;
+* it is older than ``control_timeout`` on arrival (its age in ROS time, in wall seconds:
+  at the vehicle's measured time rate with ``publish_clock``, as the release timer
+  converts it; as it is on the host's clock): delayed transport; ``controls_stale``;
+* it is not newer than the last accepted one (out of order, repeated, a replayed bag, a
+  second publisher): ``controls_out_of_order``. A last accepted stamp that the clock has
+  fallen more than the future tolerance behind (the clock went back: a simulation
+  restarted) no longer counts (``controls_stamp_resets``).
+
+An accepted control is controller input from its stamp on, not from its arrival: the
+keep-alive stops ``control_timeout`` after the newest accepted stamp (at most after its
+arrival), so no setpoint is sent from a control older than that. A control held until
+the plan start is released only if it is still within ``control_timeout`` of its stamp
+when the start comes (``controls_stale`` otherwise: the hold setpoint flies on, and the
+next control is forwarded).
 
 What it needs from its host (publishing, the node clock, a one-shot timer, logging) goes
 through a :class:`SessionOutputs`, whose methods do nothing by default; times are wall
@@ -53,6 +85,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from robust_traj_ros.core.control.tracking import FUTURE_TOLERANCE_S
 from robust_traj_ros.mavlink.link import mavlink
 from robust_traj_ros.mavlink.mapping import (
     AttitudeLimits,
@@ -75,7 +108,7 @@ from robust_traj_ros.mavlink.offboard import (
 
 __all__ = ["SessionConfig", "SessionOutputs", "BridgeSession", "control_problem",
            "telemetry_problem", "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES",
-           "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED"]
+           "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED", "FUTURE_TOLERANCE_S"]
 
 #: The controls a setpoint encodes, by model name.
 BRIDGE_CONTROLS = ("C_L", "mu", "delta_T")
@@ -293,7 +326,10 @@ class BridgeSession:
         self._t0 = self._clock()
         self._plan_start: Optional[float] = None
         self._pending_u: Optional[np.ndarray] = None
+        self._pending_stamp: Optional[float] = None   # the stamp of _pending_u
         self._released = False
+        self._control_stamp: Optional[float] = None   # the last accepted control's stamp
+        self._last_control_refusal: Optional[str] = None
         self._sent_u: Optional[np.ndarray] = None     # controls of the last setpoint sent
         self._sent_t: Optional[float] = None          # (wall) when it was sent
         self._was_streaming = False
@@ -646,6 +682,21 @@ class BridgeSession:
             return self.vehicle_time(now) + self._clock_offset
         return self.out.ros_time()
 
+    def _ros_clock(self, now: float) -> Optional[float]:
+        """The bridge's ROS time at wall time ``now`` (:meth:`_vehicle_now`), or None while
+        it has none: ``publish_clock`` and no vehicle time yet, or the host's clock at 0."""
+        if self.config.publish_clock and self._last_boot_ms is None:
+            return None
+        t = self._vehicle_now(now)
+        return t if t > 0.0 else None
+
+    def _wall_seconds(self, ros_seconds: float) -> float:
+        """A span of ROS time in wall seconds: at the vehicle's measured time rate with
+        ``publish_clock`` (ROS time is the vehicle's), else as it is (the host's clock is
+        taken to run with the wall clock)."""
+        return ros_seconds / self.vehicle_time_rate() if self.config.publish_clock else \
+            ros_seconds
+
     def vehicle_time(self, now: float) -> float:
         """The vehicle's clock [s] at wall time ``now``, extrapolated from its telemetry: every
         sample is a lower bound (it was sent before it arrived); the tightest of the last 64
@@ -723,7 +774,7 @@ class BridgeSession:
         if self.config.publish_clock and self._last_boot_ms is None:
             self.out.set_release_timer(0.05)      # no vehicle time yet: look again soon
             return
-        wait = (self._plan_start - self._vehicle_now(now)) / self.vehicle_time_rate()
+        wait = self._wall_seconds(self._plan_start - self._vehicle_now(now))
         if wait <= 0.0005:
             self._release(now)
             return
@@ -748,38 +799,109 @@ class BridgeSession:
                   f'output at {vt:.3f} s')
         if self._pending_u is None:
             return                               # the next control is forwarded
-        self._u = self._pending_u
+        u, stamp = self._pending_u, self._pending_stamp
+        self._pending_u = self._pending_stamp = None
+        problem = self._age_problem(stamp, self._ros_clock(now))
+        if problem is not None:
+            # the controller went quiet before the start: its last output is no plan
+            # control any more; the hold setpoint flies on, the next control is forwarded
+            self._refuse_control(problem[0], f'held for the plan start, {problem[1]}')
+            return
+        self._u = u
         self._reset_rate_limit()                 # the plan's first control: only bounded
         self.counters['controls'] += 1
         self.counters['released_at_plan_start'] += 1
         self._service(now, True)
 
+    def ros_time(self) -> Optional[float]:
+        """The bridge's ROS time now [s], the clock control stamps are judged by (the
+        vehicle's with ``publish_clock``, else the host's), or None while it has none. The
+        host replaces an unset control stamp (0) by it."""
+        with self._lock:
+            return self._ros_clock(self._clock())
+
+    def _age_problem(self, stamp: float, clock: Optional[float]) -> Optional[tuple]:
+        """(counter, reason) if a control stamped ``stamp`` cannot be flown at the bridge's
+        ROS time ``clock``: no clock, stamped ahead of it by more than
+        :data:`FUTURE_TOLERANCE_S`, or older than ``control_timeout`` (wall seconds)."""
+        if not math.isfinite(stamp):
+            return ('controls_invalid', f'stamp {stamp!r} s is not finite')
+        if clock is None:
+            why = 'publish_clock and no vehicle time yet' if self.config.publish_clock else \
+                'its ROS time is 0'
+            return ('controls_without_clock', f'stamp {stamp:.6f} s: the bridge has no clock '
+                    f'to judge it by ({why})')
+        if stamp - clock > FUTURE_TOLERANCE_S:
+            return ('controls_future', f'stamp {stamp:.6f} s is {stamp - clock:.6g} s ahead of '
+                    f'the bridge\'s clock {clock:.6f} s (limit {FUTURE_TOLERANCE_S:g} s)')
+        age, limit = self._wall_seconds(clock - stamp), self.config.supervisor.control_timeout
+        if age > limit:
+            return ('controls_stale', f'stamp {stamp:.6f} s is {age:.6g} s old at the bridge\'s '
+                    f'clock {clock:.6f} s (limit control_timeout_s = {limit:g} s)')
+        return None
+
+    def _stamp_problem(self, stamp: float, clock: Optional[float]) -> Optional[tuple]:
+        """(counter, reason) if a control stamped ``stamp`` is refused on arrival: see
+        :meth:`_age_problem`, or not newer than the last accepted one."""
+        problem = self._age_problem(stamp, clock)
+        if problem is not None:
+            return problem
+        last = self._control_stamp
+        if last is not None and last > clock + FUTURE_TOLERANCE_S:
+            # the clock went back behind the last accepted stamp (a simulation restarted):
+            # that stamp is of another run and no longer the one to follow
+            self._control_stamp = last = None
+            self.counters['controls_stamp_resets'] += 1
+            self._log('warning', f'the bridge\'s clock ({clock:.6f} s) went back behind the '
+                      'last accepted control stamp: the order of controls starts afresh')
+        if last is not None and stamp <= last:
+            return ('controls_out_of_order', f'stamp {stamp:.6f} s is not after the last '
+                    f'accepted control\'s {last:.6f} s')
+        return None
+
+    def _refuse_control(self, counter: str, reason: str) -> None:
+        self.counters[counter] += 1
+        self._last_control_refusal = reason
+        self._log('warning', f'control refused ({counter}): {reason}', 'control_refused',
+                  _LOG_THROTTLE_S)
+
     def controls(self, stamp: float, u) -> None:
-        """A controller control (model control vector) stamped ``stamp`` (ROS time)."""
+        """A controller control (model control vector) stamped ``stamp`` (ROS time; the host
+        replaces an unset stamp by :meth:`ros_time`). Judged by its stamp first (module
+        docstring, "Control stamps")."""
         cfg = self.config
         u = np.asarray(u, dtype=float)
         reason = control_problem(u, cfg.control_names, cfg.u_lower, cfg.u_upper)
+        stamp = float(stamp)
         with self._lock:
             if reason:
                 self.counters['controls_out_of_bounds'] += 1
                 self._reject(f'control outside the model bounds: {reason}')
                 return
             now = self._clock()
+            clock = self._ros_clock(now)
+            problem = self._stamp_problem(stamp, clock)
+            if problem is not None:
+                self._refuse_control(*problem)
+                return
+            self._control_stamp = stamp
+            # controller input from its stamp on (at the latest from its arrival)
+            computed = now - max(self._wall_seconds(clock - stamp), 0.0)
             if self._u is None and self.hold_u is not None and cfg.hold_until_plan_start and \
                     not self._released and (self._plan_start is None
                                             or stamp < self._plan_start - 1e-6):
                 # before the plan starts: the controller is alive, the hold setpoint flies;
                 # its output is released when the vehicle's clock reaches the plan start
                 self.counters['controls_before_plan_start'] += 1
-                self._pending_u = u
-                self.supervisor.control(now)
+                self._pending_u, self._pending_stamp = u, stamp
+                self.supervisor.control(computed)
                 self._service(now, False)
                 return
             if self._u is None:
                 self._reset_rate_limit()         # the controller takes over: only bounded
             self._u = u
             self.counters['controls'] += 1
-            self.supervisor.control(now)
+            self.supervisor.control(computed)
             self._service(now, True)
 
     #: The link state while inactive.
@@ -848,6 +970,7 @@ class BridgeSession:
                 'last_setpoint_rejection': self._last_reject or '',
                 'last_vehicle_text': self._last_text or '',
                 'last_telemetry_refusal': self._last_refusal or '',
+                'last_control_refusal': self._last_control_refusal or '',
                 'last_ack': '' if sup.last_ack is None
                 else f'{sup.last_ack[1]}: {sup.last_ack[2]}',
                 'link_last_bad': self.link.last_bad_reason or '',

@@ -34,6 +34,22 @@ ROS -> vehicle:
   (wall) as keep-alive (PX4 needs > 2 Hz). Controls outside the model's bounds and
   setpoints outside ``max_roll_deg`` / pitch limits / [0, 1] thrust, or non-finite, are
   not sent (counted, reported).
+* Control stamps: ``header.stamp`` is judged against the bridge's ROS time -- the
+  vehicle's clock + ``clock_offset_s`` with ``publish_clock`` (the ``/clock`` the
+  controller, on ``use_sim_time``, stamps its controls with), else the node clock; an
+  unset stamp (0) is the receipt time on it. A control is refused -- not sent, not held
+  for the plan start, no controller input for the watchdog; counted, the reason in
+  diagnostics ``last_control_refusal``, a warning at most every 2 s -- when it is not
+  newer than the last accepted one (``controls_out_of_order``: out of order, repeated, a
+  replayed bag, a second publisher), older than ``control_timeout_s`` on arrival
+  (``controls_stale``: delayed transport; the age in wall seconds, at the vehicle's time
+  rate with ``publish_clock``), more than 0.25 s ahead of the clock (``controls_future``:
+  another clock domain; the controller's own tolerance for its inputs), or arrives before
+  the bridge has a clock (``controls_without_clock``: ``publish_clock`` and no vehicle
+  time yet). A last accepted stamp the clock has fallen more than 0.25 s behind (the clock
+  went back) no longer counts (``controls_stamp_resets``). The ``control_timeout_s``
+  watchdog runs from the newest accepted stamp, not from its arrival: no setpoint is sent
+  from a control older than that.
 * ``hold_controls`` (optional): streamed while no controller control of the plan has
   arrived yet, so the offboard handshake can complete before a manoeuvre starts (e.g.
   the trim); with ``hold_until_plan_start`` the controller's output stamped before the
@@ -41,7 +57,9 @@ ROS -> vehicle:
   held back and released the moment the vehicle's clock (as extrapolated from its
   telemetry; a wall timer re-checks every 20 ms, every position message checks too)
   reaches the plan start, so the manoeuvre starts on time rather than one control
-  period plus the loop latency late.
+  period plus the loop latency late. A held control older than ``control_timeout_s`` at
+  the start (the controller went quiet) is not released (``controls_stale``): the hold
+  setpoint flies on until the next control.
 * ``~/applied_controls`` (JointState, same names): the controls each sent setpoint
   encodes (C_L after the alpha clamp), stamped with the vehicle time of sending -- what
   the vehicle actually flies, for an estimator (remap its ``robust_traj/controls``).
@@ -136,7 +154,8 @@ values stop the node at start, :class:`BridgeConfigError`, exit status 1; only
 * ``telemetry_timeout_s`` (double, read-only; default 0.5; [0.02, 60]):
   LOCAL_POSITION_NED older than this: telemetry stale [s wall]
 * ``control_timeout_s`` (double, read-only; default 0.5; [0.02, 60]): controller input
-  older than this: stop streaming [s wall]
+  older than this (from its header stamp): stop streaming; a control already older on
+  arrival is refused [s wall]
 * ``offboard_lead_s`` (double, read-only; default 1.2; [0, 30]): PX4: stream this long
   before requesting OFFBOARD [s wall]
 * ``command_timeout_s`` (double, read-only; default 1; [0.05, 30]): wait this long for
@@ -208,6 +227,7 @@ from robust_traj_ros.ros.conversions import (
     joint_state_to_controls,
     manoeuvre_transform,
     stamp_of_serialized,
+    stamp_or_receipt,
     state_to_odometry,
     to_time_msg,
 )
@@ -304,8 +324,9 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
           range=(0.1, 60.0), read_only=_RO),
         P('telemetry_timeout_s', 0.5, 'LOCAL_POSITION_NED older than this: telemetry stale '
           '[s wall]', range=(0.02, 60.0), read_only=_RO),
-        P('control_timeout_s', 0.5, 'controller input older than this: stop streaming [s '
-          'wall]', range=(0.02, 60.0), read_only=_RO),
+        P('control_timeout_s', 0.5, 'controller input older than this (from its header '
+          'stamp): stop streaming; a control already older on arrival is refused [s wall]',
+          range=(0.02, 60.0), read_only=_RO),
         P('offboard_lead_s', 1.2, 'PX4: stream this long before requesting OFFBOARD [s wall]',
           range=(0.0, 30.0), read_only=_RO),
         P('command_timeout_s', 1.0, 'wait this long for COMMAND_ACK [s wall]',
@@ -644,7 +665,9 @@ class MavlinkBridgeNode(LifecycleNode):
             self.get_logger().warning(f'control message rejected: {e}',
                                       throttle_duration_sec=_LOG_THROTTLE_S)
             return
-        self.session.controls(stamp, u)
+        # an unset stamp (0) is the receipt time on the session's clock (the vehicle's with
+        # publish_clock), the one the session judges stamps by
+        self.session.controls(stamp_or_receipt(stamp, self.session.ros_time()), u)
         self._deactivate_on_yield(self.session)
 
     # ----------------------------------------------------------- reporting
