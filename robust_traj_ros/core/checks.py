@@ -54,6 +54,11 @@ def yaml_load(text: str):
 #: node): 2**32 - 1 (numpy's default_rng takes any integer >= 0)
 MAX_SEED = 2**32 - 1
 
+#: how far ahead of a receiver's clock a message may be stamped [s] (clock offsets between
+#: hosts, a message that overtakes the clock's own); further ahead it is refused (the
+#: controller's estimate and state inputs, the estimator's inputs, the bridge's controls)
+FUTURE_TOLERANCE_S = 0.25
+
 # ----------------------------------------------------------------- checkers
 def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)

@@ -85,7 +85,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from robust_traj_ros.core.control.tracking import FUTURE_TOLERANCE_S
+from robust_traj_ros.core.checks import FUTURE_TOLERANCE_S
 from robust_traj_ros.mavlink.link import mavlink
 from robust_traj_ros.mavlink.mapping import (
     AttitudeLimits,

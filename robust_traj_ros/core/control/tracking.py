@@ -49,6 +49,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from robust_traj_ros.core.checks import FUTURE_TOLERANCE_S
 from robust_traj_ros.core.control.hold import HoldLaw
 from robust_traj_ros.core.control.law import LAWS, command
 from robust_traj_ros.core.model.model import Model
@@ -61,9 +62,6 @@ MODE_FEEDBACK = 'feedback'
 MODE_PREDICTED = 'predicted'
 MODE_HOLD = 'hold'
 MODES = (MODE_WAITING, MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED, MODE_HOLD)
-#: how far ahead of the controller's clock an estimate may be stamped [s] (clock offsets
-#: between hosts, a message that overtakes the clock's own); further ahead it is refused
-FUTURE_TOLERANCE_S = 0.25
 assert tuple(LAWS) == (MODE_OPEN_LOOP, MODE_FEEDBACK, MODE_PREDICTED)
 
 _NOMINAL_REASON = {

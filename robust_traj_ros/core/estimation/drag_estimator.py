@@ -89,6 +89,7 @@ import casadi as ca
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from robust_traj_ros.core.checks import FUTURE_TOLERANCE_S
 from robust_traj_ros.core.model.model import Model
 
 __all__ = ["EstimatorConfig", "EstimateResult", "DragEstimator", "ESTIMATED", "estimated_index"]
@@ -138,7 +139,7 @@ class EstimatorConfig:
     sigma_V: float = 0.05
     rate_model_sigma: float = 0.05
     window: float = 1.0
-    future_tolerance: float = 0.25
+    future_tolerance: float = FUTURE_TOLERANCE_S
 
     def __post_init__(self) -> None:
         for f in fields(self):
