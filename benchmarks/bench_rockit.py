@@ -36,7 +36,7 @@ import numpy as np
 def build_rockit(problem, N: int, case: int, guess: dict, intg: str = "heun", expand=False):
     import rockit  # noqa: PLC0415
 
-    from robust_traj_ros.core.ocp.solve import ipopt_options  # noqa: PLC0415
+    from robust_traj_ros.core.ocp.options import ipopt_options  # noqa: PLC0415
 
     m = problem.model
     st = problem.ocp

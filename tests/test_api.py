@@ -276,6 +276,18 @@ def _cases():
          r'path_constraints: row 0 has no finite bound'),
         ('path NaN bound', {'path_constraints': (lambda x, u, p: x[0], math.nan, 1)},
          r'path_constraints: lower: NaN'),
+        ('path bound a string', {'path_constraints': (lambda x, u, p: x[0], '0', 1)},
+         r"path_constraints: lower: expected one number or 1 numbers .*got '0'"),
+        ('path bound a boolean', {'path_constraints': (lambda x, u, p: x[0], -1, True)},
+         r'path_constraints: upper: expected one number or 1 numbers .*got True'),
+        ('mayer with 1/0 in it', {'mayer': lambda x0, xf, tf: tf + 1 / ca.SX(0)},
+         r'mayer\(x0, xf, tf\): entry 0 has the constant inf in it; every constant of it '
+         r'must be finite'),
+        ('lagrange with log(0) in it', {'lagrange': lambda x, u, p: u[0] ** 2 + ca.log(0)},
+         r'lagrange\(x, u, p\): entry 0 has the constant -inf in it'),
+        ('bc with sqrt(-1) in it', {'boundary_conditions': lambda x0, xf, p: ca.vertcat(
+            xf[0] - 1, xf[1] + ca.sqrt(-1))},
+         r'boundary_conditions\(x0, xf, p\): entry 1 has the constant nan in it'),
         ('path of p only', {'path_constraints': (lambda x, u, p: ca.vertcat(x[0], p[0]),
                                                  -1, 1)},
          r'g\(x, u, p\): row 1 depends on neither x nor u'),
@@ -323,6 +335,76 @@ def test_every_misuse_gives_a_clear_error(what, kw, message):
         RobustOCP(MODEL, st, Case.PREDICTED, **kw)
 
 
+SETTINGS_MISUSE = [
+    # solver: the check of a problem file's `solver` section (an int was kept and broke the
+    # first solve; a list of pairs, a boolean or None were taken)
+    ({'solver': 5}, r'^solver: expected a mapping of IPOPT option names to values \(numbers '
+                    r'or strings\), got int 5$'),
+    ({'solver': [('max_iter', 10)]}, r'^solver: expected a mapping of IPOPT option names'),
+    ({'solver': {1: 2}}, r'^solver: an option name must be a non-empty string, got 1$'),
+    ({'solver': {'max_iter': True}}, r"^solver\.max_iter: expected an IPOPT option value "
+                                     r"\(number or string\), got the boolean True"),
+    ({'solver': {'tol': math.nan}}, r'^solver\.tol: expected an IPOPT option value .*nan$'),
+    ({'solver': {'tol': None}}, r'^solver\.tol: expected an IPOPT option value .*None$'),
+    ({'solver': {'max_iter': 2.5}}, r'^solver\.max_iter: 2\.5 is not an integer'),
+    ({'solver': {'nosuch_option': 1}}, r'^solver\.nosuch_option: not an IPOPT option'),
+    # weights: numbers in [0, 1e12], the entry named (a string, a boolean and ragged rows
+    # were a ValueError or taken)
+    ({'weights': 'abc'}, r"^ocp\.weights: expected a 2-D array of shape \(nx, np\) .*got "
+                         r"'abc'$"),
+    ({'weights': [[1.0, 2.0], [3.0]]}, r'^ocp\.weights: expected a 2-D array .*rows of '
+                                       r'different lengths'),
+    ({'weights': [[True], [0.0]]}, r'^ocp\.weights\[0, 0\]: expected a number in \[0\.0, '
+                                   r'1000000000000\.0\], got True \(bool\)$'),
+    ({'weights': [['1'], ['0']]}, r"^ocp\.weights\[0, 0\]: expected a number .*got '1'"),
+    ({'weights': [[1.0], [-1.0]]}, r'^ocp\.weights\[1, 0\]: -1\.0 is outside the allowed '
+                                   r'range \[0\.0, 1000000000000\.0\]$'),
+    ({'terminal_weights': [[0.0], [math.inf]]}, r'^ocp\.terminal_weights\[1, 0\]: must be '
+                                                r'finite'),
+    ({'terminal_weights': [[1j], [0.0]]}, r'^ocp\.terminal_weights\[0, 0\]: expected a '
+                                          r'number'),
+    # mappings of a case (an int was a TypeError), the certificate's settings
+    ({'starts': 5}, r'^ocp\.starts: expected a mapping case \(0-3\) -> value, got int 5$'),
+    ({'method_by_case': [(2, 'hermite-simpson')]},
+     r'^ocp\.method_by_case: expected a mapping case \(0-3\) -> value, got list'),
+    ({'starts': {True: ('guess',)}}, r'^ocp\.starts \(case\): expected an integer in '
+                                     r'\[0, 3\], got True$'),
+    ({'certificate': {'tolerance': 0.1}},
+     r'^certificate: expected a CertificateSettings\(tolerance, floor, substeps\), got dict'),
+    ({'certificate': 5}, r'^certificate: expected a CertificateSettings.*got int 5$'),
+    # a mapping of feedback states was its keys, silently
+    ({'feedback_states': {'s': 1}}, r"^ocp\.feedback_states: expected a list of state names "
+                                    r"or indices, got \{'s': 1\}$"),
+]
+
+
+@pytest.mark.parametrize('kw, message', SETTINGS_MISUSE,
+                         ids=[repr(k)[:40] for k, _ in SETTINGS_MISUSE])
+def test_settings_refuse_a_wrong_field_when_they_are_made(kw, message):
+    with pytest.raises(ConfigError, match=message):
+        OCPSettings(**kw)
+    with pytest.raises(ConfigError, match=message):        # and so does with_()
+        OCPSettings().with_(**kw)
+
+
+def test_the_solver_options_have_one_check_for_files_settings_and_solves(raw):
+    """A problem file's ``solver`` section, ``OCPSettings.solver`` and ``RobustOCP``'s
+    ``solver_options`` refuse the same values with the same words."""
+    for bad, why in (({'max_iter': True}, r"expected an IPOPT option value \(number or "
+                                         r"string\), got the boolean True"),
+                     ({'max_iter': 2.5}, r'2\.5 is not an integer'),
+                     ({'tol': math.nan}, r'expected an IPOPT option value .*nan')):
+        key = next(iter(bad))
+        with pytest.raises(ConfigError, match=rf'^solver\.{key}: {why}'):
+            problem_from_dict({**raw, 'solver': {**raw['solver'], **bad}})
+        with pytest.raises(ConfigError, match=rf'^solver\.{key}: {why}'):
+            OCPSettings(solver=bad)
+        with pytest.raises(ConfigError, match=rf'^solver_options\.{key}: {why}'):
+            RobustOCP(MODEL, OCPSettings(nodes=6, tf_upper=20), 0, solver_options=bad)
+    assert OCPSettings(solver={'max_iter': np.int64(50), 'tol': np.float64(1e-8),
+                               'linear_solver': 'mumps'}).solver['max_iter'] == 50
+
+
 def test_a_case_that_is_none_of_the_four_is_a_config_error():
     for bad in (4, -1, 2.5, 'three', True, None):
         with pytest.raises(ConfigError, match=r"^case: .* is not one of 0, 1, 2, 3"):
@@ -351,6 +433,36 @@ def test_model_misuse_gives_a_clear_error():
     with pytest.raises(ModelError, match=r'parameters\.c: interval \[0\.0, inf\] must be finite'):
         Model.from_expressions('m', x, u, p, u - p * x,
                                **{**meta, 'parameters': [Parameter('c', 0.0, 0.0, math.inf)]})
+    # a constant that is not finite anywhere in xdot (CasADi folds 1/0 to inf, math.sqrt of
+    # a symbol is nan): the model was built, and IPOPT stopped at its first evaluation
+    for xdot, const in ((u - p * x + 1 / ca.SX(0), 'inf'), (u * ca.log(ca.SX(0)), '-inf'),
+                        (u + ca.sqrt(ca.SX(-1)) * x, 'nan'), (ca.SX(math.nan), 'nan')):
+        with pytest.raises(ModelError, match=rf'^xdot\[0\] \(ds/dt\): has the constant '
+                                             rf'{const} in it; every constant of the dynamics '
+                                             rf'must be finite'):
+            Model.from_expressions('m', x, u, p, xdot, **meta)
+    # fixed values are finite, bounds numbers with a finite value between them, and the
+    # constants (the names of a problem file's expressions) finite numbers
+    for kw, message in (
+            ({'states': [State('s', initial=math.inf)]},
+             r'^states\.s\.initial = inf: expected a finite number \(or None: free\)$'),
+            ({'states': [State('s', final=True)]}, r'^states\.s\.final = True: expected a '
+                                                   r'finite number'),
+            ({'controls': [Control('a', fixed=-math.inf)]},
+             r'^controls\.a\.fixed = -inf: expected a finite number'),
+            ({'states': [State('s', lower=math.inf)]},
+             r'^states\.s: bounds \[inf, inf\] admit no finite value'),
+            ({'controls': [Control('a', rate_upper=-math.inf)]},
+             r'^controls\.a\.rate: .*admit no finite value'),
+            ({'states': [State('s', lower='0')]},
+             r"^states\.s: bounds must be numbers \(-inf / inf for none\), got \['0', inf\]$"),
+            ({'parameters': [Parameter('c', True, -1, 2)]},
+             r'^parameters\.c\.nominal = True: expected a number$'),
+            ({'constants': {'k': math.nan}}, r'^constants\.k: expected a finite number, got '
+                                             r'nan$'),
+            ({'constants': {'k': '1'}}, r"^constants\.k: expected a finite number, got '1'$")):
+        with pytest.raises(ModelError, match=message):
+            Model.from_expressions('m', x, u, p, u - p * x, **{**meta, **kw})
 
 
 # ----------------------------------------------------------------------- problem files
@@ -449,6 +561,33 @@ BAD_FILES = [
     ({'feedback_states': ['x', 'q']}, r"ocp.feedback_states: unknown state 'q'"),
     ({'feedback_states': 'x'}, r'ocp.feedback_states: expected a list of state names'),
     ({'weight_units': 'si'}, r"ocp.weight_units: 'si' is not one of"),
+    # a constant part that is not finite, wherever it sits (loaded; IPOPT stopped at once)
+    ({'lagrange': 'V + 1/0'}, r"^ocp\.lagrange: '1/0' in 'V \+ 1/0' is inf; an expression "
+                              r"and every constant part of it must be finite$"),
+    ({'lagrange': 'sqrt(-1) * V'}, r"^ocp\.lagrange: 'sqrt\(-1\)' in .* is nan"),
+    ({'lagrange': '1e308 * 10 * V'}, r"^ocp\.lagrange: '1e308 \* 10' in .* is inf"),
+    ({'lagrange': 'mu**2 / (V - V)'}, r"^ocp\.lagrange: 'mu\*\*2 / \(V - V\)' in .* is inf"),
+    ({'mayer': 'tf * (0/0)'}, r"^ocp\.mayer: '0/0' in 'tf \* \(0/0\)' is (inf|nan)"),
+    ({'path_constraints': {'n': {'expr': 'C_L + acos(2)', 'upper': 1}}},
+     r"^ocp\.path_constraints\.n\.expr: 'acos\(2\)' in 'C_L \+ acos\(2\)' is nan"),
+    ({'path_constraints': {'n': {'expr': 'C_L', 'upper': '1/0'}}},
+     r"^ocp\.path_constraints\.n\.upper: '1/0' in '1/0' is inf"),
+    ({'boundary_conditions': {'b': 'final.h + log(0)'}},
+     r"^ocp\.boundary_conditions\.b: 'log\(0\)' in 'final\.h \+ log\(0\)' is -inf"),
+    # finite constants, but NaN or inf where every solve starts (the default initial guess)
+    ({'lagrange': 'log(V - 17)'},
+     r"^ocp\.lagrange: 'log\(V - 17\)' is -inf at node 0 \(t = 0 s\) of the default "
+     r"initial guess, where the solve starts \(V = 17\); it must be finite there$"),
+    ({'lagrange': '1 / mu'}, r"^ocp\.lagrange: '1 / mu' is inf at node 0 .*\(mu = 0\)"),
+    ({'mayer': 'tf + 1 / initial.x'},
+     r"^ocp\.mayer: 'tf \+ 1 / initial\.x' is inf at the ends of the default initial guess, "
+     r"where the solve starts \(initial\.x = 0, tf = 9\); it must be finite there$"),
+    ({'path_constraints': {'n': {'expr': 'C_L + log(x)', 'upper': 5}}},
+     r"^ocp\.path_constraints\.n\.expr: 'C_L \+ log\(x\)' is -inf at node 0 .*\(x = 0, "
+     r"C_L = 0\.5\)"),
+    ({'boundary_conditions': {'b': 'log(final.h - 100)'}},
+     r"^ocp\.boundary_conditions\.b: 'log\(final\.h - 100\)' is -inf at the ends .*"
+     r"\(final\.h = 100\)"),
 ]
 
 
@@ -456,6 +595,18 @@ BAD_FILES = [
 def test_every_bad_problem_file_entry_names_its_field(raw, keys, message):
     with pytest.raises(ConfigError, match=message):
         problem_from_dict(with_ocp(raw, **keys))
+
+
+def test_a_term_singular_on_a_bound_that_ipopt_leaves_still_loads(raw):
+    """The guess puts a free initial y on its lower bound 0, where log(y) is -inf; IPOPT
+    moves it inside first (bound_push), so the file loads. Fixed at 0 (the shipped
+    initial y), log(y) is -inf at every start and refused."""
+    r = with_ocp(raw, lagrange='1e-3 * log(y)')
+    with pytest.raises(ConfigError, match=r"^ocp\.lagrange: '1e-3 \* log\(y\)' is -inf at "
+                                          r"node 0 .*\(y = 0\)"):
+        problem_from_dict(r)
+    r['states']['y']['initial'] = 'free'
+    assert problem_from_dict(r).ocp.expressions.lagrange == '1e-3 * log(y)'
 
 
 def test_expressions_travel_as_text():

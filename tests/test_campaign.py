@@ -302,8 +302,8 @@ BAD_SPECS = [
     ({'sweep': {'points': {'ocp.gain_regularization': [0.0, -0.0]}}},
      'sweep.points.ocp.gain_regularization: duplicate values in [0.0, -0.0]'),
     ({'sweep': {'points': {'solver.print_level': [1, True]}}},   # not the check's 1
-     "sweep point 1 (print_level=True): solver.print_level: True is outside the allowed "
-     "range [0, 12]"),
+     "sweep point 1 (print_level=True): solver.print_level: expected an IPOPT option value "
+     "(number or string), got the boolean True"),
     ({'cases': [0], 'sweep': {'points': {'solver.start.mu_init': [1e-3, 1e-2]}}},
      'sweep.points.solver.start.mu_init: solver.start.mu_init is an option of the case-0 '
      'solve that the robust cases 1-3 start from, but this campaign has cases [0]'),

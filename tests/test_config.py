@@ -133,6 +133,22 @@ BAD = [
     (('solver', 'max_iter'), 2.5, r'solver\.max_iter: 2\.5 is not an integer'),
     (('solver', 'case3.max_iter'), 1e20,
      r"solver\.case3\.max_iter: 1e\+20 is outside IPOPT's integer range"),
+    # a boolean is no IPOPT value: `max_iter: true` ran 1 iteration, `yes` unquoted is true
+    (('solver', 'max_iter'), True,
+     r"solver\.max_iter: expected an IPOPT option value \(number or string\), got the "
+     r"boolean True \(IPOPT's yes/no options take the strings 'yes' and 'no'"),
+    (('solver', 'warm_start_init_point'), True, r"solver\.warm_start_init_point: .*boolean"),
+    (('solver',), 5, r'solver: expected a mapping of IPOPT option names'),
+    (('solver',), [['max_iter', 10]], r'solver: expected a mapping of IPOPT option names'),
+    # no finite value between the bounds (loaded, and no solve could start)
+    (('states', 'V'), {'lower': math.inf, 'upper': math.inf, 'initial': 'free',
+                       'final': 'free'},
+     r'states\.V: bounds \[inf, inf\] admit no finite value'),
+    # the dynamics at the default initial guess: a fixed-wing at V = 0 has d chi/dt = 0/0
+    (('states', 'V', 'initial'), 0,
+     r'model: the dynamics dchi/dt is nan at node 0 \(t = 0 s\) of the default initial '
+     r'guess, where the solve starts \(gamma = 0, V = 0, C_L = 0\.5, mu = 0\); it must be '
+     r'finite there'),
 ]
 
 
@@ -215,3 +231,14 @@ def test_a_file_that_is_not_text_is_a_config_error(tmp_path):
         load_problem(binary)
     with pytest.raises(ConfigError, match='cannot read config file'):
         load_problem(str(tmp_path / 'a\0b.yaml'))
+
+
+def test_dynamics_that_make_the_guess_non_finite_are_named_at_the_guess_before_it(raw):
+    """chi free at tf and V(0) = 0: the guess integrates d chi/dt = nan into chi; the error
+    is the dynamics at the guess before that integration (node 0, V = 0), not nan states."""
+    d = copy.deepcopy(raw)
+    d['states']['chi']['final'] = 'free'
+    d['states']['V']['initial'] = 0
+    with pytest.raises(ConfigError, match=r'^model: the dynamics dchi/dt is nan at node 0 '
+                                          r'\(t = 0 s\) .*\(gamma = 0, V = 0, C_L = 0\.5'):
+        problem_from_dict(d)

@@ -652,7 +652,7 @@ def _ipopt_documented_options() -> set:
 
     import casadi as ca
 
-    from robust_traj_ros.core.ocp.solve import flush_c_stdio
+    from robust_traj_ros.core.ocp.options import flush_c_stdio
     x = ca.SX.sym('x')
     flush_c_stdio()
     py = io.StringIO()

@@ -182,7 +182,7 @@ def test_solver_options_ipopt_refuses_when_it_starts_are_refused_at_construction
 def test_an_integer_option_beyond_ipopts_range_is_refused_by_name(problem):
     """max_iter 2^40: IPOPT's integers are 32-bit and the value wrapped to 0, so the
     creation check passed it and every solve stopped at once. It is refused, named."""
-    from robust_traj_ros.core.ocp.solve import check_solver_options
+    from robust_traj_ros.core.ocp.options import check_solver_options
     with pytest.raises(ConfigError, match=r"solver\.max_iter: 1099511627776 is outside "
                                           r"IPOPT's integer range"):
         check_solver_options({'max_iter': 2 ** 40})

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from robust_traj_ros.core.ocp.cache import CACHE
+from robust_traj_ros.core.ocp.options import ipopt_options, start_options
 from robust_traj_ros.core.ocp.replan import replan_remaining, shrunk_parameters
 from robust_traj_ros.core.ocp.robust_ocp import (
     RobustOCP,
@@ -22,8 +23,6 @@ from robust_traj_ros.core.ocp.solve import (
     WARM_START_OPTIONS,
     SolveError,
     ipopt_derivatives,
-    ipopt_options,
-    start_options,
     stoppable,
 )
 

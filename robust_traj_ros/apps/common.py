@@ -41,8 +41,9 @@ from typing import Callable, Optional, Sequence
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import MAX_SEED, ConfigError, check_int, check_number
 from robust_traj_ros.core.jsonio import json_safe
+from robust_traj_ros.core.ocp.options import flush_c_stdio
 from robust_traj_ros.core.ocp.settings import METHODS
-from robust_traj_ros.core.ocp.solve import SolveError, flush_c_stdio
+from robust_traj_ros.core.ocp.solve import SolveError
 from robust_traj_ros.core.problem import Problem, load_problem
 
 EXIT_OK, EXIT_CONFIG, EXIT_SOLVE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 2, 3, 130, 143

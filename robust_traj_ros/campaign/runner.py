@@ -43,7 +43,7 @@ from robust_traj_ros.campaign.worker import (
 )
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, check_int, check_number
-from robust_traj_ros.core.ocp.solve import is_start_key, per_case, start_options
+from robust_traj_ros.core.ocp.options import is_start_key, per_case, start_options
 from robust_traj_ros.version import __version__
 
 #: test hook (like fault_injection): raise KeyboardInterrupt after this many batches

@@ -48,7 +48,7 @@ from robust_traj_ros.core.checks import (
 )
 from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
-from robust_traj_ros.core.ocp.solve import is_start_key, per_case
+from robust_traj_ros.core.ocp.options import is_start_key, per_case
 from robust_traj_ros.core.problem import Problem, find_config, problem_from_dict
 from robust_traj_ros.core.sim.simulate import Actuators
 from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options

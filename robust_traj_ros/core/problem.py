@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Optional
 
+import casadi as ca
 import numpy as np
 
 from robust_traj_ros.core.checks import (
@@ -40,15 +41,17 @@ from robust_traj_ros.core.ocp.expressions import (
     constant_names,
     constant_value,
 )
+from robust_traj_ros.core.ocp.guess import default_guess, start_point
 from robust_traj_ros.core.ocp.settings import (
+    MAX_WEIGHT,
     METHODS,
     STARTS,
     WEIGHT_UNITS,
     WORST_CASES,
     CertificateSettings,
     OCPSettings,
+    check_weights,
 )
-from robust_traj_ros.core.ocp.solve import check_solver_options
 
 FORMAT = "robust_traj_ros/problem/1"
 _ANGLE_UNITS = {"deg": math.pi / 180.0, "deg/s": math.pi / 180.0}
@@ -120,6 +123,8 @@ class FlightSettings:
         check_choice("flight.estimate_weighting", self.estimate_weighting, ("none", "shrink"))
         if self.final_time_upper is not None:
             check_number("flight.final_time_upper", self.final_time_upper, 1e-6, 1e9)
+        if self.terminal_weights is not None:
+            check_weights("flight.terminal_weights", self.terminal_weights)
 
 
 @dataclass
@@ -277,7 +282,7 @@ def _parse_weights(d, model_states, params, where="ocp.sensitivity_weights") -> 
                 raise ConfigError(f"{where}.{sname}.{pname}: unknown uncertain "
                                   f"parameter; allowed {pnames}")
             w[snames.index(sname), pnames.index(pname)] = check_number(
-                f"{where}.{sname}.{pname}", val, 0.0, 1e12)
+                f"{where}.{sname}.{pname}", val, 0.0, MAX_WEIGHT)
     return w
 
 
@@ -345,12 +350,7 @@ def _parse_certificate(d) -> CertificateSettings:
     """The ``certificate`` section (core/ocp/certificate.py): tolerance, floor, substeps."""
     d = _mapping("certificate", d)
     _unknown_keys(d, {"tolerance", "floor", "substeps"}, "certificate")
-    dflt = CertificateSettings()
-    return CertificateSettings(
-        tolerance=check_number("certificate.tolerance", d.get("tolerance", dflt.tolerance),
-                               1e-9, 10.0),
-        floor=check_number("certificate.floor", d.get("floor", dflt.floor), 1e-12, 1.0),
-        substeps=check_int("certificate.substeps", d.get("substeps", dflt.substeps), 20, 1000))
+    return CertificateSettings(**d)       # (its own checks name certificate.<key>)
 
 
 def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
@@ -404,13 +404,9 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
     _unknown_keys(gb, {"lower", "upper"}, "ocp.gain_bounds")
     g_lo = check_number("ocp.gain_bounds.lower", _require(gb, "lower", "ocp.gain_bounds"), -1e6, 0)
     g_hi = check_number("ocp.gain_bounds.upper", _require(gb, "upper", "ocp.gain_bounds"), 0, 1e6)
-    solver = dict(_mapping("solver", raw.get("solver", {})))
-    for key, val in solver.items():
-        if not isinstance(key, str) or not isinstance(val, (int, float, str)) or (
-                isinstance(val, float) and math.isnan(val)):
-            raise ConfigError(f"solver.{key}: expected an IPOPT option value (number or string), "
-                              f"got {val!r}")
-    check_solver_options(solver)          # IPOPT's own names, types and ranges, now
+    solver = raw.get("solver", {})     # (OCPSettings checks it, with IPOPT's own names,
+    if isinstance(solver, Mapping):    # types and ranges: check_solver_options)
+        solver = dict(solver)
     nodes = check_int("ocp.nodes", o.get("nodes", 100), 2, 100000)
     ocp = OCPSettings(
         nodes=nodes,
@@ -466,9 +462,82 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         check_number("flight.final_time_upper", flight.final_time_upper, floor, 1e9)
     problem = Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)), flight)
     RobustProblem(model, problem.flight_ocp, Case.PREDICTED)   # the model-dependent checks
+    _check_at_start(model, ocp)
     return problem
 
 
+def _check_at_start(model: Model, ocp: OCPSettings) -> None:
+    """Refuse dynamics, or a term of the ``ocp`` section, that are NaN or inf where every
+    solve starts: case 0 from the default initial guess (:func:`~.ocp.guess.default_guess`,
+    at its nodes, p = p0), where IPOPT would stop at its first evaluation
+    (``Invalid_Number_Detected``). A value counts only if it is not finite both at the
+    guess and at the guess moved into the bounds as IPOPT moves it
+    (:func:`~.ocp.guess.start_point`): a term singular on a bound that the guess sits on
+    and that IPOPT moves away from is not refused."""
+    pb = RobustProblem(model, ocp, Case.NOMINAL)
+    guess = default_guess(model, ocp)
+    if not all(np.isfinite(guess[k]).all() for k in ("x", "u")):
+        # the dynamics made the integration of the free states non-finite: check them on
+        # the guess before it
+        guess = default_guess(model, ocp, integrate=False)
+    N, p0 = ocp.nodes, model.p0
+    t = np.linspace(0.0, float(guess["tf"][0]), N + 1)
+    at_node = [model.state_names, model.control_names, model.parameter_names]
+    at_ends = [[f"initial.{n}" for n in model.state_names],
+               [f"final.{n}" for n in model.state_names]]
+
+    def nodes(g):
+        return [g["x"].T, g["u"].T, np.tile(p0, (N + 1, 1)).T]
+
+    def ends_tf(g):
+        return [g["x"][0], g["x"][-1], g["tf"]]
+
+    def ends_p(g):
+        return [g["x"][0], g["x"][-1], p0]
+
+    #: (field of each row, text of each row, function, its arguments at a point, their
+    #: names, mapped over the nodes)
+    terms = [([f"model: the dynamics d{n}/dt" for n in model.state_names], None, model.f,
+              nodes, at_node, True)]
+    ex = ocp.expressions
+    fns = ex.functions(model) if ex is not None else {}
+    if "mayer" in fns:
+        terms.append((["ocp.mayer"], [ex.mayer], fns["mayer"], ends_tf, [*at_ends, ["tf"]],
+                      False))
+    if "boundary_conditions" in fns:
+        terms.append(([f"ocp.boundary_conditions.{n}" for n, _ in ex.boundary_conditions],
+                      [text for _, text in ex.boundary_conditions],
+                      fns["boundary_conditions"], ends_p, [*at_ends, model.parameter_names],
+                      False))
+    if "lagrange" in fns:
+        terms.append((["ocp.lagrange"], [ex.lagrange], fns["lagrange"], nodes, at_node, True))
+    if "path_constraints" in fns:
+        terms.append(([f"ocp.path_constraints.{c.name}.expr" for c in ex.path_constraints],
+                      [c.expr for c in ex.path_constraints], fns["path_constraints"][0],
+                      nodes, at_node, True))
+    points = [guess, start_point(pb, guess)]
+    for fields, texts, fn, args, arg_names, mapped in terms:
+        call = fn.map(N + 1) if mapped else fn
+        values = [np.array(call(*args(g))).reshape(-1, 1 if not mapped else N + 1).T
+                  for g in points]
+        bad = np.argwhere(np.logical_and.reduce([~np.isfinite(v) for v in values]))
+        if not len(bad):
+            continue
+        k, r = bad[0]
+        # where: the values of the arguments row r depends on
+        sym = fn.sx_in()
+        row = fn.call(sym)[0][r]
+        given = [np.asarray(a)[:, k] if mapped else np.ravel(a) for a in args(guess)]
+        point = ", ".join(f"{name} = {float(v):.6g}"
+                          for s_, names_, vals in zip(sym, arg_names, given)
+                          for j, (name, v) in enumerate(zip(names_, vals))
+                          if ca.depends_on(row, s_[j]))
+        at = (f"at node {k} (t = {t[k]:.6g} s)" if mapped else "at the ends") + \
+            f" of the default initial guess, where the solve starts ({point})"
+        what = fields[r] if texts is None else f"{fields[r]}: {texts[r]!r}"
+        raise ConfigError(f"{what} is {values[0][k, r]} {at}; it must be finite there"
+                          + (" (the states' initial and final values and bounds, and the "
+                             "controls' bounds, set that point)" if texts is None else ""))
 
 
 def load_problem(path: os.PathLike | str | None = None) -> Problem:

@@ -21,6 +21,8 @@ from typing import Callable, Optional, Sequence
 import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core.checks import _is_number
+
 #: functions derived from a model's dynamics, by (serialized f, key), least recently used
 #: first (:meth:`Model.cached_function`)
 _FUNCTIONS: "OrderedDict[tuple, ca.Function]" = OrderedDict()
@@ -30,6 +32,22 @@ _FUNCTIONS_LOCK = threading.Lock()
 
 class ModelError(ValueError):
     """A model definition is inconsistent (names, bounds, dimensions)."""
+
+
+def nonfinite_constant(e) -> Optional[float]:
+    """The first constant of the expression graph of the SX expression ``e`` that is NaN
+    or inf, else None. CasADi folds the operations on numbers as it builds a graph: ``1/0``
+    is the constant inf in it, ``log(0)`` -inf, ``math.sqrt`` of a symbol nan, whatever
+    the rest of the expression (``x + 1/0``). An MX expression is not searched."""
+    if not isinstance(e, ca.SX) or e.numel() == 0:
+        return None
+    f = ca.Function("constants", ca.symvar(e), [e])
+    for k in range(f.n_instructions()):
+        if f.instruction_id(k) == ca.OP_CONST:
+            v = f.instruction_constant(k)
+            if not math.isfinite(v):
+                return v
+    return None
 
 
 @dataclass(frozen=True)
@@ -77,10 +95,26 @@ class Parameter:
 
 
 def _check_interval(what: str, lower: float, upper: float) -> None:
+    if not (_is_number(lower) and _is_number(upper)):
+        raise ModelError(f"{what}: bounds must be numbers (-inf / inf for none), got "
+                         f"[{lower!r}, {upper!r}]")
     if math.isnan(lower) or math.isnan(upper):
         raise ModelError(f"{what}: bounds must not be NaN (got [{lower}, {upper}])")
     if lower > upper:
         raise ModelError(f"{what}: lower bound {lower} > upper bound {upper}")
+    if lower == math.inf or upper == -math.inf:
+        raise ModelError(f"{what}: bounds [{lower}, {upper}] admit no finite value (a lower "
+                         f"bound may be -inf, an upper bound inf, not the other way round)")
+
+
+def _check_value(what: str, val, lower: float, upper: float) -> None:
+    """A fixed value (initial, final state, fixed control): finite, within its bounds."""
+    if val is None:
+        return
+    if not _is_number(val) or not math.isfinite(val):
+        raise ModelError(f"{what} = {val!r}: expected a finite number (or None: free)")
+    if not lower <= val <= upper:
+        raise ModelError(f"{what} = {val} outside [{lower}, {upper}]")
 
 
 def _check_scale(what: str, scale) -> None:
@@ -151,28 +185,36 @@ class Model:
             _check_interval(f"states.{s.name}", s.lower, s.upper)
             _check_scale(f"states.{s.name}", s.scale)
             for key in ("initial", "final"):
-                val = getattr(s, key)
-                if val is not None and not (s.lower <= val <= s.upper):
-                    raise ModelError(f"states.{s.name}.{key} = {val} outside "
-                                     f"[{s.lower}, {s.upper}]")
+                _check_value(f"states.{s.name}.{key}", getattr(s, key), s.lower, s.upper)
         for c in controls:
             _check_interval(f"controls.{c.name}", c.lower, c.upper)
             _check_interval(f"controls.{c.name}.rate", c.rate_lower, c.rate_upper)
             _check_scale(f"controls.{c.name}", c.scale)
-            if c.fixed is not None and not (c.lower <= c.fixed <= c.upper):
-                raise ModelError(f"controls.{c.name}.fixed = {c.fixed} outside "
-                                 f"[{c.lower}, {c.upper}]")
+            _check_value(f"controls.{c.name}.fixed", c.fixed, c.lower, c.upper)
         for q in parameters:
             _check_interval(f"parameters.{q.name}", q.lower, q.upper)
             if not (math.isfinite(q.lower) and math.isfinite(q.upper)):
                 raise ModelError(f"parameters.{q.name}: interval [{q.lower}, {q.upper}] must "
                                  "be finite (P is a box: its corners are flown and its half "
                                  "width scales S)")
+            if not _is_number(q.nominal):
+                raise ModelError(f"parameters.{q.name}.nominal = {q.nominal!r}: expected a "
+                                 f"number")
             if not (q.lower <= q.nominal <= q.upper):
                 raise ModelError(
                     f"parameters.{q.name}.nominal = {q.nominal} outside [{q.lower}, {q.upper}]")
             if q.lower == q.upper:
                 raise ModelError(f"parameters.{q.name}: interval [{q.lower}, {q.upper}] is empty")
+        for key, val in dict(constants or {}).items():
+            if not isinstance(key, str) or not _is_number(val) or not math.isfinite(val):
+                raise ModelError(f"constants.{key}: expected a finite number, got {val!r}")
+        if nonfinite_constant(xdot) is not None:       # (then name the entry)
+            i = next(i for i in range(xdot.numel()) if nonfinite_constant(xdot[i]) is not None)
+            raise ModelError(
+                f"xdot[{i}] (d{states[i].name}/dt): has the constant "
+                f"{nonfinite_constant(xdot[i])} in it; every constant of the dynamics must be "
+                f"finite (a term such as 1/0 or log(0), or a math or numpy function applied "
+                f"to a symbol, which gives nan: use ca.sqrt, ca.exp, ...)")
         f = ca.Function("f", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         return cls(name, states, controls, parameters, f, description, dict(constants or {}))
 

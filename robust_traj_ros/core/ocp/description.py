@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 
 from robust_traj_ros.core.checks import ConfigError
-from robust_traj_ros.core.model.model import Model
+from robust_traj_ros.core.model.model import Model, nonfinite_constant
 from robust_traj_ros.core.ocp.case import Case, case_of
 from robust_traj_ros.core.ocp.settings import OCPSettings
 
@@ -131,6 +131,12 @@ def _evaluate(sig: str, fn, args: Sequence[ca.SX]) -> ca.SX:
             raise ConfigError(f"{sig}: entry {i} is the constant {float(ca.evalf(e))}; use "
                               f"CasADi operations on the symbols (ca.sqrt, ca.fabs), not math "
                               f"or numpy scalars, which turn a symbol into nan")
+        bad = nonfinite_constant(e)
+        if bad is not None:
+            raise ConfigError(f"{sig}: entry {i} has the constant {bad} in it; every "
+                              f"constant of it must be finite (a term such as 1/0 or log(0), "
+                              f"or a math or numpy function applied to a symbol, which gives "
+                              f"nan: use ca.sqrt, ca.exp, ...)")
     allowed = ca.vertcat(*args)
     free = [str(v) for v in ca.symvar(out) if not ca.depends_on(v, allowed)]
     if free:
@@ -160,7 +166,10 @@ def _column(sig: str, e: ca.SX) -> ca.SX:
 
 def _row_bounds(what: str, v, n: int) -> np.ndarray:
     try:
-        a = np.asarray(v, dtype=float)
+        a = np.asarray(v)
+        if a.dtype.kind not in "iuf":        # (not a string "1", nor a boolean)
+            raise TypeError
+        a = a.astype(float)
     except (TypeError, ValueError):
         raise ConfigError(f"{what}: expected one number or {n} numbers (one per row of "
                           f"g), got {v!r}") from None

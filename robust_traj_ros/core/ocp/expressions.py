@@ -19,7 +19,9 @@ model's other constants as numbers, ``pi`` and ``deg`` = pi/180; in J and psi th
 as ``initial.<name>`` and ``final.<name>``, in J also ``tf``), unary ``+ -``, binary
 ``+ - * / **``, parentheses and the functions of :data:`FUNCTIONS`. Values are in the
 model's units: SI and radians, whatever unit a bound of the file is written in (so
-``sin(mu)`` is right, and a 20 degree limit is ``20 * deg``).
+``sin(mu)`` is right, and a 20 degree limit is ``20 * deg``). Every number and every
+constant part of an expression (``1/0``, ``log(0)``, ``sqrt(-1)``, ``1/(V - V)``) must be
+finite; a bound of infinity is the number ``.inf`` (or no bound), not an expression.
 """
 
 from __future__ import annotations
@@ -79,6 +81,16 @@ def parse_expression(where: str, text, names: Mapping[str, object]) -> ca.SX:
                            f"{allowed}")
 
     def ev(node) -> ca.SX:
+        e = term(node)
+        if not isinstance(node, ast.Constant) and e.is_constant():
+            v = float(ca.evalf(e))
+            if not math.isfinite(v):
+                part = ast.get_source_segment(text.strip(), node)
+                raise ConfigError(f"{where}: {part!r} in {text!r} is {v}; an expression and "
+                                  f"every constant part of it must be finite")
+        return e
+
+    def term(node) -> ca.SX:
         if isinstance(node, ast.Constant):
             v = node.value
             if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -19,13 +19,15 @@ from robust_traj_ros.core.ocp.settings import OCPSettings
 from robust_traj_ros.core.ocp.transcription import Transcription
 
 
-def default_guess(model: Model, settings: OCPSettings) -> dict[str, np.ndarray]:
+def default_guess(model: Model, settings: OCPSettings,
+                  integrate: bool = True) -> dict[str, np.ndarray]:
     """A guess from the boundary conditions alone (no simulation that may diverge).
 
     States with initial and final values move on a straight line; a state with a free
     end starts at its initial value and follows its own derivative f_i evaluated along
-    the guess (cumulative trapezoid, two passes); controls sit mid-range (or at their
-    fixed value); tf is ``final_time.guess`` or the middle of its bounds.
+    the guess (cumulative trapezoid, two passes; ``integrate=False``: the guess before
+    them, where a free state stays at its one given value); controls sit mid-range (or at
+    their fixed value); tf is ``final_time.guess`` or the middle of its bounds.
     """
     m, N = model, settings.nodes
     tf = settings.tf_guess or 0.5 * (settings.tf_lower + settings.tf_upper)
@@ -48,7 +50,7 @@ def default_guess(model: Model, settings: OCPSettings) -> dict[str, np.ndarray]:
         if s.final is None or s.initial is None:
             free.append(i)
     fmap = m.f.map(N + 1)
-    for _ in range(2):
+    for _ in range(2 if integrate else 0):
         F = np.array(fmap(X.T, np.tile(u, (N + 1, 1)).T, np.tile(m.p0, (N + 1, 1)).T)).T
         for i in free:
             inc = np.concatenate([[0.0], np.cumsum(0.5 * (F[1:, i] + F[:-1, i]) * tf / N)])
@@ -56,6 +58,35 @@ def default_guess(model: Model, settings: OCPSettings) -> dict[str, np.ndarray]:
                 X[-1, i] - inc[-1] + inc)
         X = np.clip(X, m.x_lb, m.x_ub)
     return {"tf": np.array([tf]), "x": X, "u": np.tile(u, (N + 1, 1))}
+
+
+#: IPOPT's defaults of ``bound_push`` and ``bound_frac``: how far it moves a starting point
+#: that is on (or near) a bound inside (:func:`start_point`)
+BOUND_PUSH = BOUND_FRAC = 1e-2
+
+
+def start_point(problem: RobustProblem, guess: dict) -> dict[str, np.ndarray]:
+    """``tf``, ``x`` and ``u`` of ``guess`` moved into their bounds as IPOPT moves a
+    starting point (with its default ``bound_push`` and ``bound_frac``, in the NLP's scaled
+    variables): a value below lower + min(bound_push max(1, abs(lower)), bound_frac
+    (upper - lower)) goes there, and likewise at the upper bound; a fixed value (lower =
+    upper: an initial or final state, a ``fixed`` control) stays."""
+    sc = problem.scales()
+    out = dict(guess)
+    for key, (lb, ub), scale in (("tf", problem.final_time_bounds(), sc.tf),
+                                 ("x", problem.state_bounds(), sc.x),
+                                 ("u", problem.control_bounds(), sc.u)):
+        v = np.asarray(guess[key], float) / scale
+        lo = np.broadcast_to(np.asarray(lb, float) / scale, v.shape)
+        hi = np.broadcast_to(np.asarray(ub, float) / scale, v.shape)
+        with np.errstate(invalid="ignore"):          # (inf - inf where a bound is infinite)
+            pl = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(lo)), BOUND_FRAC * (hi - lo))
+            pu = np.minimum(BOUND_PUSH * np.maximum(1.0, np.abs(hi)), BOUND_FRAC * (hi - lo))
+            free = lo < hi
+            v = np.where(free & np.isfinite(lo), np.maximum(v, lo + pl), v)
+            v = np.where(free & np.isfinite(hi), np.minimum(v, hi - pu), v)
+        out[key] = v * scale
+    return out
 
 
 def guess_from_plan(problem: RobustProblem, transcription: Transcription,

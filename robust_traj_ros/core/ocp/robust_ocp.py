@@ -51,19 +51,21 @@ from robust_traj_ros.core.ocp.nlp import (
     declare_frozen,
     declare_variables,
 )
+from robust_traj_ros.core.ocp.options import (
+    check_solver_options,
+    ipopt_options,
+    is_start_key,
+    start_options,
+)
 from robust_traj_ros.core.ocp.plan import Plan, SolverStats
 from robust_traj_ros.core.ocp.settings import STARTS, OCPSettings
 from robust_traj_ros.core.ocp.solve import (
     STOPPED,
     WARM_START_OPTIONS,
     SolveError,
-    check_solver_options,
     instance_options,
-    ipopt_options,
-    is_start_key,
     make_plan,
     run_ipopt,
-    start_options,
 )
 from robust_traj_ros.core.ocp.transcription import (
     HermiteSimpson,
@@ -209,7 +211,7 @@ class RobustOCP:
             raise ValueError(f"zero_order: needs a case with gains (2, 3) and the "
                              f"trapezoidal transcription, got case {int(self.case)}, "
                              f"{self.transcription.name}")
-        if solver_options:          # (settings.solver was checked when it was loaded)
+        if solver_options:          # (settings.solver was checked when it was made)
             check_solver_options(solver_options, "solver_options")
         self.solver_options = dict(settings.solver)
         self.solver_options.update(solver_options or {})
@@ -772,7 +774,7 @@ def pipelined(makers: Iterable[Callable[[], "RobustOCP"]]) -> Iterator["RobustOC
 def start_settings(settings: OCPSettings) -> OCPSettings:
     """The settings of the case-0 solve that the robust cases of ``settings`` start from:
     the ``solver`` section with its ``start.<option>`` keys in place of
-    ``case0.<option>`` (:func:`~.solve.start_options`); ``settings`` itself without them.
+    ``case0.<option>`` (:func:`~.options.start_options`); ``settings`` itself without them.
 
     The shipped config solves case 0's own plan with ``case0.mu_init`` 1e-2 (35 instead
     of 87 iterations to the same optimum at N = 100) and the start with ``start.mu_init``

@@ -9,6 +9,7 @@ import numpy as np
 
 from robust_traj_ros.core.checks import ConfigError, check_choice, check_int, check_number
 from robust_traj_ros.core.ocp.expressions import Expressions
+from robust_traj_ros.core.ocp.options import check_solver_options
 
 METHODS = ("trapezoidal", "hermite-simpson")
 
@@ -19,6 +20,37 @@ WEIGHT_UNITS = ("sensitivity", "deviation")
 #: the starts of a solve (:meth:`RobustOCP.solve_from_starts`): the given guess, the
 #: slow climb over the longest flight, a continuation in the sensitivity weight
 STARTS = ("guess", "slow_climb", "continuation")
+#: the largest weight w_ij, wf_ij (``weights``, ``terminal_weights``; a problem file's
+#: ``ocp.sensitivity_weights`` and ``flight.terminal_weights``)
+MAX_WEIGHT = 1e12
+
+
+def check_weights(path: str, w) -> None:
+    """Raise :class:`ConfigError` naming ``path`` (and the entry, ``path[i, j]``) unless
+    ``w`` is a 2-D array of numbers in [0, :data:`MAX_WEIGHT`] (booleans, strings, NaN and
+    inf refused); its shape (nx, np) is checked against the model by
+    :class:`~.description.RobustProblem`."""
+    a = np.asarray(w, dtype=object)       # (the entries as given: True stays a boolean)
+    if a.ndim == 1 and any(isinstance(r, (list, tuple, np.ndarray)) for r in a):
+        a = None                           # rows of different lengths
+    if a is None or a.ndim != 2:
+        got = (f"{w!r} (rows of different lengths)" if a is None else
+               f"shape {a.shape}" if a.ndim else f"{w!r}")
+        raise ConfigError(f"{path}: expected a 2-D array of shape (nx, np) (row i: state, "
+                          f"column j: parameter), got {got}")
+    for (i, j), v in np.ndenumerate(a):
+        check_number(f"{path}[{i}, {j}]", v.item() if isinstance(v, np.generic) else v,
+                     0.0, MAX_WEIGHT)
+
+
+def _check_by_case(path: str, d) -> dict:
+    """A mapping case (0-3) -> value (``starts``, ``method_by_case``), as a dict."""
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{path}: expected a mapping case (0-3) -> value, got "
+                          f"{type(d).__name__} {d!r}")
+    for case in d:
+        check_int(f"{path} (case)", case, 0, 3)
+    return dict(d)
 
 
 @dataclass(frozen=True)
@@ -112,8 +144,7 @@ class OCPSettings:
         check_choice("ocp.method", self.method, METHODS)
         if self.worst_case is not None:
             check_choice("ocp.worst_case", self.worst_case, WORST_CASES)
-        for case, method in dict(self.method_by_case).items():
-            check_int("ocp.method_by_case", case, 0, 3)
+        for case, method in _check_by_case("ocp.method_by_case", self.method_by_case).items():
             check_choice(f"ocp.method_by_case.{case}", method, METHODS)
         check_number("ocp.gain_bounds.lower", self.gain_lower, -1e6, 0.0)
         check_number("ocp.gain_bounds.upper", self.gain_upper, 0.0, 1e6)
@@ -132,8 +163,7 @@ class OCPSettings:
         check_number("ocp.update_delay", self.update_delay, 0.0, self.tf_upper)
         check_int("ocp.gain_hold", self.gain_hold, 1, self.nodes)
         check_number("ocp.gain_regularization", self.gain_regularization, 0.0, 1e3)
-        for case, names in dict(self.starts).items():
-            check_int("ocp.starts", case, 0, 3)
+        for case, names in _check_by_case("ocp.starts", self.starts).items():
             if not names or not isinstance(names, (tuple, list)):
                 raise ConfigError(f"ocp.starts.{case}: expected a non-empty list of starts "
                                   f"from {list(STARTS)}, got {names!r}")
@@ -141,28 +171,23 @@ class OCPSettings:
                 check_choice(f"ocp.starts.{case}", n, STARTS)
             if len(set(names)) != len(names):
                 raise ConfigError(f"ocp.starts.{case}: a start is listed twice: {list(names)}")
-        if self.weights is not None:
-            w = np.asarray(self.weights, dtype=float)
-            if not np.all(np.isfinite(w)) or np.any(w < 0):
-                raise ConfigError("ocp.sensitivity_weights: every weight must be finite and >= 0")
+        for name in ("weights", "terminal_weights"):
+            if getattr(self, name) is not None:
+                check_weights(f"ocp.{name}", getattr(self, name))
+        check_solver_options(self.solver, "solver")
+        if not isinstance(self.certificate, CertificateSettings):
+            raise ConfigError(f"certificate: expected a CertificateSettings(tolerance, floor, "
+                              f"substeps), got {type(self.certificate).__name__} "
+                              f"{self.certificate!r}")
         self._check_own_terms()
 
     def _check_own_terms(self) -> None:
         """The fields of the problem's own terms (the model-dependent checks, names and
         shapes, are :class:`~.description.RobustProblem`'s)."""
         check_choice("ocp.weight_units", self.weight_units, WEIGHT_UNITS)
-        for name in ("weights", "terminal_weights"):
-            w = getattr(self, name)
-            if w is not None and np.ndim(w) != 2:
-                raise ConfigError(f"ocp.{name}: expected a 2-D array of shape (nx, np) (row "
-                                  f"i: state, column j: parameter), got shape {np.shape(w)}")
-        if self.terminal_weights is not None:
-            w = np.asarray(self.terminal_weights, dtype=float)
-            if not np.all(np.isfinite(w)) or np.any(w < 0):
-                raise ConfigError("ocp.terminal_weights: every weight must be finite and >= 0")
         fs = self.feedback_states
         if fs is not None:
-            if isinstance(fs, (str, int)) or not hasattr(fs, "__iter__"):
+            if isinstance(fs, (str, bytes, int, Mapping)) or not hasattr(fs, "__iter__"):
                 raise ConfigError(f"ocp.feedback_states: expected a list of state names or "
                                   f"indices, got {fs!r}")
             fs = tuple(fs)
