@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from background import Commands, selected
+from plan_cache import get_plan
 
 from robust_traj_ros import apps
 from robust_traj_ros.apps import cli, common, compare, stress
@@ -391,6 +392,50 @@ def test_vehicle_options_are_checked_by_their_option_names():
         fly.check_arguments(parse(['fly', '--out-dir', 'out/x', '--record', 'out/x']))
     with pytest.raises(ConfigError, match=r'^--overwrite: only with --record'):
         fly.check_arguments(parse(['fly', '--overwrite', '--out-dir', '']))
+
+
+def test_fly_refuses_a_law_its_case_has_no_gains_for(tmp_path):
+    """``fly --case 0 --mode feedback`` flew open loop (case 0's plan has no gains K, and
+    the controller falls back) while its summary said ``law feedback``. Cases 0 and 1 fly
+    open loop only: another --mode is refused by the option's name with the laws allowed
+    for the case, exit 2 before any work (no solve, no --out-dir made); cases 2 and 3
+    take every law. A --plan file's case is checked once it is read, and Bringup refuses
+    the combination too (its summary's ``mode`` is the law flown)."""
+    pytest.importorskip('rclpy')
+    from robust_traj_ros.apps import fly
+    from robust_traj_ros.apps.bringup import Bringup
+    from robust_traj_ros.core.problem import load_problem
+    parse = cli.build_parser(['fly']).parse_args
+    for case, name in (('0', 'minimum time'), ('1', 'robust open loop')):
+        for law in ('feedback', 'predicted'):
+            with pytest.raises(ConfigError, match=rf'^--mode {law}: the plan of case {case} '
+                                                  rf'\({name}\) has no gains K .*allowed for '
+                                                  rf'case {case}: open_loop \(its default\)'):
+                fly.check_arguments(parse(['fly', '--case', case, '--mode', law,
+                                           '--out-dir', '']))
+        fly.check_arguments(parse(['fly', '--case', case, '--mode', 'open_loop',
+                                   '--out-dir', '']))
+    for case in ('2', '3'):
+        for law in fly.LAW_CHOICES:
+            fly.check_arguments(parse(['fly', '--case', case, '--mode', law, '--out-dir', '']))
+    with pytest.raises(ValueError, match=r"^mode: 'feedback': the plan of case 0 has no gains "
+                                         r"K; allowed for case 0: \['open_loop'\]"):
+        Bringup(case=0, mode='feedback')
+    out = tmp_path / 'fig'
+    r = run('fly', '--case', '0', '--mode', 'feedback', '--out-dir', str(out), '--json',
+            timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert '--mode feedback: the plan of case 0' in r.stderr and 'Traceback' not in r.stderr
+    assert r.stdout == '' and 'solving' not in r.stderr and not out.exists()
+    # a plan file of case 1 (read after the lock: the --out-dir it made is removed again)
+    plan = get_plan(1)
+    plan.config = load_problem().raw
+    path = plan.save(tmp_path / 'p1.npz')
+    r = run('fly', '--plan', str(path), '--mode', 'predicted', '--out-dir', str(out),
+            timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert '--mode predicted: the plan of case 1 (robust open loop)' in r.stderr
+    assert not out.exists()
 
 
 def test_jsbsim_fit_checks_its_grid_before_any_trim(monkeypatch, capsys):

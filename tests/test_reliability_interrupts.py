@@ -8,12 +8,16 @@ the commands run on a worker thread and the main thread ends the process (see
 ``robust_traj_ros.apps.common``), so a 5-13 s solve does not delay the exit. Checked after
 the exit: the exit status, no ``Traceback``, stdout empty or one whole JSON object, no
 temporary file (``.*.tmp-*``) left, every output file that exists loads (plan, PNG, JSON,
-Parquet), a recording that was started is gone, no worker process of a campaign is left.
+Parquet), a recording that was started is gone, no worker process of a campaign is left,
+``fly``'s ``--out-dir`` is as it was (no lock file; a new one removed, an existing one with
+the files it had) and the next ``fly`` into it runs; an ``--out-dir`` whose holder was
+killed by SIGKILL is free at once.
 The time from the signal to the exit is bounded here by 3 s (liveness: the solves and
 flights interrupted take longer); the measured times are in docs/reliability.md.
 """
 
 import contextlib
+import hashlib
 import json
 import os
 import signal
@@ -47,8 +51,9 @@ def _children_of(pid: int) -> list[int]:
 class Run:
     """``robust-traj ARGS`` with stderr read line by line on a thread."""
 
-    def __init__(self, args, cwd, module='robust_traj_ros.apps.cli'):
-        self.proc = subprocess.Popen([sys.executable, '-m', module,
+    def __init__(self, args, cwd, module='robust_traj_ros.apps.cli', code=None):
+        how = ['-c', code] if code else ['-m', module]      # code: python -c CODE ARGS
+        self.proc = subprocess.Popen([sys.executable, *how,
                                       *map(str, args)], cwd=str(cwd), env=ENV,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      start_new_session=True)
@@ -239,6 +244,180 @@ def test_the_figure_process_of_a_killed_fly_ends_by_itself(tmp_path):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
     assert not list(out.glob('*.png')) and not list(out.glob('.*.tmp-*'))
+
+
+def _png(seed: int) -> bytes:
+    """A small whole PNG file of its own (the figures of an earlier flight)."""
+    import io
+
+    import PIL.Image
+    buf = io.BytesIO()
+    PIL.Image.new('RGB', (4, 4), (seed, 0, 0)).save(buf, format='png')
+    return buf.getvalue()
+
+
+FLY_FIGURES = ['controls.png', 'deviation.png', 'estimate.png', 'states.png', 'track.png']
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def _listing(d: Path) -> dict:
+    """Every entry of ``d``, hidden ones included: name -> (inode, digest of the bytes)."""
+    return {p.name: (p.stat().st_ino, _digest(p.read_bytes()) if p.is_file() else None)
+            for p in d.iterdir()}
+
+
+#: ``robust-traj ARGS`` whose figure process, once it has written every figure, waits
+#: (before it answers): an interrupt then comes after all the figures are drawn
+FLY_DRAWS_AND_WAITS = r'''
+import sys, time
+from robust_traj_ros.apps import plots
+real = plots.flight_figures
+def drawn_then_waits(*args, **kwargs):
+    paths = real(*args, **kwargs)
+    print("test: every figure written", file=sys.stderr, flush=True)
+    time.sleep(120)
+    return paths
+plots.flight_figures = drawn_then_waits
+from robust_traj_ros.apps.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+@pytest.mark.parametrize('where, hold, marker, delay, sig', [   # (the flight: 5 s past tf)
+    ('new', '5', 'flying to tf', 0.3, 'INT'),
+    ('earlier', '5', 'flying to tf', 0.3, 'TERM'),
+    ('earlier', '0', 'figures to', 0.3, 'TERM'),
+    ('earlier', '0', 'figures to', 0.3, 'INT'),
+    ('earlier', '0', 'test: every figure written', 0.0, 'TERM'),
+])
+def test_an_interrupted_fly_leaves_its_out_dir_as_it_was(tmp_path, where, hold, marker, delay,
+                                                         sig):
+    """An interrupted ``fly`` left its --out-dir behind with the lock file in it (naming the
+    dead process), and, interrupted among the figures, some figures of its own beside the
+    earlier flight's. Now the lock file goes with the run, an --out-dir the run created
+    is removed, and one that held an earlier flight's figures holds exactly those (the new
+    figures are moved in together at the end, also when all of them were drawn before the
+    interrupt); the next ``fly`` into it writes its five."""
+    out = tmp_path / 'fly'
+    if where == 'earlier':
+        out.mkdir()
+        for i, name in enumerate(FLY_FIGURES):
+            (out / name).write_bytes(_png(i))
+    before = _listing(out) if out.exists() else None
+    run = Run(['fly', '--case', '0', '--hold-time', hold, '--out-dir', out, '--json'], tmp_path,
+              code=FLY_DRAWS_AND_WAITS if marker.startswith('test:') else None)
+    try:
+        run.wait_for(marker)
+        time.sleep(delay)
+        if run.proc.poll() is not None:
+            pytest.fail('ended before the signal\n' + ''.join(run.err[-20:]))
+        below = run.descendants()
+        run.signal(sig)
+    finally:
+        run.kill()
+    err = ''.join(run.err)
+    assert run.proc.returncode == CODES[sig], (run.proc.returncode, err[-3000:])
+    assert f'interrupted by SIG{sig}' in err and 'Traceback' not in err, err[-3000:]
+    assert run.out == ''                          # no summary of an interrupted flight
+    assert not _alive(below)
+    if before is None:
+        assert not out.exists(), sorted(p.name for p in out.iterdir())
+    else:
+        assert _listing(out) == before, sorted(_listing(out))
+    # the next flight into it is not refused and leaves its figures, and nothing else
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'fly', '--case', '0',
+                        '--hold-time', '0', '--out-dir', str(out), '--json'],
+                       capture_output=True, text=True, timeout=300, env=ENV, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert sorted(Path(f).name for f in json.loads(r.stdout)['figures']) == FLY_FIGURES
+    after = _listing(out)
+    assert sorted(after) == FLY_FIGURES
+    assert all(after[n][1] != _digest(_png(i)) for i, n in enumerate(FLY_FIGURES))
+    _check_outputs(out)
+
+
+KILLED_HOLDER = r'''
+import os, signal, sys, time
+from robust_traj_ros.ros.isolation import DirectoryLock
+lock = DirectoryLock(sys.argv[1])
+r, w = os.pipe()
+child = os.fork()
+if child == 0:                      # a process the holder started, outliving it
+    os.write(w, b"up")              # (os.fork has returned in the child)
+    time.sleep(120)
+    os._exit(0)
+os.read(r, 2)
+print(child, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+'''
+
+
+def test_a_lock_holder_killed_by_sigkill_leaves_its_out_dir_free(tmp_path):
+    """SIGKILL leaves the holder no time to release its --out-dir; the kernel drops its
+    ``flock``, but a process it had forked (fly's figure process, drawing on) kept a copy
+    of the lock's descriptor, and the next ``fly`` was refused in the name of the dead
+    process until that one ended. A forked child now closes its copy: the lock is free
+    once the holder is dead. A live holder is named with the lock file."""
+    from robust_traj_ros.ros.isolation import DirectoryInUseError, DirectoryLock
+    out = tmp_path / 'out'
+    r = subprocess.Popen([sys.executable, '-c', KILLED_HOLDER, str(out)], stdout=subprocess.PIPE,
+                         text=True, env=ENV, cwd=str(REPO), start_new_session=True)
+    child = None
+    try:
+        child = int(r.stdout.readline())
+        assert r.wait(timeout=60) == -signal.SIGKILL
+        assert Path(f'/proc/{child}').exists()                    # it still runs
+        assert (out / DirectoryLock.NAME).exists()                # the file is left ...
+        lock = DirectoryLock(out)                                 # ... and free
+        try:
+            with pytest.raises(DirectoryInUseError) as e:
+                DirectoryLock(out)
+            assert str(e.value) == (
+                f"--out-dir: {str(out)!r} is in use by another run (process {os.getpid()} "
+                f"holds its lock file {str(out / DirectoryLock.NAME)!r}); choose another "
+                "directory")
+        finally:
+            lock.release()
+        assert not (out / DirectoryLock.NAME).exists()            # released: removed
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(r.pid, signal.SIGKILL)
+        if child is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child, signal.SIGKILL)
+
+
+def test_a_fly_killed_among_its_figures_leaves_its_out_dir_to_the_next(tmp_path):
+    """``fly`` killed by SIGKILL while its figure process draws: the figure process does not
+    keep the --out-dir locked, and the next ``fly`` into it takes it over: it removes what
+    the killed one left (its lock file, its figures' temporary directory) and writes its
+    own figures."""
+    from robust_traj_ros.ros.isolation import DirectoryLock
+    out = tmp_path / 'out'
+    run = Run(['fly', '--case', '0', '--hold-time', '0', '--out-dir', out], tmp_path)
+    below = []
+    try:
+        run.wait_for('figures to')
+        time.sleep(0.3)
+        below = run.descendants()
+        os.kill(run.proc.pid, signal.SIGKILL)          # the command alone, not its group
+        run.proc.wait(timeout=30)
+        assert below
+        DirectoryLock(out).release()                   # free at once, figures drawn or not
+    finally:
+        run.kill()
+        for pid in below:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'fly', '--case', '0',
+                        '--hold-time', '0', '--out-dir', str(out), '--json'],
+                       capture_output=True, text=True, timeout=300, env=ENV, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == FLY_FIGURES
+    _check_outputs(out)
 
 
 @pytest.mark.parametrize('sig', ['TERM', 'INT'])

@@ -126,7 +126,8 @@ class Bringup:
     ...     b.fly()
     ...     print(b.summary())
 
-    ``mode``: the controller's law (default: the case's own, spec Table 3).
+    ``mode``: the controller's law (default: the case's own, spec Table 3; cases 0 and 1,
+    whose plans have no gains, fly ``open_loop`` only: another law is a ValueError).
     ``true_parameters``: the simulated aircraft's true values of (some of) the model's
     uncertain parameters, by name (default: the nominal values); the simulator checks
     their range. ``*_params``: extra parameter overrides per node (e.g.
@@ -166,6 +167,9 @@ class Bringup:
         self.mode = mode or Case(case).control_law
         if self.mode not in topics.LAW_MODES:
             raise ValueError(f"mode: {self.mode!r} is not one of {list(topics.LAW_MODES)}")
+        if self.mode not in Case(case).laws:     # (the controller would fly open loop)
+            raise ValueError(f"mode: {self.mode!r}: the plan of case {self.case} has no gains "
+                             f"K; allowed for case {self.case}: {list(Case(case).laws)}")
         self.period = 1.0 / int(control_rate_hz)
         self._periods = 0
         self.log = FlightLog()

@@ -11,7 +11,9 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   estimate and its standard deviation (None without an estimator, and for a parameter
   the estimator does not estimate: the drag EKF estimates CD0 alone, the controller holds
   the others at p0);
-* ``mode`` (the law asked for) and ``watchdog_events`` (every controller mode change,
+* ``mode`` (the law flown: ``--mode``, else the case's own; cases 0 and 1, whose plans
+  have no gains, fly ``open_loop`` only, and another ``--mode`` is refused with exit
+  status 2) and ``watchdog_events`` (every controller mode change,
   ``t`` in plan time);
 * ``vehicle`` (``point_mass`` or ``jsbsim``: the simulator node's ``vehicle``) and
   ``aircraft`` (the JSBSim aircraft; None for the point mass);
@@ -45,8 +47,13 @@ domain of its own with discovery off (:mod:`robust_traj_ros.apps.bringup`), and 
 ``--out-dir`` is locked while it runs, so flights in parallel do not disturb each other.
 With ``--json`` stdout carries exactly one JSON object (everything else, including
 output of C libraries, is sent to stderr while the flight runs). Every option and output
-path is checked before the flight (exit status 2); figures are written atomically, and an
-interrupted flight removes the recording it had started.
+path is checked before the flight (exit status 2). The figures are drawn into a temporary
+directory inside ``--out-dir`` and moved into place together at the end (:class:`OutDir`).
+An interrupted flight (SIGINT 130, SIGTERM 143) removes the recording it had started, its
+temporary figures and the lock file, and an ``--out-dir`` it created: the directory keeps
+the figures it had, of one whole earlier flight, or none. A flight killed by SIGKILL
+leaves its lock file (unlocked) and temporary directory, which the next flight into that
+directory takes over.
 """
 
 from __future__ import annotations
@@ -83,6 +90,9 @@ from robust_traj_ros.core.checks import ConfigError, check_number
 from robust_traj_ros.core.model.uav import STATE_NAMES
 
 LAW_CHOICES = ("open_loop", "feedback", "predicted")
+#: what each case is, in the messages of --case and --mode
+CASE_NAMES = {0: "minimum time", 1: "robust open loop", 2: "state feedback (8)",
+              3: "predicted feedback (13)"}
 VEHICLE_CHOICES = ("point_mass", "jsbsim")
 #: --true-cd0 accepts (0, MAX_TRUE_CD0] (the simulated UAV's own check)
 MAX_TRUE_CD0 = 0.2
@@ -139,9 +149,10 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
     to fly after tf (the terminal hold). ``plan_file``: a plan of ``robust-traj solve
     --out`` flown without solving (the planner's ``plan_file``). ``vehicle``/``aircraft``:
     the simulator node's parameters of the same names (``aircraft`` only with
-    ``vehicle="jsbsim"``; default the package's own aircraft). ``out_dir`` is locked for
-    the run (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`: another run writing
-    there is refused before any work); ``overwrite``: replace the bag of an earlier
+    ``vehicle="jsbsim"``; default the package's own aircraft). ``mode``: one of the
+    case's laws (:func:`check_mode`). ``out_dir`` is locked for the run (:class:`OutDir`:
+    another run writing there is refused before any work; the figures replace the ones
+    there together, at the end); ``overwrite``: replace the bag of an earlier
     recording in ``record_dir`` (else an existing ``record_dir`` is refused);
     ``discovery``: ``off`` (the flight's own ROS domain, invisible) or ``localhost``. Extra
     keyword arguments go to :class:`~robust_traj_ros.apps.bringup.Bringup` (e.g.
@@ -151,28 +162,80 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
     check_number("hold_time", hold_time, 0.0, 3600.0)
     sim_params = dict(bringup_kw.pop("sim_params", None) or {})
     sim_params.update(_vehicle_params(vehicle, aircraft))
-    from robust_traj_ros.ros.isolation import DirectoryLock  # noqa: PLC0415 (rclpy: to fly)
-
-    lock = DirectoryLock(out_dir) if out_dir is not None else None
+    out = OutDir(out_dir) if out_dir is not None else None     # refused before any work
     try:
         with contextlib.ExitStack() as stack:
             # forked before the nodes (no ROS thread yet): imports matplotlib meanwhile
-            figures = None if out_dir is None else stack.enter_context(
-                FigureProcess(Path(out_dir)))
-            return _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std,
+            figures = None if out is None else stack.enter_context(FigureProcess(out.staging))
+            if out is not None:           # after the figure process's own hook: it is gone
+                stack.enter_context(atomic.on_discard(out.close))     # before the staging
+            return _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std,
                         seed, hold_time, plan_file, overwrite, discovery, sim_params,
                         **bringup_kw)
     finally:
-        if lock is not None:
-            lock.release()
+        if out is not None:
+            out.close()
 
 
-def _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std, seed, hold_time,
-         plan_file, overwrite, discovery, sim_params, **bringup_kw) -> dict:
+class OutDir:
+    """The ``--out-dir`` of a flight, from the lock to the figures in place.
+
+    It is locked for the run (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`;
+    :class:`~robust_traj_ros.ros.isolation.DirectoryInUseError` if another run holds it).
+    The figures are drawn into :attr:`staging` (a temporary directory inside it,
+    ``.figures.tmp-<pid>-<n>``) and moved into place together (:meth:`commit`): an
+    interrupt sees all of them replaced or none. :meth:`close` (at the end, and on an
+    interrupt: :func:`~robust_traj_ros.core.atomic.discard`) removes the staging
+    directory and the lock file, and the directory itself if this run created it and
+    left nothing in it. So a flight leaves the directory with the figures of one whole
+    flight, its own or the ones that were there, and no lock file; a killed flight
+    (SIGKILL) leaves its lock file and staging directory, which the next flight into the
+    directory takes over and removes."""
+
+    STAGING = "figures"
+
+    def __init__(self, path):
+        from robust_traj_ros.ros.isolation import DirectoryLock  # noqa: PLC0415 (rclpy: to fly)
+
+        self.path = Path(path)
+        self.lock = DirectoryLock(self.path)
+        # what killed flights left (no flight but this one writes here now)
+        for old in atomic.temp_files_in(self.path, self.STAGING):
+            shutil.rmtree(old, ignore_errors=True)
+        self.staging = atomic.temp_path(self.path / self.STAGING)
+
+    def final(self, path) -> Path:
+        """Where a file of :attr:`staging` goes (another path: itself), as messages name
+        it."""
+        path = Path(path)
+        return self.path / path.name if path.parent == self.staging else path
+
+    def commit(self, paths) -> list[Path]:
+        """Move the figures ``paths`` (in :attr:`staging`) into the directory, together;
+        return their new paths."""
+        moves = [(Path(p), self.path / Path(p).name) for p in paths]
+        atomic.replace_all(moves)
+        return [dst for _, dst in moves]
+
+    def close(self) -> None:
+        """Remove the staging directory, then the lock file, and the directory if this run
+        created it and it is empty (idempotent)."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+        self.lock.release()
+        if self.lock.created:
+            with contextlib.suppress(OSError):
+                self.path.rmdir()                # only when empty
+
+
+def _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std, seed,
+         hold_time, plan_file, overwrite, discovery, sim_params, **bringup_kw) -> dict:
     from robust_traj_ros.apps.bringup import Bringup  # noqa: PLC0415 (rclpy: only to fly)
 
-    say = stderr
+    def say(msg: str) -> None:
+        if not atomic.discarded():        # an interrupted run has said its last line
+            stderr(msg)
     case = _case_of(case, plan_file, config)
+    check_mode(case, mode)
     if plan_file is not None:
         bringup_kw["planner_params"] = dict(bringup_kw.get("planner_params") or {},
                                             plan_file=str(plan_file))
@@ -207,15 +270,15 @@ def _fly(ph, case, mode, true_cd0, config, record_dir, figures, noise_std, seed,
     ph.mark("close")
     paths = []
     if figures is not None:               # after the nodes are gone (a fallback forks here)
-        say(f"fly: figures to {figures.out_dir} ...")
+        say(f"fly: figures to {out.path} ...")
         try:
             with Ticker(say, "fly: drawing the figures"):
-                paths = figures.flight_figures(b.model, b.plan, flight_data(b))
+                paths = out.commit(figures.flight_figures(b.model, b.plan, flight_data(b)))
         except OSError as e:              # the flight's summary is not lost with them
-            where = f" {e.filename}" if e.filename else ""
+            where = f" {out.final(e.filename)}" if e.filename else ""
             summary["figures_error"] = f"cannot write{where}: {e.strerror or e}"
-            say(f"fly: figures not written: {summary['figures_error']} (the ones written "
-                "are complete)")
+            say(f"fly: figures not written: {summary['figures_error']} (the figures in "
+                f"{out.path} are unchanged)")
     summary["figures"] = [str(p) for p in paths]
     ph.mark("plots")
     summary["wall_time_phases"] = ph.phases
@@ -262,6 +325,21 @@ def _case_of(case: Optional[int], plan_file: Optional[str], config: Optional[str
     if case is not None and case != plan.case:
         raise ConfigError(f"--case {case}: the plan file {plan_file} holds case {plan.case}")
     return plan.case
+
+
+def check_mode(case: int, mode: Optional[str]) -> None:
+    """``--mode`` for ``case``: a law its plan can fly (:attr:`Case.laws
+    <robust_traj_ros.core.ocp.case.Case.laws>`): the plans of cases 0 and 1 have no gains
+    K, so ``feedback`` and ``predicted`` would fly open loop; ConfigError naming
+    ``--mode`` and the laws allowed for the case (exit status 2)."""
+    from robust_traj_ros.core.ocp.case import Case  # noqa: PLC0415 (the command's import)
+
+    allowed = Case(case).laws
+    if mode is not None and mode not in allowed:
+        raise ConfigError(f"--mode {mode}: the plan of case {case} ({CASE_NAMES[case]}) has no "
+                          f"gains K and flies open loop only; allowed for case {case}: "
+                          f"{', '.join(allowed)} (its default), the other laws with --case 2 "
+                          "or 3")
 
 
 def _truth(b) -> str:
@@ -402,7 +480,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="fly this plan of 'robust-traj solve --out' instead of solving "
                         "(checked against the problem: names, sizes, bounds, version)")
     p.add_argument("--mode", choices=LAW_CHOICES, default=None,
-                   help="controller law (default: the case's own)")
+                   help="controller law (default: the case's own); cases 0 and 1 have "
+                        "no gains and fly open_loop only, feedback and predicted need case 2 "
+                        "or 3")
     p.add_argument("--true-cd0", type=float, default=None, metavar="V",
                    help=f"true CD0 of the simulated UAV, in (0, {MAX_TRUE_CD0:g}] (default: "
                         "nominal)")
@@ -426,7 +506,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="let ROS tools on this host see the flight (its ROS domain is "
                         "printed); default: discovery off, the flight is isolated")
     p.add_argument("--out-dir", default="out/fly", metavar="DIR",
-                   help="where to write the PNG figures (default out/fly; '' for none)")
+                   help="where to write the PNG figures, locked while the flight runs; "
+                        "they replace the ones there together, at the end (default out/fly; "
+                        "'' for none)")
     p.add_argument("--noise-std", type=float, nargs="+", default=None, metavar="STD",
                    help="measurement noise std, one value for all states or one per state, "
                         f"each in [0, {MAX_NOISE_STD:g}]")
@@ -454,6 +536,8 @@ def check_arguments(args) -> None:
                           f"states) or {len(STATE_NAMES)} (one per state: "
                           f"{', '.join(STATE_NAMES)})")
     check_vehicle(args)
+    if args.case is not None:             # (with --plan alone: once the file is read)
+        check_mode(args.case, args.mode)
     if args.out_dir:
         check_output_dir("--out-dir", args.out_dir)
     if args.overwrite and args.record is None:

@@ -13,6 +13,10 @@ processes), and from then on no output is started or completed (the writing thre
 blocks until the process is gone). Creating and renaming a temporary file happen under
 one lock with that step, so no temporary file survives the interrupt and no output is
 completed after it.
+
+A set of files that belong together (the figures of one flight) is written to a
+temporary directory (:func:`temp_path`) and moved into place with :func:`replace_all`:
+the renames happen under the same lock, so an interrupt sees all of them done or none.
 """
 
 from __future__ import annotations
@@ -25,7 +29,8 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
-           "on_discard", "discarded", "temp_files_of", "temp_files_in"]
+           "on_discard", "discarded", "temp_files_of", "temp_files_in", "temp_path",
+           "replace_all"]
 
 _lock = threading.Lock()
 _discarded = False
@@ -75,6 +80,23 @@ def discarded() -> bool:
 
 def _temp_name(path: Path) -> Path:
     return path.with_name(_temp_pattern(path.name, os.getpid(), next(_counter)))
+
+
+def temp_path(path) -> Path:
+    """A new temporary name beside ``path`` (``.<name>.tmp-<pid>-<n>``, the pattern of
+    :func:`temp_files_in`), e.g. a directory to write a set of files into before
+    :func:`replace_all`. Nothing is created."""
+    return _temp_name(Path(path))
+
+
+def replace_all(moves) -> None:
+    """Rename each ``(source, target)`` of ``moves`` onto its target (``os.replace``), all of
+    them under the lock of :func:`discard`: an interrupt sees every target replaced or
+    none (after :func:`discard` this blocks until the process is gone)."""
+    moves = [(Path(a), Path(b)) for a, b in moves]
+    with _lock:
+        for src, dst in moves:
+            os.replace(src, dst)
 
 
 @contextlib.contextmanager

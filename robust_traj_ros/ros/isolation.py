@@ -14,7 +14,13 @@ received the other's clock, states and reference. Isolation here is by construct
   process can join. ``discovery="localhost"`` keeps the run observable from this host (its
   domain is printed); the domain lock then keeps other runs of this package out, and
   :func:`foreign_nodes` tells what else is there.
-* :class:`DirectoryLock` refuses an output directory that another run is writing to.
+* :class:`DirectoryLock` refuses an output directory that another run is writing to; its
+  lock file is removed when it is released, and a killed holder leaves a file that the
+  next run takes over (the kernel dropped its ``flock``).
+
+A lock belongs to the process that took it: a process forked while it is held (the
+figure process of ``robust-traj fly``, a figure worker) closes its copy of the lock's file
+descriptor at once, so a child that outlives a killed holder does not keep the lock.
 
 Nothing here imports rclpy at module level (the lock classes serve the test harness, which
 must not start ROS).
@@ -27,6 +33,8 @@ import errno
 import fcntl
 import os
 import tempfile
+import threading
+import weakref
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -63,6 +71,38 @@ def lock_dir() -> Path:
     return d
 
 
+#: the locks held by this process, whose descriptors a forked child closes (see the module
+#: docstring)
+_held: "weakref.WeakSet" = weakref.WeakSet()
+
+
+def _forget_in_child() -> None:
+    """In a forked child: close the inherited descriptors of the parent's locks (closing
+    one copy keeps the parent's ``flock``; only an explicit unlock or the last copy
+    closed would drop it)."""
+    for lock in list(_held):
+        fd, lock._fd = lock._fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+    _held.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_in_child)
+
+
+def _alive(pid: int) -> bool:
+    """Is process ``pid`` running (a process of another user included)?"""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _try_lock(path: Path) -> Optional[int]:
     """An fd holding an exclusive flock of ``path``, or None if another process holds it."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
@@ -94,6 +134,7 @@ class DomainLock:
             fd = _try_lock(d / f"domain-{domain}.lock")
             if fd is not None:
                 self.domain, self._fd, self.path = domain, fd, d / f"domain-{domain}.lock"
+                _held.add(self)
                 os.ftruncate(fd, 0)
                 os.write(fd, f"{os.getpid()}\n".encode())
                 return
@@ -106,6 +147,7 @@ class DomainLock:
 
     def release(self) -> None:
         if self._fd is not None:
+            _held.discard(self)
             with contextlib.suppress(OSError):
                 fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
@@ -118,11 +160,22 @@ class DomainLock:
         self.release()
 
 
+def _same_file(fd: int, path: Path) -> bool:
+    """Does ``path`` still name the file open as ``fd`` (not removed, not replaced)?"""
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
 class DirectoryLock:
     """An exclusive lock of an output directory (``<dir>/.robust_traj.lock``, created with
-    the directory), held until :meth:`release` or the end of the process. Raises
-    :class:`DirectoryInUseError` naming the holder's process id when another run holds it,
-    and ``ValueError`` when ``path`` is a file."""
+    the directory; :attr:`created` says whether this lock created it), held until
+    :meth:`release`, which removes the lock file, or the end of the process (a killed
+    holder leaves the file, unlocked: the next run takes it over). Raises
+    :class:`DirectoryInUseError` naming the lock file and the process that holds it when
+    another run does, and ``ValueError`` when ``path`` is a file."""
 
     NAME = ".robust_traj.lock"
 
@@ -130,16 +183,19 @@ class DirectoryLock:
         self.directory = Path(path)
         if self.directory.exists() and not self.directory.is_dir():
             raise ValueError(f"{what}: {str(self.directory)!r} exists and is not a directory")
+        self.created = not self.directory.exists()
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / self.NAME
-        fd = _try_lock(self.path)
-        if fd is None:
-            try:
-                holder = self.path.read_text().strip() or "unknown"
-            except OSError:
-                holder = "unknown"
-            raise DirectoryInUseError(f"{what}: {str(self.directory)!r} is in use by another "
-                                      f"run (process {holder}); choose another directory")
+        self._mutex = threading.Lock()          # release() from an interrupt and the run
+        for _ in range(100):     # a holder removing the file as we lock it: lock the new one
+            fd = _try_lock(self.path)
+            if fd is None:
+                raise DirectoryInUseError(self._in_use(what))
+            if _same_file(fd, self.path):
+                break
+            os.close(fd)
+        else:                                   # (cannot happen but by a storm of runs)
+            raise DirectoryInUseError(self._in_use(what))
         try:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
@@ -147,14 +203,45 @@ class DirectoryLock:
             os.close(fd)
             raise OSError(e.errno, e.strerror, str(self.path)) from e
         self._fd: Optional[int] = fd
+        _held.add(self)
+
+    def _in_use(self, what: str) -> str:
+        """Why the lock cannot be had: the lock file, and the process its holder wrote in it
+        (and whether that one still runs)."""
+        try:
+            text = self.path.read_text().strip()
+        except OSError:
+            text = ""
+        where = f"{what}: {str(self.directory)!r} is in use by another run"
+        if not text.isdigit():
+            return (f"{where} (its lock file {str(self.path)!r} is locked); choose another "
+                    "directory")
+        pid = int(text)
+        if _alive(pid):
+            return (f"{where} (process {pid} holds its lock file {str(self.path)!r}); choose "
+                    "another directory")
+        return (f"{where}: its lock file {str(self.path)!r} names process {pid}, which has "
+                "ended, and is still locked by a process that one started; the lock is free "
+                "when that process ends (or choose another directory)")
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
 
     def release(self) -> None:
-        if self._fd is not None:
+        """Remove the lock file and unlock (idempotent; thread-safe)."""
+        with self._mutex:
+            fd, self._fd = self._fd, None
+            if fd is None:
+                return
+            _held.discard(self)
             with contextlib.suppress(OSError):
-                os.ftruncate(self._fd, 0)
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
+                if _same_file(fd, self.path):   # removed while locked: see __init__
+                    self.path.unlink()
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
     def __enter__(self) -> "DirectoryLock":
         return self

@@ -41,6 +41,13 @@ class Case(IntEnum):
         """The control update flown with the plan: open loop, (8) or (13)."""
         return {0: "open_loop", 1: "open_loop", 2: "feedback", 3: "predicted"}[int(self)]
 
+    @property
+    def laws(self) -> tuple[str, ...]:
+        """The control laws a plan of this case can fly: ``open_loop`` alone without gains
+        K (cases 0, 1: feedback (8) needs K, the predicted update (13) K S); all three
+        with them (cases 2, 3)."""
+        return ("open_loop", "feedback", "predicted") if self.has_gains else ("open_loop",)
+
 
 def case_of(case) -> Case:
     """``case`` (a :class:`Case` or 0-3) as a Case; ConfigError naming ``case`` and the
