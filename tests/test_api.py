@@ -271,9 +271,20 @@ def _cases():
                                                      [0, 0, 0], 1)},
          r'path_constraints: lower: expected one number or 2 numbers.*shape \(3,\)'),
         ('path lower > upper', {'path_constraints': (lambda x, u, p: x[0], 2, 1)},
-         r'path_constraints: row 0: lower 2.0 > upper 1.0'),
+         r'^path_constraints: row 0 \(g\[0\] = s\): lower bound 2\.0 > upper bound 1\.0$'),
         ('path without a bound', {'path_constraints': (lambda x, u, p: x[0], -INF, INF)},
-         r'path_constraints: row 0 has no finite bound'),
+         r'^path_constraints: row 0 \(g\[0\] = s\): has no finite bound \(lower -inf, '
+         r'upper inf\); give a finite lower or upper bound, or both$'),
+        # a bound on the wrong side of infinity: the row and the bound named (it was "row 0
+        # has no finite bound", which named neither)
+        ('path lower inf', {'path_constraints': (lambda x, u, p: ca.vertcat(x[0], x[1] + u[0]),
+                                                 [-1, INF], INF)},
+         r'^path_constraints: row 1 \(g\[1\] = \(v\+a\)\): bounds \[inf, inf\] admit no '
+         r'finite value: the lower bound is inf \(a lower bound may be -inf, an upper '
+         r'bound inf, not the other way round\)$'),
+        ('path upper -inf', {'path_constraints': (lambda x, u, p: x[0], -INF, -INF)},
+         r'^path_constraints: row 0 \(g\[0\] = s\): bounds \[-inf, -inf\] admit no finite '
+         r'value: the upper bound is -inf'),
         ('path NaN bound', {'path_constraints': (lambda x, u, p: x[0], math.nan, 1)},
          r'path_constraints: lower: NaN'),
         ('path bound a string', {'path_constraints': (lambda x, u, p: x[0], '0', 1)},
@@ -460,9 +471,118 @@ def test_model_misuse_gives_a_clear_error():
              r'^parameters\.c\.nominal = True: expected a number$'),
             ({'constants': {'k': math.nan}}, r'^constants\.k: expected a finite number, got '
                                              r'nan$'),
-            ({'constants': {'k': '1'}}, r"^constants\.k: expected a finite number, got '1'$")):
+            ({'constants': {'k': '1'}}, r"^constants\.k: expected a finite number, got '1'$"),
+            # rate limits that do not admit holding the control (a problem file's rate:
+            # [lower, upper] is refused by the same rule)
+            ({'controls': [Control('a', rate_lower=1.0)]},
+             r'^controls\.a\.rate: rate limits \[1\.0, inf\] must admit 0: the lower limit '
+             r'1\.0 is > 0 \(a lower limit is in \[-inf, 0\], an upper limit in \[0, inf\]'),
+            ({'controls': [Control('a', rate_lower=-2.0, rate_upper=-1.0)]},
+             r'^controls\.a\.rate: rate limits \[-2\.0, -1\.0\] must admit 0: the upper '
+             r'limit -1\.0 is < 0'),
+            # names: the terms of a problem file (Expressions) use them as identifiers
+            ({'states': [State('')]}, r"^states\[0\]\.name: '' is not a valid name; a name "
+                                      r"is a Python identifier and not a keyword \(letters, "
+                                      r"digits and _, not starting with a digit: 'V', 'C_L'\)"),
+            ({'states': [State('  ')]}, r"^states\[0\]\.name: '  ' is not a valid name"),
+            ({'controls': [Control('a b')]}, r"^controls\[0\]\.name: 'a b' is not a valid"),
+            ({'controls': [Control('1a')]}, r"^controls\[0\]\.name: '1a' is not a valid"),
+            ({'parameters': [Parameter('', 0.0, -1, 1)]},
+             r"^parameters\[0\]\.name: '' is not a valid name"),
+            ({'parameters': [Parameter('lambda', 0.0, -1, 1)]},
+             r"^parameters\[0\]\.name: 'lambda' is not a valid name"),
+            ({'parameters': [Parameter(None, 0.0, -1, 1)]},
+             r"^parameters\[0\]\.name: None \(NoneType\) is not a valid name"),
+            ({'constants': {'': 1.0}}, r"^constants: '' is not a valid name; a name is a "
+                                       r"Python identifier"),
+            ({'constants': {'k-1': 1.0}}, r"^constants: 'k-1' is not a valid name"),
+            ({'constants': {3: 1.0}}, r"^constants: 3 \(int\) is not a valid name")):
         with pytest.raises(ModelError, match=message):
             Model.from_expressions('m', x, u, p, u - p * x, **{**meta, **kw})
+
+
+# ------------------------------------------------------ the start of a solve, checked
+def _nan_at_the_default_guess():
+    """(what, keyword arguments of RobustOCP, message): terms of the double integrator
+    (s(0) = v(0) = 0, a mid-range 0 at the default guess) that are NaN or inf where a solve
+    from the default initial guess starts; each stopped IPOPT at iteration 0
+    (Invalid_Number_Detected) instead of being refused."""
+    at = r' of the default initial guess, where the solve starts '
+    return [
+        ('lagrange', {'lagrange': lambda x, u, p: ca.log(x[1])},
+         rf'^lagrange\(x, u, p\) is -inf at node 0 \(t = 0 s\){at}\(v = 0\); it must be '
+         rf'finite there$'),
+        ('mayer', {'mayer': lambda x0, xf, tf: tf + 1 / x0[0]},
+         rf'^mayer\(x0, xf, tf\) is inf at the ends{at}\(initial\.s = 0, tf = 10\.05\); it '
+         rf'must be finite there$'),
+        ('path row', {'path_constraints': (lambda x, u, p: ca.vertcat(x[1], u[0] / x[0]),
+                                           -5, 5)},
+         rf'^path_constraints: row 1 \(g\[1\] = \(a/s\)\) is nan at node 0 \(t = 0 s\)'
+         rf'{at}\(s = 0, a = 0\); it must be finite there$'),
+        ('boundary condition', {'boundary_conditions': lambda x0, xf, p: ca.vertcat(
+            xf[0] - 1, ca.log(x0[1]))},
+         rf'^boundary_conditions\(x0, xf, p\): row 1 is -inf at the ends{at}'
+         rf'\(initial\.v = 0\)'),
+    ]
+
+
+START = _nan_at_the_default_guess()
+
+
+@pytest.mark.parametrize('case', [Case.NOMINAL, Case.PREDICTED])
+@pytest.mark.parametrize('what, kw, message', START, ids=[c[0] for c in START])
+def test_a_term_nan_at_the_default_guess_is_refused_before_ipopt(what, kw, message, case):
+    """solve() without a guess checks where it starts, in every case (the robust cases
+    start from a case-0 solve from the default guess), as a problem file is checked."""
+    ocp = RobustOCP(double_integrator(), OCPSettings(nodes=8, tf_upper=20), case, **kw)
+    with pytest.raises(ConfigError, match=message):
+        ocp.solve()
+
+
+def test_dynamics_nan_at_the_default_guess_are_refused_before_ipopt():
+    x, u, p = ca.SX.sym('x', 2), ca.SX.sym('u', 1), ca.SX.sym('p', 1)
+    m = Model.from_expressions(
+        'singular', x, u, p, ca.vertcat(x[1], u[0] - p[0] * x[1] + 1e-3 / x[1]),
+        states=[State('s', 'm', -20, 20, 0.0, None, 5), State('v', 'm/s', -10, 10, 0.0,
+                                                             None, 2)],
+        controls=[Control('a', 'm/s^2', -1, 1)], parameters=[Parameter('c', 0.0, -0.1, 0.1)])
+    with pytest.raises(ConfigError, match=r'^model: the dynamics dv/dt is inf at node 0 '
+                                          r'\(t = 0 s\) of the default initial guess, where '
+                                          r'the solve starts \(v = 0, a = 0, c = 0\); it must '
+                                          r'be finite there \(the states'):
+        RobustOCP(m, OCPSettings(nodes=8, tf_upper=20), Case.OPEN_LOOP).solve()
+
+
+def test_the_start_check_is_the_problem_files_and_only_of_the_default_guess(raw):
+    """One check: the file's terms given as OCPSettings.expressions to RobustOCP are
+    refused at solve() with the words the file is refused with at load. It is of the
+    default initial guess (the ``slow_climb`` start's too): a guess given to solve() is
+    the caller's, and a term singular at the default guess solves from one that avoids
+    the singularity."""
+    bad = with_ocp(raw, nodes=10, lagrange='1 / mu')
+    with pytest.raises(ConfigError) as loaded:
+        problem_from_dict(bad)
+    assert str(loaded.value).startswith("ocp.lagrange: '1 / mu' is inf at node 0 (t = 0 s)")
+    pb = problem_from_dict(with_ocp(raw, nodes=10))
+    st = pb.ocp.with_(expressions=Expressions(lagrange='1 / mu'))
+    with pytest.raises(ConfigError) as solved:
+        RobustOCP(pb.model, st, Case.NOMINAL).solve()
+    assert str(solved.value) == str(loaded.value)
+    # -log(a^2) keeps a off 0, where the default guess puts it: refused from the default
+    # guess (and from the slow_climb start), solved from a guess with a = 0.5
+    barrier = {'lagrange': lambda x, u, p: -1e-3 * ca.log(u[0] ** 2)}
+    st = OCPSettings(nodes=8, tf_upper=20)
+    ocp = RobustOCP(double_integrator(), st, Case.NOMINAL, **barrier)
+    with pytest.raises(ConfigError, match=r'^lagrange\(x, u, p\) is inf at node 0 .*\(a = 0\)'):
+        ocp.solve()
+    slow = RobustOCP(double_integrator(), st.with_(starts={0: ('slow_climb',)}),
+                     Case.NOMINAL, **barrier)
+    with pytest.raises(ConfigError, match=r'^lagrange\(x, u, p\) is inf at node 0'):
+        slow.solve()
+    guess = ocp.default_guess()              # (the method only makes it)
+    guess['u'][:] = 0.5
+    plan = ocp.solve(guess)
+    assert plan.stats.status == 'Solve_Succeeded' and np.all(plan.u > 0)
 
 
 # ----------------------------------------------------------------------- problem files
@@ -547,7 +667,17 @@ BAD_FILES = [
     ({'path_constraints': {'n': {'expr': 'C_L'}}},
      r'ocp.path_constraints.n: needs a lower or an upper bound'),
     ({'path_constraints': {'n': {'expr': 'C_L', 'lower': 2, 'upper': 1}}},
-     r'ocp.path_constraints.n: lower 2.0 > upper 1.0'),
+     r'^ocp\.path_constraints\.n: lower bound 2\.0 > upper bound 1\.0$'),
+    # a bound of infinity on the wrong side, or none at all: the row named, and the bound
+    # (it was "path_constraints: row 0 has no finite bound", without the row's name)
+    ({'path_constraints': {'n': {'expr': 'C_L', 'lower': INF}}},
+     r'^ocp\.path_constraints\.n: bounds \[inf, inf\] admit no finite value: the lower '
+     r'bound is inf \(a lower bound may be -inf, an upper bound inf'),
+    ({'path_constraints': {'n': {'expr': 'C_L', 'lower': -1, 'upper': -INF}}},
+     r'^ocp\.path_constraints\.n: lower bound -1\.0 > upper bound -inf$'),
+    ({'path_constraints': {'n': {'expr': 'C_L', 'lower': -INF}}},
+     r'^ocp\.path_constraints\.n: has no finite bound \(lower -inf, upper inf\); give a '
+     r'finite lower or upper bound, or both$'),
     ({'path_constraints': {'n': {'expr': 'CD0 * 2', 'upper': 1}}},
      r'ocp.path_constraints.n.expr: .* depends on no state or control'),
     ({'path_constraints': {'n': {'expr': 'C_L', 'upper': 'V'}}},

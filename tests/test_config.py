@@ -86,7 +86,15 @@ BAD = [
     (('states', 'gamma', 'upper'), 'thirty', r'states\.gamma\.upper: expected a number'),
     (('controls', 'mu', 'lower'), 40, r'controls\.mu: lower 40\.0 > upper 30\.0'),
     (('controls', 'C_L', 'rate'), [0.1, -0.1],
-     r'controls\.C_L\.rate\[0\]: 0\.1 is outside the allowed range \[-inf, 0\.0\]'),
+     r'^controls\.C_L\.rate: lower bound 0\.1 > upper bound -0\.1$'),
+    # the rate limits must admit holding the control: the rule of the API's Control too
+    (('controls', 'mu', 'rate'), [5, 30],
+     r'^controls\.mu\.rate: rate limits \[5\.0, 30\.0\] must admit 0: the lower limit '
+     r'5\.0 is > 0 \(a lower limit is in \[-inf, 0\], an upper limit in \[0, inf\]: the '
+     r'control can be held\)$'),
+    (('controls', 'C_L', 'rate'), [-0.1, -0.05],
+     r'^controls\.C_L\.rate: rate limits \[-0\.1, -0\.05\] must admit 0: the upper limit '
+     r'-0\.05 is < 0'),
     (('controls', 'C_L', 'rate'), 0.1, r'controls\.C_L\.rate: expected \[lower, upper\]'),
     (('controls', 'delta_T', 'colour'), 'red',
      r'controls\.delta_T: unknown key\(s\) \[\'colour\'\]'),

@@ -7,6 +7,7 @@ helpers return the validated value or raise it with a dotted ``path`` to the fie
 
 from __future__ import annotations
 
+import keyword
 import math
 import os
 from pathlib import Path
@@ -62,6 +63,50 @@ FUTURE_TOLERANCE_S = 0.25
 # ----------------------------------------------------------------- checkers
 def _is_number(v) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+def bounds_problem(lower: float, upper: float) -> str | None:
+    """Why the bounds ``lower <= value <= upper`` (numbers, -inf / inf for none) admit no
+    finite value, in words naming the bound that is wrong; None if they admit one. The one
+    rule for the bounds of a state, a control, a rate limit and a path constraint's row."""
+    if math.isnan(lower) or math.isnan(upper):
+        return f"bounds must not be NaN (got [{lower}, {upper}])"
+    if lower > upper:
+        return f"lower bound {lower} > upper bound {upper}"
+    if lower == math.inf or upper == -math.inf:
+        wrong = "the lower bound is inf" if lower == math.inf else "the upper bound is -inf"
+        return (f"bounds [{lower}, {upper}] admit no finite value: {wrong} (a lower bound may "
+                f"be -inf, an upper bound inf, not the other way round)")
+    return None
+
+
+def rate_limits_problem(lower: float, upper: float) -> str | None:
+    """Why ``lower <= du/dt <= upper`` are no rate limits of a control (they must admit
+    holding it still: lower in [-inf, 0], upper in [0, inf]), in words; None if they are."""
+    p = bounds_problem(lower, upper)
+    if p is not None:
+        return p
+    if lower > 0 or upper < 0:
+        wrong = (f"the lower limit {lower} is > 0" if lower > 0
+                 else f"the upper limit {upper} is < 0")
+        return (f"rate limits [{lower}, {upper}] must admit 0: {wrong} (a lower limit is in "
+                f"[-inf, 0], an upper limit in [0, inf]: the control can be held)")
+    return None
+
+
+#: what a name of a state, control, uncertain parameter or constant must be
+NAME_RULE = ("a name is a Python identifier and not a keyword (letters, digits and _, not "
+             "starting with a digit: 'V', 'C_L'), as the terms of a problem file use it")
+
+
+def name_problem(name) -> str | None:
+    """Why ``name`` cannot name a state, control, uncertain parameter or constant
+    (:data:`NAME_RULE`), None if it can."""
+    if not isinstance(name, str):
+        return f"{name!r} ({type(name).__name__}) is not a valid name; {NAME_RULE}"
+    if not name.isidentifier() or keyword.iskeyword(name):
+        return f"{name!r} is not a valid name; {NAME_RULE}"
+    return None
+
 
 def check_number(path: str, v, lo: float = -math.inf, hi: float = math.inf,
                  allow_inf: bool = False) -> float:

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Optional
 
-import casadi as ca
 import numpy as np
 
 from robust_traj_ros.core.checks import (
@@ -30,18 +29,19 @@ from robust_traj_ros.core.checks import (
     check_int,
     check_number,
     load_yaml_file,
+    rate_limits_problem,
 )
 from robust_traj_ros.core.model.model import Control, Model, ModelError, Parameter, State
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES, SI_UNITS, build_fixed_wing_model
 from robust_traj_ros.core.ocp.case import Case
-from robust_traj_ros.core.ocp.description import RobustProblem
+from robust_traj_ros.core.ocp.description import RobustProblem, row_bounds_problem
 from robust_traj_ros.core.ocp.expressions import (
     Expressions,
     PathConstraintText,
     constant_names,
     constant_value,
 )
-from robust_traj_ros.core.ocp.guess import default_guess, start_point
+from robust_traj_ros.core.ocp.guess import checked_default_guess
 from robust_traj_ros.core.ocp.settings import (
     MAX_WEIGHT,
     METHODS,
@@ -225,8 +225,11 @@ def _parse_controls(d: Mapping) -> list[Control]:
         rate = spec.get("rate", [-math.inf, math.inf])
         if not isinstance(rate, (list, tuple)) or len(rate) != 2:
             raise ConfigError(f"{path}.rate: expected [lower, upper] per second, got {rate!r}")
-        rlo = check_number(f"{path}.rate[0]", rate[0], -math.inf, 0.0, allow_inf=True)
-        rhi = check_number(f"{path}.rate[1]", rate[1], 0.0, math.inf, allow_inf=True)
+        rlo = check_number(f"{path}.rate[0]", rate[0], allow_inf=True)
+        rhi = check_number(f"{path}.rate[1]", rate[1], allow_inf=True)
+        problem = rate_limits_problem(rlo, rhi)      # (the model's rule, in the file's unit)
+        if problem is not None:
+            raise ConfigError(f"{path}.rate: {problem}")
         fixed = spec.get("fixed")
         if fixed is not None:
             fixed = check_number(f"{path}.fixed", fixed, lo, hi) * fac
@@ -306,8 +309,9 @@ def _parse_expressions(o: Mapping, model: Model) -> Optional[Expressions]:
             raise ConfigError(f"{path}: needs a lower or an upper bound (or both)")
         lo = constant_value(f"{path}.lower", spec.get("lower", -math.inf), consts)
         hi = constant_value(f"{path}.upper", spec.get("upper", math.inf), consts)
-        if lo > hi:
-            raise ConfigError(f"{path}: lower {lo} > upper {hi}")
+        problem = row_bounds_problem(lo, hi)       # (PathConstraints' rule)
+        if problem is not None:
+            raise ConfigError(f"{path}: {problem}")
         rows.append(PathConstraintText(str(name), expr, lo, hi))
     bcs = tuple((str(k), v) for k, v in _mapping(
         "ocp.boundary_conditions", o.get("boundary_conditions", {})).items())
@@ -462,82 +466,11 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
         check_number("flight.final_time_upper", flight.final_time_upper, floor, 1e9)
     problem = Problem(name, model, ocp, val, source, copy.deepcopy(dict(raw)), flight)
     RobustProblem(model, problem.flight_ocp, Case.PREDICTED)   # the model-dependent checks
-    _check_at_start(model, ocp)
+    # the dynamics and the terms where a solve starts (RobustOCP checks the same there)
+    checked_default_guess(RobustProblem(model, ocp, Case.NOMINAL))
     return problem
 
 
-def _check_at_start(model: Model, ocp: OCPSettings) -> None:
-    """Refuse dynamics, or a term of the ``ocp`` section, that are NaN or inf where every
-    solve starts: case 0 from the default initial guess (:func:`~.ocp.guess.default_guess`,
-    at its nodes, p = p0), where IPOPT would stop at its first evaluation
-    (``Invalid_Number_Detected``). A value counts only if it is not finite both at the
-    guess and at the guess moved into the bounds as IPOPT moves it
-    (:func:`~.ocp.guess.start_point`): a term singular on a bound that the guess sits on
-    and that IPOPT moves away from is not refused."""
-    pb = RobustProblem(model, ocp, Case.NOMINAL)
-    guess = default_guess(model, ocp)
-    if not all(np.isfinite(guess[k]).all() for k in ("x", "u")):
-        # the dynamics made the integration of the free states non-finite: check them on
-        # the guess before it
-        guess = default_guess(model, ocp, integrate=False)
-    N, p0 = ocp.nodes, model.p0
-    t = np.linspace(0.0, float(guess["tf"][0]), N + 1)
-    at_node = [model.state_names, model.control_names, model.parameter_names]
-    at_ends = [[f"initial.{n}" for n in model.state_names],
-               [f"final.{n}" for n in model.state_names]]
-
-    def nodes(g):
-        return [g["x"].T, g["u"].T, np.tile(p0, (N + 1, 1)).T]
-
-    def ends_tf(g):
-        return [g["x"][0], g["x"][-1], g["tf"]]
-
-    def ends_p(g):
-        return [g["x"][0], g["x"][-1], p0]
-
-    #: (field of each row, text of each row, function, its arguments at a point, their
-    #: names, mapped over the nodes)
-    terms = [([f"model: the dynamics d{n}/dt" for n in model.state_names], None, model.f,
-              nodes, at_node, True)]
-    ex = ocp.expressions
-    fns = ex.functions(model) if ex is not None else {}
-    if "mayer" in fns:
-        terms.append((["ocp.mayer"], [ex.mayer], fns["mayer"], ends_tf, [*at_ends, ["tf"]],
-                      False))
-    if "boundary_conditions" in fns:
-        terms.append(([f"ocp.boundary_conditions.{n}" for n, _ in ex.boundary_conditions],
-                      [text for _, text in ex.boundary_conditions],
-                      fns["boundary_conditions"], ends_p, [*at_ends, model.parameter_names],
-                      False))
-    if "lagrange" in fns:
-        terms.append((["ocp.lagrange"], [ex.lagrange], fns["lagrange"], nodes, at_node, True))
-    if "path_constraints" in fns:
-        terms.append(([f"ocp.path_constraints.{c.name}.expr" for c in ex.path_constraints],
-                      [c.expr for c in ex.path_constraints], fns["path_constraints"][0],
-                      nodes, at_node, True))
-    points = [guess, start_point(pb, guess)]
-    for fields, texts, fn, args, arg_names, mapped in terms:
-        call = fn.map(N + 1) if mapped else fn
-        values = [np.array(call(*args(g))).reshape(-1, 1 if not mapped else N + 1).T
-                  for g in points]
-        bad = np.argwhere(np.logical_and.reduce([~np.isfinite(v) for v in values]))
-        if not len(bad):
-            continue
-        k, r = bad[0]
-        # where: the values of the arguments row r depends on
-        sym = fn.sx_in()
-        row = fn.call(sym)[0][r]
-        given = [np.asarray(a)[:, k] if mapped else np.ravel(a) for a in args(guess)]
-        point = ", ".join(f"{name} = {float(v):.6g}"
-                          for s_, names_, vals in zip(sym, arg_names, given)
-                          for j, (name, v) in enumerate(zip(names_, vals))
-                          if ca.depends_on(row, s_[j]))
-        at = (f"at node {k} (t = {t[k]:.6g} s)" if mapped else "at the ends") + \
-            f" of the default initial guess, where the solve starts ({point})"
-        what = fields[r] if texts is None else f"{fields[r]}: {texts[r]!r}"
-        raise ConfigError(f"{what} is {values[0][k, r]} {at}; it must be finite there"
-                          + (" (the states' initial and final values and bounds, and the "
-                             "controls' bounds, set that point)" if texts is None else ""))
 
 
 def load_problem(path: os.PathLike | str | None = None) -> Problem:

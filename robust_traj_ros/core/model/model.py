@@ -21,7 +21,12 @@ from typing import Callable, Optional, Sequence
 import casadi as ca
 import numpy as np
 
-from robust_traj_ros.core.checks import _is_number
+from robust_traj_ros.core.checks import (
+    _is_number,
+    bounds_problem,
+    name_problem,
+    rate_limits_problem,
+)
 
 #: functions derived from a model's dynamics, by (serialized f, key), least recently used
 #: first (:meth:`Model.cached_function`)
@@ -98,13 +103,9 @@ def _check_interval(what: str, lower: float, upper: float) -> None:
     if not (_is_number(lower) and _is_number(upper)):
         raise ModelError(f"{what}: bounds must be numbers (-inf / inf for none), got "
                          f"[{lower!r}, {upper!r}]")
-    if math.isnan(lower) or math.isnan(upper):
-        raise ModelError(f"{what}: bounds must not be NaN (got [{lower}, {upper}])")
-    if lower > upper:
-        raise ModelError(f"{what}: lower bound {lower} > upper bound {upper}")
-    if lower == math.inf or upper == -math.inf:
-        raise ModelError(f"{what}: bounds [{lower}, {upper}] admit no finite value (a lower "
-                         f"bound may be -inf, an upper bound inf, not the other way round)")
+    problem = bounds_problem(lower, upper)
+    if problem is not None:
+        raise ModelError(f"{what}: {problem}")
 
 
 def _check_value(what: str, val, lower: float, upper: float) -> None:
@@ -177,6 +178,16 @@ class Model:
                 if not ca.depends_on(v, ca.vertcat(x, u, p))]
         if free:
             raise ModelError(f"xdot depends on symbols {free} that are not in x, u or p")
+        for what, meta in (("states", states), ("controls", controls),
+                           ("parameters", parameters)):
+            for i, v in enumerate(meta):
+                problem = name_problem(v.name)
+                if problem is not None:
+                    raise ModelError(f"{what}[{i}].name: {problem}")
+        for key in dict(constants or {}):
+            problem = name_problem(key)
+            if problem is not None:
+                raise ModelError(f"constants: {problem}")
         names = [v.name for v in (*states, *controls, *parameters)]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
@@ -189,6 +200,9 @@ class Model:
         for c in controls:
             _check_interval(f"controls.{c.name}", c.lower, c.upper)
             _check_interval(f"controls.{c.name}.rate", c.rate_lower, c.rate_upper)
+            problem = rate_limits_problem(c.rate_lower, c.rate_upper)
+            if problem is not None:
+                raise ModelError(f"controls.{c.name}.rate: {problem}")
             _check_scale(f"controls.{c.name}", c.scale)
             _check_value(f"controls.{c.name}.fixed", c.fixed, c.lower, c.upper)
         for q in parameters:
@@ -206,7 +220,7 @@ class Model:
             if q.lower == q.upper:
                 raise ModelError(f"parameters.{q.name}: interval [{q.lower}, {q.upper}] is empty")
         for key, val in dict(constants or {}).items():
-            if not isinstance(key, str) or not _is_number(val) or not math.isfinite(val):
+            if not _is_number(val) or not math.isfinite(val):
                 raise ModelError(f"constants.{key}: expected a finite number, got {val!r}")
         if nonfinite_constant(xdot) is not None:       # (then name the entry)
             i = next(i for i in range(xdot.numel()) if nonfinite_constant(xdot[i]) is not None)

@@ -41,7 +41,7 @@ from typing import Callable, Optional, Sequence, Union
 import casadi as ca
 import numpy as np
 
-from robust_traj_ros.core.checks import ConfigError
+from robust_traj_ros.core.checks import ConfigError, bounds_problem
 from robust_traj_ros.core.model.model import Model, nonfinite_constant
 from robust_traj_ros.core.ocp.case import Case, case_of
 from robust_traj_ros.core.ocp.settings import OCPSettings
@@ -183,6 +183,25 @@ def _row_bounds(what: str, v, n: int) -> np.ndarray:
     return a
 
 
+def row_bounds_problem(lower: float, upper: float) -> Optional[str]:
+    """Why ``lower <= g_i <= upper`` is no row of the path constraints (5), in words naming
+    the bound that is wrong; None if it is one. A row's bounds admit a finite value
+    (:func:`~robust_traj_ros.core.checks.bounds_problem`) and one of them is finite (a row
+    without a bound constrains nothing). Problem files (``ocp.path_constraints.<name>``)
+    and :class:`PathConstraints` share this rule."""
+    problem = bounds_problem(lower, upper)
+    if problem is not None:
+        return problem
+    if np.isinf(lower) and np.isinf(upper):
+        return (f"has no finite bound (lower {lower}, upper {upper}); give a finite lower or "
+                f"upper bound, or both")
+    return None
+
+
+def _short(text: str, n: int = 60) -> str:
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
 @dataclass(frozen=True)
 class CheckedPath:
     """Path constraints after their checks: g as a CasADi function (x, u, p) -> g."""
@@ -193,6 +212,9 @@ class CheckedPath:
     #: rows of g that depend on u or p: imposed at the worst-case p on the updated controls
     #: too (a row in x alone is the same there)
     worst_rows: np.ndarray
+    #: what an error calls each row: ``ocp.path_constraints.<name>`` for a row of a
+    #: problem file, ``path_constraints: row i (g[i] = <its expression>)`` otherwise
+    labels: tuple = ()
 
     @property
     def n(self) -> int:
@@ -216,6 +238,11 @@ class RobustProblem:
         self.settings = settings
         self.case = case_of(case)
         given = settings.expressions.functions(model) if settings.expressions else {}
+        #: the terms taken from ``settings.expressions`` (a problem file's text): their
+        #: errors name the file's field and text
+        self.from_text = frozenset(k for k, v in (
+            ("mayer", mayer), ("lagrange", lagrange), ("path_constraints", path_constraints),
+            ("boundary_conditions", boundary_conditions)) if v is None and k in given)
         mayer = mayer if mayer is not None else given.get("mayer")
         self.mayer = mayer or minimum_time
         if mayer is not None:
@@ -273,19 +300,30 @@ class RobustProblem:
         n = e.shape[0]
         lo = _row_bounds("path_constraints: lower", lower, n)
         hi = _row_bounds("path_constraints: upper", upper, n)
+        labels = self._path_labels(e, x, u, p)
         for i in range(n):
-            if lo[i] > hi[i]:
-                raise ConfigError(f"path_constraints: row {i}: lower {lo[i]} > upper {hi[i]}")
-            if np.isinf(lo[i]) and np.isinf(hi[i]):
-                raise ConfigError(f"path_constraints: row {i} has no finite bound "
-                                  f"(lower {lo[i]}, upper {hi[i]})")
+            problem = row_bounds_problem(lo[i], hi[i])
+            if problem is not None:
+                raise ConfigError(f"{labels[i]}: {problem}")
             if not ca.depends_on(e[i], ca.vertcat(x, u)):
                 raise ConfigError(f"{sig}: row {i} depends on neither x nor u (a path "
                                   f"constraint bounds the trajectory x(t), u(t))")
         up = ca.vertcat(u, p)
         worst_rows = np.array([i for i in range(n) if ca.depends_on(e[i], up)], dtype=int)
         fn = ca.Function("g", [x, u, p], [e], ["x", "u", "p"], ["g"])
-        return CheckedPath(fn, lo, hi, worst_rows)
+        return CheckedPath(fn, lo, hi, worst_rows, tuple(labels))
+
+    def _path_labels(self, e: ca.SX, x, u, p) -> list[str]:
+        """What an error calls each row of g (:attr:`CheckedPath.labels`)."""
+        ex = self.settings.expressions
+        if "path_constraints" in self.from_text and len(ex.path_constraints) == e.shape[0]:
+            return [f"ocp.path_constraints.{c.name}" for c in ex.path_constraints]
+        m = self.model
+        names = ca.vertcat(*[ca.SX.sym(n) for n in (*m.state_names, *m.control_names,
+                                                     *m.parameter_names)])
+        named = ca.substitute(e, ca.vertcat(x, u, p), names)
+        return [f"path_constraints: row {i} (g[{i}] = {_short(str(named[i]))})"
+                for i in range(e.shape[0])]
 
     def _check_boundary(self, bc) -> ca.Function:
         m = self.model
@@ -303,12 +341,47 @@ class RobustProblem:
 
     def terms(self) -> dict:
         """The problem's functions as keyword arguments of this class (the same problem
-        for another case or model)."""
+        for another case or model, with settings of the same ``expressions``): those
+        given to it; a term of ``settings.expressions`` is None, so that the other
+        problem takes it from there too (and its errors name the file's field)."""
         out = {"mayer": self.mayer, "lagrange": self.lagrange,
                "boundary_conditions": self.boundary}
         if self.path is not None:
             out["path_constraints"] = PathConstraints(self.path.fn, self.path.lower,
                                                       self.path.upper)
+        for k in self.from_text:
+            out[k] = None
+        return out
+
+    def start_terms(self) -> list[tuple]:
+        """The functions that the start check (:func:`~.guess.checked_default_guess`)
+        evaluates, as (labels of their rows, function, where: ``"nodes"`` for f(x, u, p) at
+        every node, ``"ends_tf"`` for J(x(t0), x(tf), tf), ``"ends_p"`` for psi(x(t0),
+        x(tf), p)): the dynamics, then the problem's terms, each label naming the field (and
+        text) of a problem file or the function of this class."""
+        m, ex = self.model, self.settings.expressions
+        text = self.from_text
+        out = [([f"model: the dynamics d{n}/dt" for n in m.state_names], m.f, "nodes")]
+        if self.mayer is not minimum_time:
+            x0, xf, tf = ca.SX.sym("x0", m.nx), ca.SX.sym("xf", m.nx), ca.SX.sym("tf")
+            fn = ca.Function("mayer", [x0, xf, tf], [self.mayer_term(x0, xf, tf)])
+            out.append(([f"ocp.mayer: {ex.mayer!r}" if "mayer" in text
+                         else "mayer(x0, xf, tf)"], fn, "ends_tf"))
+        if self.boundary is not None:
+            n = self.boundary.size1_out(0)
+            labels = ([f"ocp.boundary_conditions.{name}: {t!r}"
+                       for name, t in ex.boundary_conditions]
+                      if "boundary_conditions" in text else
+                      [f"boundary_conditions(x0, xf, p): row {i}" for i in range(n)])
+            out.append((labels, self.boundary, "ends_p"))
+        if self.lagrange is not None:
+            out.append(([f"ocp.lagrange: {ex.lagrange!r}" if "lagrange" in text
+                         else "lagrange(x, u, p)"], self.lagrange, "nodes"))
+        if self.path is not None:
+            labels = ([f"ocp.path_constraints.{c.name}.expr: {c.expr!r}"
+                       for c in ex.path_constraints] if "path_constraints" in text
+                      else list(self.path.labels))
+            out.append((labels, self.path.fn, "nodes"))
         return out
 
     def half_widths(self) -> np.ndarray:

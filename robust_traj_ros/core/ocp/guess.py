@@ -10,8 +10,10 @@ from __future__ import annotations
 
 from typing import Optional
 
+import casadi as ca
 import numpy as np
 
+from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.description import RobustProblem
 from robust_traj_ros.core.ocp.plan import Plan
@@ -87,6 +89,73 @@ def start_point(problem: RobustProblem, guess: dict) -> dict[str, np.ndarray]:
             v = np.where(free & np.isfinite(hi), np.minimum(v, hi - pu), v)
         out[key] = v * scale
     return out
+
+
+def checked_default_guess(problem: RobustProblem,
+                          settings: Optional[OCPSettings] = None) -> dict[str, np.ndarray]:
+    """:func:`default_guess` of ``problem``'s model and ``settings`` (default: the
+    problem's), after refusing dynamics, or a term of the problem (Mayer, Lagrange, path
+    constraints, boundary conditions), that are NaN or inf there: IPOPT would stop at its
+    first evaluation (``Invalid_Number_Detected``). Only evaluates: the guess returned is
+    :func:`default_guess`'s, and nothing of the problem changes.
+
+    The terms are evaluated at the guess's nodes with p = p0 (Mayer term and boundary
+    conditions at its ends). A value counts only if it is not finite both at the guess and
+    at the guess moved into the bounds as IPOPT moves it (:func:`start_point`): a term
+    singular on a bound that the guess sits on and that IPOPT moves away from passes.
+    The :class:`~robust_traj_ros.core.checks.ConfigError` names the term (a problem
+    file's field and text, or the function given to :class:`~.robust_ocp.RobustOCP`),
+    the node, its time and the values of the arguments the term depends on there. A
+    guess given to a solve is not checked here."""
+    st = problem.settings if settings is None else settings
+    model, N = problem.model, st.nodes
+    guess = default_guess(model, st)
+    point = guess
+    if not all(np.isfinite(guess[k]).all() for k in ("x", "u")):
+        # the dynamics made the integration of the free states non-finite: check them on
+        # the guess before it
+        point = default_guess(model, st, integrate=False)
+    p0 = model.p0
+    t = np.linspace(0.0, float(point["tf"][0]), N + 1)
+    names = {"nodes": [model.state_names, model.control_names, model.parameter_names],
+             "ends_tf": [[f"initial.{n}" for n in model.state_names],
+                         [f"final.{n}" for n in model.state_names], ["tf"]],
+             "ends_p": [[f"initial.{n}" for n in model.state_names],
+                        [f"final.{n}" for n in model.state_names], model.parameter_names]}
+
+    def args(where: str, g: dict) -> list:
+        if where == "nodes":
+            return [g["x"].T, g["u"].T, np.tile(p0, (N + 1, 1)).T]
+        return [g["x"][0], g["x"][-1], g["tf"] if where == "ends_tf" else p0]
+
+    points = [point, start_point(problem, point)]
+    for labels, fn, where in problem.start_terms():
+        mapped = where == "nodes"
+        call = fn.map(N + 1) if mapped else fn
+        values = [np.array(call(*args(where, g))).reshape(-1, N + 1 if mapped else 1).T
+                  for g in points]
+        bad = np.argwhere(np.logical_and.reduce([~np.isfinite(v) for v in values]))
+        if not len(bad):
+            continue
+        k, r = bad[0]
+        # where: the values of the arguments row r depends on
+        given = [np.asarray(a)[:, k] if mapped else np.ravel(a) for a in args(where, point)]
+        try:
+            sym = fn.sx_in()
+            row = fn.call(sym)[0][r]
+            uses = [[bool(ca.depends_on(row, s_[j])) for j in range(s_.numel())] for s_ in sym]
+        except RuntimeError:              # (an MX model: every argument)
+            uses = [[True] * len(v) for v in given]
+        at = ", ".join(f"{name} = {float(v):.6g}"
+                       for used, names_, vals in zip(uses, names[where], given)
+                       for name, v, u in zip(names_, vals, used) if u)
+        when = f"at node {k} (t = {t[k]:.6g} s)" if mapped else "at the ends"
+        hint = (" (the states' initial and final values and bounds, and the controls' bounds, "
+                "set that point)" if fn is model.f else "")
+        raise ConfigError(f"{labels[r]} is {values[0][k, r]} {when} of the default initial "
+                          f"guess, where the solve starts ({at}); it must be finite there"
+                          f"{hint}")
+    return guess
 
 
 def guess_from_plan(problem: RobustProblem, transcription: Transcription,

@@ -40,6 +40,7 @@ from robust_traj_ros.core.ocp.description import (
     RobustProblem,
 )
 from robust_traj_ros.core.ocp.guess import (
+    checked_default_guess,
     complete_guess,
     default_guess,
     discrete_sensitivity,
@@ -189,6 +190,13 @@ class RobustOCP:
     (or taken from the structure cache); the first use waits for them and raises an error
     of the build. :meth:`solve` without a guess solves its case-0 start meanwhile, and
     :func:`pipelined` builds the next OCP while the caller solves the current one.
+
+    A solve from the default initial guess (:meth:`solve` without a guess, in any case:
+    the robust cases start from a case-0 solve from it; the ``slow_climb`` start) first
+    evaluates the dynamics and the terms there (:func:`.guess.checked_default_guess`, the
+    check a problem file gets when it is loaded) and raises ConfigError, naming the term,
+    the node and the values, where IPOPT would stop at iteration 0
+    (``Invalid_Number_Detected``). A guess or plan given to :meth:`solve` is not checked.
 
     ``zero_order=True`` (cases 2 and 3, trapezoidal) builds the zero-order NLP instead, S
     and K as parameters, for :meth:`solve_zero_order` (the fast re-plan,
@@ -351,7 +359,8 @@ class RobustOCP:
 
     # ----------------------------------------------------------- initial guess
     def default_guess(self) -> dict[str, np.ndarray]:
-        """A guess from the boundary conditions alone (:func:`.guess.default_guess`)."""
+        """A guess from the boundary conditions alone (:func:`.guess.default_guess`; not
+        checked: a solve without a guess checks it, :func:`.guess.checked_default_guess`)."""
         return default_guess(self.model, self.settings)
 
     def guess_from_plan(self, plan: Plan) -> dict[str, np.ndarray]:
@@ -415,8 +424,8 @@ class RobustOCP:
         without the trim end."""
         st, trim = self.settings, self.problem.has_terminal_trim
         if self.case == Case.NOMINAL:
-            if not trim:
-                return self.default_guess()
+            if not trim:       # (every default start begins here: checked, as a file is)
+                return checked_default_guess(self.problem)
             first = st.with_(terminal_trim=False)
         else:
             first = st if trim or not st.terminal_trim else st.with_(terminal_trim=False)
@@ -518,7 +527,8 @@ class RobustOCP:
             return self._solve_guess(guess)
         if name == "slow_climb":
             st = self.settings
-            return self._solve_guess(default_guess(self.model, st.with_(tf_guess=st.tf_upper)))
+            return self._solve_guess(checked_default_guess(self.problem,
+                                                           st.with_(tf_guess=st.tf_upper)))
         if name == "continuation":
             if not self.case.has_sensitivity:
                 raise SolveError(f"case {int(self.case)}: no sensitivity weight to continue "
