@@ -1,5 +1,6 @@
 """What the ``robust-traj`` subcommands share: the problem options of solve, compare and
-stress, the checks of options and output paths, the exit codes of the errors every
+stress, the checks of options and output paths, the output directory of a run
+(:class:`OutDir`: locked, its files replaced as a set), the exit codes of the errors every
 command can raise, the supervision of a command (signals, stdout), progress lines on stderr
 (:class:`Ticker`: no silent stretch over 2 s), and the stand-alone entry
 (``python -m robust_traj_ros.apps.<module>``) of an app module.
@@ -31,6 +32,7 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -220,6 +222,48 @@ def check_output_dir(option: str, path) -> Path:
                           f"directory")
     _writable_dir(option, anc, f"{str(p)!r} cannot be created: its ancestor")
     return p
+
+
+class OutDir(atomic.FileSet):
+    """The ``--out-dir`` of a run (``fly``, ``compare``), from the lock to its files in place.
+
+    It is locked for the run (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`,
+    ``<dir>/.robust_traj.lock``, the directory created if missing;
+    :class:`~robust_traj_ros.ros.isolation.DirectoryInUseError`, naming the lock file and
+    its holder, if another run holds it: take it before any work). The run writes its
+    files into :attr:`staging` (a temporary directory inside it, ``.figures.tmp-<pid>-<n>``)
+    and moves them into place together (:meth:`commit`): an interrupt sees all of them
+    replaced or none (:class:`~robust_traj_ros.core.atomic.FileSet`). :meth:`close` (at the
+    end, and on an interrupt: entered as a context manager, it is a hook of
+    :func:`~robust_traj_ros.core.atomic.discard`, which runs the hooks of the steps inside
+    it first) removes the staging directory and the lock file, and the directory itself if
+    this run created it and left nothing in it. So a run leaves the directory with the
+    files of one whole run, its own or the ones that were there, and no lock file; a run
+    killed by SIGKILL leaves its lock file (unlocked) and staging directory, which the next
+    run into the directory takes over and removes.
+
+    >>> with OutDir(path) as out:
+    ...     paths = out.commit(draw_figures(out.staging))
+    """
+
+    def __init__(self, path, what: str = "--out-dir"):
+        from robust_traj_ros.ros.isolation import DirectoryLock  # noqa: PLC0415 (its commands)
+
+        self.lock = DirectoryLock(path, what)
+        super().__init__(path)          # (after the lock: no other run writes there now)
+        self.created = self.lock.created
+
+    @property
+    def path(self) -> Path:
+        """The directory."""
+        return self.directory
+
+    def close(self) -> None:
+        """Remove the staging directory, then the lock file, and the directory if this run
+        created it and it is empty (idempotent)."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+        self.lock.release()
+        super().close()
 
 
 # ------------------------------------------------------------------- output

@@ -48,7 +48,8 @@ domain of its own with discovery off (:mod:`robust_traj_ros.apps.bringup`), and 
 With ``--json`` stdout carries exactly one JSON object (everything else, including
 output of C libraries, is sent to stderr while the flight runs). Every option and output
 path is checked before the flight (exit status 2). The figures are drawn into a temporary
-directory inside ``--out-dir`` and moved into place together at the end (:class:`OutDir`).
+directory inside ``--out-dir`` and moved into place together at the end
+(:class:`~robust_traj_ros.apps.common.OutDir`).
 An interrupted flight (SIGINT 130, SIGTERM 143) removes the recording it had started, its
 temporary figures and the lock file, and an ``--out-dir`` it created: the directory keeps
 the figures it had, of one whole earlier flight, or none. A flight killed by SIGKILL
@@ -73,6 +74,7 @@ import numpy as np
 from robust_traj_ros.apps.common import (
     EXIT_OUTPUT,
     MAX_SEED,
+    OutDir,
     Ticker,
     check_output_dir,
     check_positive,
@@ -150,7 +152,8 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
     --out`` flown without solving (the planner's ``plan_file``). ``vehicle``/``aircraft``:
     the simulator node's parameters of the same names (``aircraft`` only with
     ``vehicle="jsbsim"``; default the package's own aircraft). ``mode``: one of the
-    case's laws (:func:`check_mode`). ``out_dir`` is locked for the run (:class:`OutDir`:
+    case's laws (:func:`check_mode`). ``out_dir`` is locked for the run
+    (:class:`~robust_traj_ros.apps.common.OutDir`:
     another run writing there is refused before any work; the figures replace the ones
     there together, at the end); ``overwrite``: replace the bag of an earlier
     recording in ``record_dir`` (else an existing ``record_dir`` is refused);
@@ -163,68 +166,14 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
     sim_params = dict(bringup_kw.pop("sim_params", None) or {})
     sim_params.update(_vehicle_params(vehicle, aircraft))
     out = OutDir(out_dir) if out_dir is not None else None     # refused before any work
-    try:
-        with contextlib.ExitStack() as stack:
-            # forked before the nodes (no ROS thread yet): imports matplotlib meanwhile
-            figures = None if out is None else stack.enter_context(FigureProcess(out.staging))
-            if out is not None:           # after the figure process's own hook: it is gone
-                stack.enter_context(atomic.on_discard(out.close))     # before the staging
-            return _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std,
-                        seed, hold_time, plan_file, overwrite, discovery, sim_params,
-                        **bringup_kw)
-    finally:
-        if out is not None:
-            out.close()
-
-
-class OutDir:
-    """The ``--out-dir`` of a flight, from the lock to the figures in place.
-
-    It is locked for the run (:class:`~robust_traj_ros.ros.isolation.DirectoryLock`;
-    :class:`~robust_traj_ros.ros.isolation.DirectoryInUseError` if another run holds it).
-    The figures are drawn into :attr:`staging` (a temporary directory inside it,
-    ``.figures.tmp-<pid>-<n>``) and moved into place together (:meth:`commit`): an
-    interrupt sees all of them replaced or none. :meth:`close` (at the end, and on an
-    interrupt: :func:`~robust_traj_ros.core.atomic.discard`) removes the staging
-    directory and the lock file, and the directory itself if this run created it and
-    left nothing in it. So a flight leaves the directory with the figures of one whole
-    flight, its own or the ones that were there, and no lock file; a killed flight
-    (SIGKILL) leaves its lock file and staging directory, which the next flight into the
-    directory takes over and removes."""
-
-    STAGING = "figures"
-
-    def __init__(self, path):
-        from robust_traj_ros.ros.isolation import DirectoryLock  # noqa: PLC0415 (rclpy: to fly)
-
-        self.path = Path(path)
-        self.lock = DirectoryLock(self.path)
-        # what killed flights left (no flight but this one writes here now)
-        for old in atomic.temp_files_in(self.path, self.STAGING):
-            shutil.rmtree(old, ignore_errors=True)
-        self.staging = atomic.temp_path(self.path / self.STAGING)
-
-    def final(self, path) -> Path:
-        """Where a file of :attr:`staging` goes (another path: itself), as messages name
-        it."""
-        path = Path(path)
-        return self.path / path.name if path.parent == self.staging else path
-
-    def commit(self, paths) -> list[Path]:
-        """Move the figures ``paths`` (in :attr:`staging`) into the directory, together;
-        return their new paths."""
-        moves = [(Path(p), self.path / Path(p).name) for p in paths]
-        atomic.replace_all(moves)
-        return [dst for _, dst in moves]
-
-    def close(self) -> None:
-        """Remove the staging directory, then the lock file, and the directory if this run
-        created it and it is empty (idempotent)."""
-        shutil.rmtree(self.staging, ignore_errors=True)
-        self.lock.release()
-        if self.lock.created:
-            with contextlib.suppress(OSError):
-                self.path.rmdir()                # only when empty
+    with contextlib.ExitStack() as stack:
+        if out is not None:               # closed at the end and on an interrupt, after the
+            stack.enter_context(out)      # figure process (entered inside it) is gone
+        # forked before the nodes (no ROS thread yet): imports matplotlib meanwhile
+        figures = None if out is None else stack.enter_context(FigureProcess(out.staging))
+        return _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std,
+                    seed, hold_time, plan_file, overwrite, discovery, sim_params,
+                    **bringup_kw)
 
 
 def _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std, seed,

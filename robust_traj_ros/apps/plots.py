@@ -35,7 +35,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from robust_traj_ros.apps import forked
-from robust_traj_ros.core.atomic import on_discard, save_figure, temp_files_of
+from robust_traj_ros.core.atomic import make_dirs, on_discard, save_figure, temp_files_of
 from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.guess import discrete_sensitivity
 from robust_traj_ros.core.ocp.plan import Plan
@@ -492,7 +492,7 @@ def flight_figures(model: Model, plan: Plan, d: FlightData, out_dir: Path,
                    workers: Optional[int] = None) -> list[Path]:
     """The fly figures of the module docstring, in ``out_dir``; returns their paths.
     ``workers``: processes drawing at once (:func:`render`)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(out_dir)                  # (not after an interrupt: core.atomic)
 
     def job(draw, name: str, panels: float) -> FigureJob:
         path = out_dir / name

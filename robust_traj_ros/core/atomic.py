@@ -14,9 +14,15 @@ blocks until the process is gone). Creating and renaming a temporary file happen
 one lock with that step, so no temporary file survives the interrupt and no output is
 completed after it.
 
-A set of files that belong together (the figures of one flight) is written to a
-temporary directory (:func:`temp_path`) and moved into place with :func:`replace_all`:
-the renames happen under the same lock, so an interrupt sees all of them done or none.
+A set of files that belong together (the figures of one run) is written to a
+temporary directory (:func:`temp_path`, created with :func:`make_dirs`) and moved into
+place with :func:`replace_all`: the renames happen under the same lock, so an interrupt
+sees all of them done or none. :class:`FileSet` does both for a directory (the campaign's
+figures; :class:`robust_traj_ros.apps.common.OutDir` adds the lock of an ``--out-dir``).
+
+The hooks run in the reverse order of their registration, as nested blocks unwind: the
+hook of an inner step (stop the processes drawing into a directory) runs before that of
+the step around it (remove that directory).
 """
 
 from __future__ import annotations
@@ -24,13 +30,14 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import shutil
 import threading
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Optional
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
            "on_discard", "discarded", "temp_files_of", "temp_files_in", "temp_path",
-           "replace_all"]
+           "replace_all", "make_dirs", "FileSet"]
 
 _lock = threading.Lock()
 _discarded = False
@@ -97,6 +104,69 @@ def replace_all(moves) -> None:
     with _lock:
         for src, dst in moves:
             os.replace(src, dst)
+
+
+def make_dirs(path) -> Path:
+    """Create the directory ``path`` and its parents (if missing) under the lock of
+    :func:`discard`: after an interrupt no directory is created either (this blocks until
+    the process is gone), so a clean-up hook that removed it does not see it come back."""
+    path = Path(path)
+    with _lock:
+        path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+class FileSet:
+    """A set of files that replace the ones of ``directory`` together: they are written
+    into :attr:`staging` (``<directory>/.<name>.tmp-<pid>-<n>``, created by the writer, e.g.
+    with :func:`make_dirs`) and moved into ``directory`` by :meth:`commit`
+    (:func:`replace_all`: an interrupt sees all of them replaced or none). :meth:`close`
+    (at the end; entered as a context manager, also on an interrupt: an :func:`on_discard`
+    hook) removes the staging directory, and ``directory`` if it did not exist before and
+    is left empty. The staging directories that killed runs left in ``directory`` are
+    removed at the start: the caller holds the directory (no other run writes there)."""
+
+    def __init__(self, directory, name: str = "figures"):
+        self.directory = Path(directory)
+        self.created = not self.directory.exists()
+        for old in temp_files_in(self.directory, name):
+            shutil.rmtree(old, ignore_errors=True)
+        self.staging = temp_path(self.directory / name)
+        self._hook: Optional[contextlib.AbstractContextManager] = None
+
+    def final(self, path) -> Path:
+        """Where a file of :attr:`staging` goes (another path: itself), as messages name
+        it."""
+        path = Path(path)
+        return self.directory / path.name if path.parent == self.staging else path
+
+    def commit(self, paths) -> list[Path]:
+        """Move the files ``paths`` (in :attr:`staging`) into the directory, together;
+        return their new paths."""
+        moves = [(Path(p), self.directory / Path(p).name) for p in paths]
+        replace_all(moves)
+        return [dst for _, dst in moves]
+
+    def close(self) -> None:
+        """Remove the staging directory, and the directory if this set created it and it
+        is empty (idempotent)."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+        if self.created:
+            with contextlib.suppress(OSError):
+                self.directory.rmdir()           # only when empty
+
+    def __enter__(self):
+        self._hook = on_discard(self.close)
+        self._hook.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        hook, self._hook = self._hook, None
+        try:
+            if hook is not None:
+                hook.__exit__(None, None, None)
+        finally:
+            self.close()
 
 
 @contextlib.contextmanager
@@ -187,7 +257,8 @@ def emit(stream, text: str) -> None:
 
 @contextlib.contextmanager
 def on_discard(hook: Callable[[], None]) -> Iterator[None]:
-    """Run ``hook()`` if :func:`discard` is called while the block runs."""
+    """Run ``hook()`` if :func:`discard` is called while the block runs (the hooks of
+    blocks entered later run first)."""
     key = next(_counter)
     with _lock:
         _hooks[key] = hook
@@ -201,9 +272,10 @@ def on_discard(hook: Callable[[], None]) -> Iterator[None]:
 
 def discard(timeout: float = 0.5) -> None:
     """The process is about to end on an interrupt: remove every temporary file of an
-    unfinished :func:`atomic_open`, run the :func:`on_discard` hooks, and keep the lock so
-    that no output is started, completed or emitted any more. Waits at most ``timeout`` s
-    for a rename or an :func:`emit` under way; returns (the caller exits)."""
+    unfinished :func:`atomic_open`, run the :func:`on_discard` hooks (the last registered
+    first), and keep the lock so that no output is started, completed or emitted any more.
+    Waits at most ``timeout`` s for a rename or an :func:`emit` under way; returns (the
+    caller exits)."""
     global _discarded
     _lock.acquire(timeout=timeout)      # held until the process ends
     _discarded = True
@@ -213,7 +285,7 @@ def discard(timeout: float = 0.5) -> None:
         except OSError:
             pass
     _temps.clear()
-    for hook in list(_hooks.values()):
+    for hook in reversed(list(_hooks.values())):
         try:
             hook()
         except Exception:  # noqa: BLE001 - a failing hook must not keep the process alive

@@ -199,8 +199,13 @@ class DirectoryLock:
         try:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
-        except OSError as e:                    # a full disk: name the file
+        except OSError as e:                    # a full disk: name the file, leave none
+            with contextlib.suppress(OSError):
+                self.path.unlink()
             os.close(fd)
+            if self.created:
+                with contextlib.suppress(OSError):
+                    self.directory.rmdir()
             raise OSError(e.errno, e.strerror, str(self.path)) from e
         self._fd: Optional[int] = fd
         _held.add(self)
