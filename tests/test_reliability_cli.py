@@ -10,15 +10,20 @@
   an unknown per-case option, a value out of IPOPT's range, a wrong type -> exit status 2
   naming ``solver.<key>``; with ``print_level: 5`` IPOPT's output goes to stderr and
   ``--json``'s stdout stays one JSON object.
+* ``compare --out-dir`` is locked while a run writes it (a second run into it is refused,
+  exit status 2, naming the lock file), and a figure that cannot be written (a full disk:
+  exit status 6) leaves it as it was.
 * Exit codes, one test per documented code not tested elsewhere: ``fly`` 3 (no plan) and 4
   (simulation failure), ``sitl`` 0 and 1 (a link that cannot be opened), ``campaign`` 4
   (failed batches) and 5 (scheduler unreachable). (0, 2 and 3 of solve and compare:
   tests/test_cli.py; 130 and 143: tests/test_reliability_interrupts.py.)
 """
 
+import contextlib
 import ctypes.util
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -259,6 +264,100 @@ def test_sitl_exits_0_at_the_end_of_its_duration_and_1_without_a_link(tmp_path):
                 timeout=120)
     assert r.returncode == 1, r.stderr[-2000:]
     assert 'cannot open MAVLink connection' in r.stderr and 'Traceback' not in r.stderr
+
+
+COMPARE_FIGURES = sorted(['deviation.png', 'case0_states_controls.png',
+                          'case1_states_controls.png', 'case2_states_controls.png',
+                          'case2_gains.png', 'case3_states_controls.png', 'case3_gains.png',
+                          'sensitivities.png'])
+
+
+def test_two_compares_into_one_out_dir_the_second_is_refused_naming_the_lock(tmp_path):
+    """Two ``compare`` runs into one --out-dir wrote their figures into it at once, each
+    one's mixed with the other's. The --out-dir is now locked from before the solves: the
+    second run is refused (exit status 2, naming the lock file and its holder) before it
+    solves anything, the first ends normally with its figures and leaves no lock file or
+    temporary directory."""
+    from robust_traj_ros.ros.isolation import DirectoryLock
+    out = tmp_path / 'cmp'
+    args = [sys.executable, '-m', 'robust_traj_ros.apps.cli', 'compare', '--nodes', '20',
+            '--out-dir', str(out)]
+    first = subprocess.Popen([*args, '--json'], cwd=str(REPO), env=ENV, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             start_new_session=True)
+    lines, rest = [], ''
+    try:
+        for line in first.stderr:                   # (the solves start after the lock)
+            lines.append(line)
+            if line.startswith('case 0:'):
+                break
+        else:
+            pytest.fail('the first compare ended before its solves\n' + ''.join(lines))
+        second = subprocess.run(args, capture_output=True, text=True, timeout=300,
+                                cwd=str(REPO), env=ENV)
+        stdout, rest = first.communicate(timeout=600)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(first.pid, signal.SIGKILL)
+    lock = out / DirectoryLock.NAME
+    assert second.returncode == 2, second.stderr[-3000:]
+    assert (f"robust-traj compare: --out-dir: {str(out)!r} is in use by another run (process "
+            f"{first.pid} holds its lock file {str(lock)!r}); choose another directory"
+            in second.stderr), second.stderr[-3000:]
+    assert 'case 0:' not in second.stderr and 'Traceback' not in second.stderr
+    assert second.stdout == ''
+    assert first.returncode == 0, (''.join(lines) + rest)[-3000:]
+    summary = json.loads(stdout)
+    assert sorted(Path(p).name for p in summary['figures']) == COMPARE_FIGURES
+    assert all(Path(p).parent == out for p in summary['figures'])
+    assert sorted(p.name for p in out.iterdir()) == COMPARE_FIGURES     # no lock, no temp
+
+
+#: ``robust-traj ARGS`` on a disk that fills up when case2_gains.png is written (in every
+#: process that draws: the figure workers are forked copies)
+COMPARE_DISK_FULL = r'''
+import errno, sys
+from pathlib import Path
+from robust_traj_ros.core import atomic
+real = atomic.atomic_open
+def full(path, *args, **kwargs):
+    if Path(path).name == "case2_gains.png":
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    return real(path, *args, **kwargs)
+atomic.atomic_open = full
+from robust_traj_ros.apps.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+@pytest.mark.parametrize('where', ['new', 'earlier'])
+def test_a_compare_whose_figure_cannot_be_written_leaves_its_out_dir_as_it_was(tmp_path,
+                                                                              where):
+    """A figure that cannot be written (a full disk) left the figures drawn before it in
+    the --out-dir, beside an earlier compare's. Now none of the new figures is moved in:
+    exit status 6, the table printed with a line naming the figure and the system's
+    reason and saying the figures there are unchanged; the directory holds exactly what it
+    held (a new one is removed), no lock file, no temporary directory."""
+    out = tmp_path / 'cmp'
+    if where == 'earlier':
+        out.mkdir()
+        for name in COMPARE_FIGURES:
+            (out / name).write_bytes(b'an earlier figure')
+    before = sorted(p.name for p in out.iterdir()) if out.exists() else None
+    r = subprocess.run([sys.executable, '-c', COMPARE_DISK_FULL, 'compare', '--nodes', '20',
+                        '--out-dir', str(out)], capture_output=True, text=True, timeout=600,
+                       cwd=str(REPO), env=ENV)
+    assert r.returncode == 6, r.stderr[-3000:]
+    assert 'Traceback' not in r.stderr, r.stderr[-3000:]
+    assert (f'figures not written: cannot write {out / "case2_gains.png"}: No space left on '
+            f'device' in r.stdout), r.stdout[-3000:]
+    assert f'the figures in {out} are unchanged' in r.stderr, r.stderr[-3000:]
+    assert '\n   3  predicted' in r.stdout                   # the table is printed
+    if before is None:
+        assert not out.exists(), sorted(p.name for p in out.iterdir())
+    else:
+        assert sorted(p.name for p in out.iterdir()) == before
+        assert all((out / n).read_bytes() == b'an earlier figure' for n in COMPARE_FIGURES)
 
 
 def test_campaign_with_failed_batches_exits_4(tmp_path):

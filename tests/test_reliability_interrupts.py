@@ -9,9 +9,9 @@ the commands run on a worker thread and the main thread ends the process (see
 the exit: the exit status, no ``Traceback``, stdout empty or one whole JSON object, no
 temporary file (``.*.tmp-*``) left, every output file that exists loads (plan, PNG, JSON,
 Parquet), a recording that was started is gone, no worker process of a campaign is left,
-``fly``'s ``--out-dir`` is as it was (no lock file; a new one removed, an existing one with
-the files it had) and the next ``fly`` into it runs; an ``--out-dir`` whose holder was
-killed by SIGKILL is free at once.
+the ``--out-dir`` of ``fly`` and ``compare`` is as it was (no lock file, no temporary
+directory; a new one removed, an existing one with the files it had) and the next ``fly``
+into it runs; an ``--out-dir`` whose holder was killed by SIGKILL is free at once.
 The time from the signal to the exit is bounded here by 3 s (liveness: the solves and
 flights interrupted take longer); the measured times are in docs/reliability.md.
 """
@@ -418,6 +418,116 @@ def test_a_fly_killed_among_its_figures_leaves_its_out_dir_to_the_next(tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == FLY_FIGURES
     _check_outputs(out)
+
+
+COMPARE_FIGURES = sorted(['deviation.png', 'case0_states_controls.png',
+                          'case1_states_controls.png', 'case2_states_controls.png',
+                          'case2_gains.png', 'case3_states_controls.png', 'case3_gains.png',
+                          'sensitivities.png'])
+#: ``robust-traj ARGS`` whose figures, once every one is written, wait (before they are
+#: moved into place): an interrupt then comes after all the figures are drawn
+COMPARE_DRAWS_AND_WAITS = r'''
+import sys, time
+from robust_traj_ros.apps import plots
+real = plots.render
+def drawn_then_waits(*args, **kwargs):
+    paths = real(*args, **kwargs)
+    print("test: every figure written", file=sys.stderr, flush=True)
+    time.sleep(120)
+    return paths
+plots.render = drawn_then_waits
+from robust_traj_ros.apps.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+#: ``robust-traj ARGS`` that says on stderr when each figure is written (by this process or
+#: a figure worker forked from it): an interrupt then comes among the figures
+COMPARE_TELLS_EACH_FIGURE = r'''
+import sys
+from pathlib import Path
+from robust_traj_ros.apps import plots
+real = plots.save
+def told(fig, path):
+    written = real(fig, path)
+    print(f"test: figure {Path(path).name} written", file=sys.stderr, flush=True)
+    return written
+plots.save = told
+from robust_traj_ros.apps.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+@pytest.mark.parametrize('where, marker, delay, sig', [
+    ('new', 'figures to', 0.4, 'INT'),
+    ('earlier', 'figures to', 0.4, 'TERM'),
+    ('new', 'test: figure', 0.0, 'TERM'),
+    ('earlier', 'test: figure', 0.0, 'INT'),
+    ('earlier', 'test: every figure written', 0.0, 'TERM'),
+])
+def test_an_interrupted_compare_leaves_its_out_dir_as_it_was(tmp_path, where, marker, delay,
+                                                             sig):
+    """``compare`` interrupted among its figures (before the first is written, after one,
+    after all of them) kept the ones it had written, mixed with an earlier compare's, and
+    took no lock. Its --out-dir is now handled as fly's: locked
+    from before the solves, the figures drawn into a temporary directory and moved in
+    together; an interrupt leaves a new directory removed and an earlier one with exactly
+    its files (no lock file, no temporary directory)."""
+    out = tmp_path / 'cmp'
+    if where == 'earlier':
+        out.mkdir()
+        for i, name in enumerate(COMPARE_FIGURES):
+            (out / name).write_bytes(_png(i))
+    before = _listing(out) if out.exists() else None
+    code = {'test: figure': COMPARE_TELLS_EACH_FIGURE,
+            'test: every figure written': COMPARE_DRAWS_AND_WAITS}.get(marker)
+    run = Run(['compare', '--nodes', '20', '--out-dir', out], tmp_path, code=code)
+    try:
+        run.wait_for(marker)
+        time.sleep(delay)
+        if run.proc.poll() is not None:
+            pytest.fail('ended before the signal\n' + ''.join(run.err[-20:]))
+        below = run.descendants()
+        run.signal(sig)
+    finally:
+        run.kill()
+    err = ''.join(run.err)
+    assert run.proc.returncode == CODES[sig], (run.proc.returncode, err[-3000:])
+    assert f'interrupted by SIG{sig}' in err and 'Traceback' not in err, err[-3000:]
+    assert run.out == ''
+    assert not _alive(below)                      # no figure worker outlives it
+    if before is None:
+        assert not out.exists(), sorted(p.name for p in out.iterdir())
+    else:
+        assert _listing(out) == before, sorted(_listing(out))
+
+
+def test_a_compare_killed_among_its_figures_leaves_its_out_dir_to_the_next(tmp_path):
+    """``compare`` killed by SIGKILL while it draws leaves its lock file (unlocked) and its
+    figures' temporary directory; the next run into the directory takes both over: the
+    lock is free at once, and the temporary directory goes when the lock's holder
+    closes it."""
+    from robust_traj_ros.apps.common import OutDir
+    from robust_traj_ros.ros.isolation import DirectoryLock
+    out = tmp_path / 'cmp'
+    out.mkdir()
+    (out / 'deviation.png').write_bytes(_png(1))
+    run = Run(['compare', '--nodes', '20', '--out-dir', out], tmp_path,
+              code=COMPARE_TELLS_EACH_FIGURE)
+    below = []
+    try:
+        run.wait_for('test: figure')
+        below = run.descendants()
+        os.killpg(run.proc.pid, signal.SIGKILL)        # the command and its figure workers
+        run.proc.wait(timeout=30)
+    finally:
+        run.kill()
+        for pid in below:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert (out / DirectoryLock.NAME).exists()
+    with OutDir(out) as next_run:                      # taken at once
+        assert not list(out.glob('.figures.tmp-*'))    # the killed run's staging is gone
+        assert next_run.lock.held
+    assert sorted(p.name for p in out.iterdir()) == ['deviation.png']
 
 
 @pytest.mark.parametrize('sig', ['TERM', 'INT'])

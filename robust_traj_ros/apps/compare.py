@@ -17,19 +17,28 @@ warning on stderr.
 Figures (``--out-dir``, default ``out/compare``): ``deviation.png`` (|x - x_nom| and
 |h - h_nom| over time of every case at p_lb and p_ub, log scale: the method's result at a
 glance), ``case<n>_states_controls.png``, ``case<n>_gains.png`` (cases 2, 3) and
-``sensitivities.png``.
+``sensitivities.png``. The ``--out-dir`` is locked from before the solves to the end
+(:class:`~robust_traj_ros.apps.common.OutDir`: another run into it is refused, exit status
+2, naming its lock file); the figures are drawn into a temporary directory inside it and
+moved into place together, so the directory holds the figures of one whole compare, this
+one's or the earlier ones (also when a figure cannot be written, exit status 6, or the run
+is interrupted, 130 / 143), and no lock file or temporary directory after the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sys
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 import numpy as np
 
 from robust_traj_ros.apps.common import (
+    EXIT_CONFIG,
     EXIT_OUTPUT,
+    OutDir,
     Ticker,
     add_problem_options,
     check_output_dir,
@@ -40,6 +49,7 @@ from robust_traj_ros.apps.common import (
     standalone,
     stderr,
 )
+from robust_traj_ros.core import atomic
 from robust_traj_ros.core.evaluation.validation import CaseValidation, validate_plan
 from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
@@ -62,19 +72,27 @@ def register(subparsers) -> argparse.ArgumentParser:
                               "at every corner of P, at random parameters and (case 3) with an "
                               "imperfect estimate; print the table and write the figures.")
     p.add_argument("--out-dir", default="out/compare", metavar="DIR",
-                   help="where to write the PNG figures (default out/compare; '' for none)")
+                   help="where to write the PNG figures, locked while compare runs; they "
+                        "replace the ones there together, at the end (default out/compare; "
+                        "'' for none)")
     add_problem_options(p)
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    """``robust-traj compare``: 0 on success (2 configuration error, 3 solver failure, 6
-    figures not written: the table is printed)."""
+    """``robust-traj compare``: 0 on success (2 configuration error or an --out-dir in use by
+    another run, 3 solver failure, 6 figures not written: the table is printed)."""
     if args.out_dir:
         check_output_dir("--out-dir", args.out_dir)     # before the solves, not after them
     problem = problem_from_args(args)
-    summary = run_compare(problem, Path(args.out_dir) if args.out_dir else None)
+    from robust_traj_ros.ros.isolation import DirectoryInUseError  # noqa: PLC0415 (with OutDir)
+
+    try:
+        summary = run_compare(problem, Path(args.out_dir) if args.out_dir else None)
+    except DirectoryInUseError as e:
+        print(f"robust-traj compare: {e}", file=sys.stderr)
+        return EXIT_CONFIG
     for c, s in summary["cases"].items():
         msg = certificate.warning(s.get("certificate"), f"case {c}")
         if msg:
@@ -164,12 +182,22 @@ def run_compare(problem: Problem, out_dir: Optional[Path] = None,
                 progress: Callable[[str], None] = stderr,
                 plans: Optional[dict[int, Plan]] = None) -> dict:
     """Solve cases 0-3 (or take ``plans``, those of :func:`solve_all`), validate each
-    (spec section 6) and write the figures."""
+    (spec section 6) and write the figures into ``out_dir``, locked from the start
+    (:class:`~robust_traj_ros.apps.common.OutDir`:
+    :class:`~robust_traj_ros.ros.isolation.DirectoryInUseError` before any solve if another
+    run holds it); they replace the ones there together, at the end."""
+    with OutDir(out_dir) if out_dir is not None else contextlib.nullcontext() as out:
+        return _run_compare(problem, out, progress, plans)
+
+
+def _run_compare(problem: Problem, out: Optional[OutDir], progress: Callable[[str], None],
+                 plans: Optional[dict[int, Plan]]) -> dict:
     build = {}
     plans = plans or solve_all(problem, progress, build)
-    out = {"config": problem.source, "problem": problem.name, "nodes": problem.ocp.nodes,
-           "method": problem.ocp.method, "estimate_error": problem.validation.estimate_error,
-           "estimate_error_of": problem.validation.estimate_error_of, "cases": {}}
+    summary = {"config": problem.source, "problem": problem.name, "nodes": problem.ocp.nodes,
+               "method": problem.ocp.method,
+               "estimate_error": problem.validation.estimate_error,
+               "estimate_error_of": problem.validation.estimate_error_of, "cases": {}}
     v = problem.validation
     for c, plan in plans.items():
         corners = "p_lb, p_ub" if problem.model.np == 1 else \
@@ -179,23 +207,25 @@ def run_compare(problem: Problem, out_dir: Optional[Path] = None,
                  + (", the imperfect estimate)" if c == 3 else ")"))
         with Ticker(progress, f"case {c}: validating") as tick:
             val = validate_plan(plan, problem.model, v)
-        summary = case_summary(plan, val)
-        summary["build_time_s"] = build.get(c, float("nan"))
-        summary["validation_time_s"] = tick.elapsed
-        out["cases"][str(c)] = summary
+        s = case_summary(plan, val)
+        s["build_time_s"] = build.get(c, float("nan"))
+        s["validation_time_s"] = tick.elapsed
+        summary["cases"][str(c)] = s
         progress(f"case {c}: validated in {tick.elapsed:.1f} s, worst x dev "
-                 f"{summary['worst_case']['x_dev_max_m']:.3f} m")
-    if out_dir is not None:
-        progress(f"figures to {out_dir} ...")
+                 f"{s['worst_case']['x_dev_max_m']:.3f} m")
+    if out is not None:
+        progress(f"figures to {out.path} ...")
         try:
             with Ticker(progress, "drawing the figures"):
-                out["figures"] = [str(p) for p in write_figures(problem, plans, Path(out_dir))]
+                paths = out.commit(write_figures(problem, plans, out.staging))
+            summary["figures"] = [str(p) for p in paths]
         except OSError as e:          # the table is not lost with them
-            where = f" {e.filename}" if e.filename else ""
-            out["figures_error"] = f"cannot write{where}: {e.strerror or e}"
-            progress(f"figures not written: {out['figures_error']} (the ones written are "
-                     "complete)")
-    return out
+            where = f" {out.final(e.filename)}" if e.filename else ""
+            summary["figures_error"] = f"cannot write{where}: {e.strerror or e}"
+            if not atomic.discarded():    # an interrupted run has said its last line
+                progress(f"figures not written: {summary['figures_error']} (the figures in "
+                         f"{out.path} are unchanged)")
+    return summary
 
 
 def worst_case_runs(problem: Problem, plans: dict[int, Plan]) -> dict[int, dict[str, SimResult]]:
@@ -221,7 +251,7 @@ def write_figures(problem: Problem, plans: dict[int, Plan], out_dir: Path,
     ``workers``: processes drawing at once (:func:`robust_traj_ros.apps.plots.render`)."""
     from robust_traj_ros.apps import plots  # noqa: PLC0415 (matplotlib, only for figures)
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic.make_dirs(out_dir)             # (not after an interrupt)
     m = problem.model
     runs = worst_case_runs(problem, plans)
     bounds = {"p_lb": m.p_lb, "p_ub": m.p_ub}

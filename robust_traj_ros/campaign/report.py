@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 import pyarrow as pa
 
 from robust_traj_ros.campaign.worker import problem_of
-from robust_traj_ros.core.atomic import save_figure
+from robust_traj_ros.core.atomic import make_dirs, save_figure
 from robust_traj_ros.version import __version__
 
 SUMMARY_FORMAT = "robust_traj_ros/campaign-summary/1"
@@ -224,13 +224,16 @@ def _shown_points(spec) -> list:
     return [pts[i] for i in idx]
 
 
-def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print) -> list[str]:
+def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print,
+            shown: Optional[Path] = None) -> list[str]:
     """PNG figures (matplotlib Agg): per case the histograms of the deviations and the
-    final-deviation dispersion ellipse; across a sweep the Pareto front. Returns paths."""
+    final-deviation dispersion ellipse; across a sweep the Pareto front, in ``out_dir``
+    (created if missing). Returns paths. ``shown``: the directory the log line names
+    (where the figures go: ``out_dir`` is a staging directory)."""
     from matplotlib.patches import Ellipse  # noqa: PLC0415
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_dirs(out_dir)
     cols = table.to_pydict()
     ok = np.array([bool(v) for v in cols["ok"]])
     point, case = np.array(cols["point"]), np.array(cols["case"])
@@ -322,5 +325,5 @@ def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print) -> list
         path = out_dir / "pareto.png"
         save_figure(fig, path, dpi=110)
         paths.append(str(path))
-    log(f"figures: {len(paths)} PNG file(s) in {out_dir}")
+    log(f"figures: {len(paths)} PNG file(s) in {shown or out_dir}")
     return paths

@@ -302,8 +302,11 @@ def _run_locked(spec, store: Store, out: Path, scheduler, workers, resume, progr
     table = store.combine()           # (a part that changed since it was written: failed)
     if store.failed():
         status = "incomplete"
-    figs = figures(spec, table, store.figures_dir, log) if spec.figures and table.num_rows \
-        else []
+    figs = []
+    if spec.figures and table.num_rows:       # they replace the earlier ones together
+        with atomic.FileSet(store.figures_dir) as fig_set:
+            figs = [str(p) for p in fig_set.commit(figures(spec, table, fig_set.staging, log,
+                                                           shown=store.figures_dir))]
     summary = summarize(spec, store, table, stats, figs)
     summary["status"] = status
     inv.update(finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), status=status,
