@@ -269,21 +269,59 @@ def _listing(d: Path) -> dict:
             for p in d.iterdir()}
 
 
-#: ``robust-traj ARGS`` whose figure process, once it has written every figure, waits
-#: (before it answers): an interrupt then comes after all the figures are drawn
-FLY_DRAWS_AND_WAITS = r'''
+def _draws_and_waits(function: str) -> str:
+    """``robust-traj ARGS`` whose figures, once ``plots.<function>`` has written every one,
+    wait (before they are answered for or moved into place): an interrupt then comes after
+    all the figures are drawn."""
+    return f'''
 import sys, time
 from robust_traj_ros.apps import plots
-real = plots.flight_figures
+real = plots.{function}
 def drawn_then_waits(*args, **kwargs):
     paths = real(*args, **kwargs)
     print("test: every figure written", file=sys.stderr, flush=True)
     time.sleep(120)
     return paths
-plots.flight_figures = drawn_then_waits
+plots.{function} = drawn_then_waits
 from robust_traj_ros.apps.cli import main
 sys.exit(main(sys.argv[1:]))
 '''
+
+
+def _interrupted_into(tmp_path, out: Path, earlier, args, code, marker: str, delay: float,
+                      sig: str) -> None:
+    """``robust-traj ARGS`` (or ``code`` with them) into ``out``, which holds the figures
+    ``earlier`` of an earlier run (none: ``out`` does not exist), interrupted by ``sig``
+    ``delay`` s after the line ``marker``: the interrupt's exit status and message, no
+    summary, no process left, and ``out`` as it was (removed if the run created it)."""
+    if earlier:
+        out.mkdir()
+        for i, name in enumerate(earlier):
+            (out / name).write_bytes(_png(i))
+    before = _listing(out) if out.exists() else None
+    run = Run(args, tmp_path, code=code)
+    try:
+        run.wait_for(marker)
+        time.sleep(delay)
+        if run.proc.poll() is not None:
+            pytest.fail('ended before the signal\n' + ''.join(run.err[-20:]))
+        below = run.descendants()
+        run.signal(sig)
+    finally:
+        run.kill()
+    err = ''.join(run.err)
+    assert run.proc.returncode == CODES[sig], (run.proc.returncode, err[-3000:])
+    assert f'interrupted by SIG{sig}' in err and 'Traceback' not in err, err[-3000:]
+    assert run.out == ''                          # no summary of an interrupted run
+    assert not _alive(below)                      # no figure worker outlives it
+    if before is None:
+        assert not out.exists(), sorted(p.name for p in out.iterdir())
+    else:
+        assert _listing(out) == before, sorted(_listing(out))
+
+
+#: fly's figure process waits once it has written every figure
+FLY_DRAWS_AND_WAITS = _draws_and_waits('flight_figures')
 
 
 @pytest.mark.parametrize('where, hold, marker, delay, sig', [   # (the flight: 5 s past tf)
@@ -302,31 +340,10 @@ def test_an_interrupted_fly_leaves_its_out_dir_as_it_was(tmp_path, where, hold, 
     figures are moved in together at the end, also when all of them were drawn before the
     interrupt); the next ``fly`` into it writes its five."""
     out = tmp_path / 'fly'
-    if where == 'earlier':
-        out.mkdir()
-        for i, name in enumerate(FLY_FIGURES):
-            (out / name).write_bytes(_png(i))
-    before = _listing(out) if out.exists() else None
-    run = Run(['fly', '--case', '0', '--hold-time', hold, '--out-dir', out, '--json'], tmp_path,
-              code=FLY_DRAWS_AND_WAITS if marker.startswith('test:') else None)
-    try:
-        run.wait_for(marker)
-        time.sleep(delay)
-        if run.proc.poll() is not None:
-            pytest.fail('ended before the signal\n' + ''.join(run.err[-20:]))
-        below = run.descendants()
-        run.signal(sig)
-    finally:
-        run.kill()
-    err = ''.join(run.err)
-    assert run.proc.returncode == CODES[sig], (run.proc.returncode, err[-3000:])
-    assert f'interrupted by SIG{sig}' in err and 'Traceback' not in err, err[-3000:]
-    assert run.out == ''                          # no summary of an interrupted flight
-    assert not _alive(below)
-    if before is None:
-        assert not out.exists(), sorted(p.name for p in out.iterdir())
-    else:
-        assert _listing(out) == before, sorted(_listing(out))
+    _interrupted_into(tmp_path, out, where == 'earlier' and FLY_FIGURES,
+                      ['fly', '--case', '0', '--hold-time', hold, '--out-dir', out, '--json'],
+                      FLY_DRAWS_AND_WAITS if marker.startswith('test:') else None, marker,
+                      delay, sig)
     # the next flight into it is not refused and leaves its figures, and nothing else
     r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'fly', '--case', '0',
                         '--hold-time', '0', '--out-dir', str(out), '--json'],
@@ -424,21 +441,8 @@ COMPARE_FIGURES = sorted(['deviation.png', 'case0_states_controls.png',
                           'case1_states_controls.png', 'case2_states_controls.png',
                           'case2_gains.png', 'case3_states_controls.png', 'case3_gains.png',
                           'sensitivities.png'])
-#: ``robust-traj ARGS`` whose figures, once every one is written, wait (before they are
-#: moved into place): an interrupt then comes after all the figures are drawn
-COMPARE_DRAWS_AND_WAITS = r'''
-import sys, time
-from robust_traj_ros.apps import plots
-real = plots.render
-def drawn_then_waits(*args, **kwargs):
-    paths = real(*args, **kwargs)
-    print("test: every figure written", file=sys.stderr, flush=True)
-    time.sleep(120)
-    return paths
-plots.render = drawn_then_waits
-from robust_traj_ros.apps.cli import main
-sys.exit(main(sys.argv[1:]))
-'''
+#: compare's figures wait, once every one is written, before they are moved into place
+COMPARE_DRAWS_AND_WAITS = _draws_and_waits('render')
 #: ``robust-traj ARGS`` that says on stderr when each figure is written (by this process or
 #: a figure worker forked from it): an interrupt then comes among the figures
 COMPARE_TELLS_EACH_FIGURE = r'''
@@ -472,32 +476,10 @@ def test_an_interrupted_compare_leaves_its_out_dir_as_it_was(tmp_path, where, ma
     together; an interrupt leaves a new directory removed and an earlier one with exactly
     its files (no lock file, no temporary directory)."""
     out = tmp_path / 'cmp'
-    if where == 'earlier':
-        out.mkdir()
-        for i, name in enumerate(COMPARE_FIGURES):
-            (out / name).write_bytes(_png(i))
-    before = _listing(out) if out.exists() else None
     code = {'test: figure': COMPARE_TELLS_EACH_FIGURE,
             'test: every figure written': COMPARE_DRAWS_AND_WAITS}.get(marker)
-    run = Run(['compare', '--nodes', '20', '--out-dir', out], tmp_path, code=code)
-    try:
-        run.wait_for(marker)
-        time.sleep(delay)
-        if run.proc.poll() is not None:
-            pytest.fail('ended before the signal\n' + ''.join(run.err[-20:]))
-        below = run.descendants()
-        run.signal(sig)
-    finally:
-        run.kill()
-    err = ''.join(run.err)
-    assert run.proc.returncode == CODES[sig], (run.proc.returncode, err[-3000:])
-    assert f'interrupted by SIG{sig}' in err and 'Traceback' not in err, err[-3000:]
-    assert run.out == ''
-    assert not _alive(below)                      # no figure worker outlives it
-    if before is None:
-        assert not out.exists(), sorted(p.name for p in out.iterdir())
-    else:
-        assert _listing(out) == before, sorted(_listing(out))
+    _interrupted_into(tmp_path, out, where == 'earlier' and COMPARE_FIGURES,
+                      ['compare', '--nodes', '20', '--out-dir', out], code, marker, delay, sig)
 
 
 def test_a_compare_killed_among_its_figures_leaves_its_out_dir_to_the_next(tmp_path):
