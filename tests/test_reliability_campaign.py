@@ -188,3 +188,42 @@ def test_two_campaign_processes_on_one_out(tmp_path):
     manifest = json.loads((out / 'manifest.json').read_text())
     assert len(manifest['invocations']) == 1
     assert manifest['status'] == 'complete' and manifest['batch_counts'] == {'done': 3}
+
+
+def test_a_part_that_cannot_be_written_ends_with_exit_6_naming_it(tmp_path, monkeypatch,
+                                                                  capsys, reference):
+    """A full disk while the campaign runs (the second part cannot be written) was reported
+    as a cluster failure (exit 5, with a traceback). It is a file of --out: exit 6, the
+    file and the system's reason named; the first batch's part is kept and --resume
+    finishes the campaign with the rows of the uninterrupted one."""
+    import errno
+
+    import yaml
+
+    from robust_traj_ros.apps.cli import main
+    from robust_traj_ros.core import atomic
+    real_open = atomic.atomic_open
+    written = []
+
+    def disk_full_at_the_second_part(path, *a, **kw):
+        if Path(path).name.startswith('batch-'):
+            written.append(path)
+            if len(written) == 2:
+                raise OSError(errno.ENOSPC, 'No space left on device', str(path))
+        return real_open(path, *a, **kw)
+
+    spec_file = tmp_path / 'spec.yaml'
+    spec_file.write_text(yaml.safe_dump(BASE))
+    out = tmp_path / 'out'
+    monkeypatch.setattr(atomic, 'atomic_open', disk_full_at_the_second_part)
+    rc = main(['campaign', str(spec_file), '--workers', '1', '--out', str(out)])
+    err = capsys.readouterr().err
+    assert rc == 6, err[-2000:]
+    assert f'cannot write {written[1]}: No space left on device; finished batches are ' \
+           'kept, continue with --resume' in err
+    assert 'Traceback' not in err
+    assert Path(written[0]).exists() and not Path(written[1]).exists()
+    monkeypatch.setattr(atomic, 'atomic_open', real_open)
+    summary, _ = campaign(out, resume=True)
+    assert summary['status'] == 'complete'
+    assert rows(pq.read_table(out / 'results.parquet')) == reference[1]

@@ -5,9 +5,11 @@ The subcommand registers without the ``campaign`` extra (Dask, pyarrow, tqdm) an
 when it is missing. Exit codes: 0 complete; 2 invalid spec, arguments or output
 directory (the message names the field); 4 finished with failed batches (recorded in
 the summary and the manifest; ``--resume`` retries them); 5 the cluster could not be
-reached or failed; 130 / 143 interrupted by SIGINT / SIGTERM (finished batches are kept,
-unfinished part files removed, the local worker processes stopped; ``--resume``
-continues). A second campaign on the same ``--out`` is refused (2) while one runs.
+reached or failed; 6 a file of ``--out`` could not be written (the system's reason and the
+file; finished batches are kept, ``--resume`` continues); 130 / 143 interrupted by SIGINT
+/ SIGTERM (finished batches are kept, unfinished part files removed, the local worker
+processes stopped; ``--resume`` continues). A second campaign on the same ``--out`` is
+refused (2) while one runs.
 """
 
 from __future__ import annotations
@@ -16,7 +18,13 @@ import argparse
 import sys
 import traceback
 
-from robust_traj_ros.apps.common import exit_codes, print_json, print_output, standalone
+from robust_traj_ros.apps.common import (
+    EXIT_OUTPUT,
+    exit_codes,
+    print_json,
+    print_output,
+    standalone,
+)
 from robust_traj_ros.core.checks import ConfigError
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAILED_BATCHES, EXIT_CLUSTER, EXIT_INTERRUPTED = 0, 2, 4, 5, 130
@@ -82,6 +90,12 @@ def run(args) -> int:
     except (CampaignInterrupted, KeyboardInterrupt):
         return EXIT_INTERRUPTED
     except Exception as e:  # noqa: BLE001 - e.g. the scheduler went away mid-run
+        if isinstance(e, OSError) and getattr(e, "filename", None):
+            # a file the store writes (a part, the manifest, a plan; atomic writes name
+            # their target): the disk, not the cluster. A socket's error names no file
+            print(f"robust-traj campaign: cannot write {e.filename}: {e.strerror or e}; "
+                  f"finished batches are kept, continue with --resume", file=sys.stderr)
+            return EXIT_OUTPUT
         traceback.print_exc(file=sys.stderr)
         print(f"robust-traj campaign: the campaign stopped: {type(e).__name__}: {e}; finished "
               f"batches are kept, continue with --resume", file=sys.stderr)
