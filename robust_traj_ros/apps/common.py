@@ -59,6 +59,11 @@ EXIT_ON_SIGNAL = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINAT
 MAX_NODES = 2000
 # the largest seed: MAX_SEED (robust_traj_ros.core.checks, 2**32 - 1), the range of the
 # sim_uav node's seed as well
+#: what each OCP case is, in the --case help of solve and fly and in their messages
+CASE_NAMES = {0: "minimum time", 1: "robust open loop", 2: "state feedback (8)",
+              3: "predicted feedback (13)"}
+#: the cases as the --case help lists them
+CASE_HELP = "OCP case: " + ", ".join(f"{c} {n}" for c, n in CASE_NAMES.items())
 #: the exit codes every command has (the --help epilogue), and its own before them
 EXIT_CODES_TEXT = ("exit codes: 0 success, 2 configuration error (names the field and its "
                    "range), {own}6 a file could not be written (the system's reason), 130 / "

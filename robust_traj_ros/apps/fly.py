@@ -72,6 +72,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from robust_traj_ros.apps.common import (
+    CASE_HELP,
+    CASE_NAMES,
     EXIT_OUTPUT,
     MAX_SEED,
     OutDir,
@@ -92,9 +94,6 @@ from robust_traj_ros.core.checks import ConfigError, check_number
 from robust_traj_ros.core.model.uav import STATE_NAMES
 
 LAW_CHOICES = ("open_loop", "feedback", "predicted")
-#: what each case is, in the messages of --case and --mode
-CASE_NAMES = {0: "minimum time", 1: "robust open loop", 2: "state feedback (8)",
-              3: "predicted feedback (13)"}
 VEHICLE_CHOICES = ("point_mass", "jsbsim")
 #: --true-cd0 accepts (0, MAX_TRUE_CD0] (the simulated UAV's own check)
 MAX_TRUE_CD0 = 0.2
@@ -423,8 +422,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "simulated time, then hold the final altitude, course and speed for "
                     "--hold-time s; print a summary and write the figures.")
     p.add_argument("--case", type=int, choices=(0, 1, 2, 3), default=None,
-                   help="OCP case: 0 minimum time, 1 robust open loop, 2 state feedback "
-                        "(8), 3 predicted feedback (13) (default 3, or the --plan file's)")
+                   help=f"{CASE_HELP} (default 3, or the --plan file's)")
     p.add_argument("--plan", default=None, metavar="FILE",
                    help="fly this plan of 'robust-traj solve --out' instead of solving "
                         "(checked against the problem: names, sizes, bounds, version)")

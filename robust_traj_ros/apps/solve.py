@@ -24,6 +24,7 @@ import argparse
 import copy
 
 from robust_traj_ros.apps.common import (
+    CASE_HELP,
     Ticker,
     add_problem_options,
     check_output_file,
@@ -45,8 +46,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                               "tf, the cost and the solver's statistics, and write the plan "
                               "with --out (fly it with 'robust-traj fly --plan FILE').")
     p.add_argument("--case", type=int, choices=(0, 1, 2, 3), required=True,
-                   help="OCP case: 0 minimum time, 1 robust open loop, 2 state feedback (8), "
-                        "3 predicted feedback (13)")
+                   help=CASE_HELP)
     p.add_argument("--flight", action="store_true",
                    help="the flight formulation (ocp + the flight options of the problem "
                         "file: the plans fly and the planner node solve) instead of the "
