@@ -39,6 +39,12 @@ class ModelError(ValueError):
     """A model definition is inconsistent (names, bounds, dimensions)."""
 
 
+#: how to write a term whose graph holds a non-finite constant (the errors of
+#: :func:`nonfinite_constant`'s callers)
+NONFINITE_HINT = ("a term such as 1/0 or log(0), or a math or numpy function applied to a "
+                  "symbol, which gives nan: use ca.sqrt, ca.exp, ...")
+
+
 def nonfinite_constant(e) -> Optional[float]:
     """The first constant of the expression graph of the SX expression ``e`` that is NaN
     or inf, else None. CasADi folds the operations on numbers as it builds a graph: ``1/0``
@@ -223,12 +229,11 @@ class Model:
             if not _is_number(val) or not math.isfinite(val):
                 raise ModelError(f"constants.{key}: expected a finite number, got {val!r}")
         if nonfinite_constant(xdot) is not None:       # (then name the entry)
-            i = next(i for i in range(xdot.numel()) if nonfinite_constant(xdot[i]) is not None)
+            i, bad = next((i, v) for i in range(xdot.numel())
+                          if (v := nonfinite_constant(xdot[i])) is not None)
             raise ModelError(
-                f"xdot[{i}] (d{states[i].name}/dt): has the constant "
-                f"{nonfinite_constant(xdot[i])} in it; every constant of the dynamics must be "
-                f"finite (a term such as 1/0 or log(0), or a math or numpy function applied "
-                f"to a symbol, which gives nan: use ca.sqrt, ca.exp, ...)")
+                f"xdot[{i}] (d{states[i].name}/dt): has the constant {bad} in it; every "
+                f"constant of the dynamics must be finite ({NONFINITE_HINT})")
         f = ca.Function("f", [x, u, p], [xdot], ["x", "u", "p"], ["xdot"])
         return cls(name, states, controls, parameters, f, description, dict(constants or {}))
 

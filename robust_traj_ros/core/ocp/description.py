@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 
 from robust_traj_ros.core.checks import ConfigError, bounds_problem
-from robust_traj_ros.core.model.model import Model, nonfinite_constant
+from robust_traj_ros.core.model.model import NONFINITE_HINT, Model, nonfinite_constant
 from robust_traj_ros.core.ocp.case import Case, case_of
 from robust_traj_ros.core.ocp.settings import OCPSettings
 
@@ -134,9 +134,7 @@ def _evaluate(sig: str, fn, args: Sequence[ca.SX]) -> ca.SX:
         bad = nonfinite_constant(e)
         if bad is not None:
             raise ConfigError(f"{sig}: entry {i} has the constant {bad} in it; every "
-                              f"constant of it must be finite (a term such as 1/0 or log(0), "
-                              f"or a math or numpy function applied to a symbol, which gives "
-                              f"nan: use ca.sqrt, ca.exp, ...)")
+                              f"constant of it must be finite ({NONFINITE_HINT})")
     allowed = ca.vertcat(*args)
     free = [str(v) for v in ca.symvar(out) if not ca.depends_on(v, allowed)]
     if free:
