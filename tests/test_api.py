@@ -585,6 +585,31 @@ def test_the_start_check_is_the_problem_files_and_only_of_the_default_guess(raw)
     assert plan.stats.status == 'Solve_Succeeded' and np.all(plan.u > 0)
 
 
+def test_the_start_is_checked_once_per_problem(monkeypatch):
+    """A re-solve from the default guess takes the guess checked before (the check is ~2x
+    the guess's own cost); a problem of another model (resolve with other parameters, no
+    solve before) is checked anew: here its nominal c = -0.1 makes log(1 + 10 c) -inf."""
+    from robust_traj_ros.core.ocp import robust_ocp
+    real, calls = robust_ocp.checked_default_guess, []
+
+    def counted(problem, *a, **kw):
+        calls.append(problem)
+        return real(problem, *a, **kw)
+
+    monkeypatch.setattr(robust_ocp, 'checked_default_guess', counted)
+    st = OCPSettings(nodes=8, tf_upper=20)
+    lagrange = {'lagrange': lambda x, u, p: ca.log(1 + 10 * p[0]) + u[0] ** 2}
+    ocp = RobustOCP(double_integrator(), st, Case.NOMINAL, **lagrange)
+    first, again = ocp.solve(), ocp.solve()
+    assert len(calls) == 1
+    assert first.tf == again.tf and np.array_equal(first.x, again.x)
+    other = RobustOCP(double_integrator(), st, Case.NOMINAL, **lagrange)
+    with pytest.raises(ConfigError, match=r'^lagrange\(x, u, p\) is -inf at node 0 .*'
+                                          r'\(a = 0, c = -0\.1\)'):
+        other.resolve(parameters=[Parameter('c', -0.1, -0.2, 0.0, unit='1/s')])
+    assert len(calls) == 2 and calls[1] is other.problem
+
+
 # ----------------------------------------------------------------------- problem files
 @pytest.fixture(scope='module')
 def raw():

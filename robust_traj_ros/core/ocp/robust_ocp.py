@@ -196,7 +196,8 @@ class RobustOCP:
     evaluates the dynamics and the terms there (:func:`.guess.checked_default_guess`, the
     check a problem file gets when it is loaded) and raises ConfigError, naming the term,
     the node and the values, where IPOPT would stop at iteration 0
-    (``Invalid_Number_Detected``). A guess or plan given to :meth:`solve` is not checked.
+    (``Invalid_Number_Detected``); once per problem, a re-solve does not check again. A
+    guess or plan given to :meth:`solve` is not checked.
 
     ``zero_order=True`` (cases 2 and 3, trapezoidal) builds the zero-order NLP instead, S
     and K as parameters, for :meth:`solve_zero_order` (the fast re-plan,
@@ -228,6 +229,9 @@ class RobustOCP:
         self._start_options = {k: v for k, v in (solver_options or {}).items()
                                if is_start_key(k)}
         self._last: Optional[dict] = None   # primal-dual solution of the last solve
+        #: the checked default guesses by start, with the problem they were checked for
+        #: (:meth:`_checked_default_guess`)
+        self._checked_guesses: dict[str, tuple[RobustProblem, dict]] = {}
         # the NLP and its IPOPT instance are built in a thread of their own (CasADi's
         # wheels release the GIL; the automatic differentiation of whole NLPs runs one at
         # a time, core/symbolics.py): the case-0 start of a robust case (solve) is built
@@ -363,6 +367,18 @@ class RobustOCP:
         checked: a solve without a guess checks it, :func:`.guess.checked_default_guess`)."""
         return default_guess(self.model, self.settings)
 
+    def _checked_default_guess(self, start: str,
+                               settings: Optional[OCPSettings] = None) -> dict[str, np.ndarray]:
+        """:func:`.guess.checked_default_guess` of this OCP's problem for the default start
+        ``start`` (``settings``: the start's), checked once per problem: a re-solve from the
+        default guess takes it again, unchecked; another model (:meth:`resolve`) checks
+        anew. A copy, which the solve may change."""
+        done = self._checked_guesses.get(start)
+        if done is None or done[0] is not self.problem:
+            done = (self.problem, checked_default_guess(self.problem, settings))
+            self._checked_guesses[start] = done
+        return {k: v.copy() for k, v in done[1].items()}
+
     def guess_from_plan(self, plan: Plan) -> dict[str, np.ndarray]:
         """Re-grid a previous plan (any case, any N) as the initial guess."""
         return guess_from_plan(self.problem, self.transcription, plan)
@@ -425,7 +441,7 @@ class RobustOCP:
         st, trim = self.settings, self.problem.has_terminal_trim
         if self.case == Case.NOMINAL:
             if not trim:       # (every default start begins here: checked, as a file is)
-                return checked_default_guess(self.problem)
+                return self._checked_default_guess("default")
             first = st.with_(terminal_trim=False)
         else:
             first = st if trim or not st.terminal_trim else st.with_(terminal_trim=False)
@@ -527,8 +543,8 @@ class RobustOCP:
             return self._solve_guess(guess)
         if name == "slow_climb":
             st = self.settings
-            return self._solve_guess(checked_default_guess(self.problem,
-                                                           st.with_(tf_guess=st.tf_upper)))
+            return self._solve_guess(self._checked_default_guess(
+                "slow_climb", st.with_(tf_guess=st.tf_upper)))
         if name == "continuation":
             if not self.case.has_sensitivity:
                 raise SolveError(f"case {int(self.case)}: no sensitivity weight to continue "
