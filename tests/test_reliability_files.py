@@ -192,6 +192,40 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, monkeypat
     assert sorted(p.name for p in tmp_path.iterdir()) == ['plan.npz']
 
 
+def _figure(path):
+    import matplotlib  # noqa: PLC0415 (this test only)
+    matplotlib.use('Agg')
+    from matplotlib.figure import Figure  # noqa: PLC0415
+    fig = Figure(figsize=(1, 1))
+    fig.add_subplot().plot([0, 1])
+    return atomic.save_figure(fig, path)
+
+
+def test_a_file_set_replaces_an_earlier_runs_figures_and_keeps_other_files(tmp_path):
+    """A run's figures replace the earlier run's as a set: the earlier figures the new set
+    has no file for (``track.png`` of a model with a ground track, then one without; a
+    `compare` into a `fly` directory) are removed with the commit, so the directory holds
+    the figures of one run; a user's own files (a PNG PIL wrote, notes) are kept."""
+    out = tmp_path / 'out'
+    with atomic.FileSet(out) as fs:
+        atomic.make_dirs(fs.staging)
+        fs.commit([_figure(fs.staging / n) for n in ('deviation.png', 'track.png')])
+    PIL = pytest.importorskip('PIL.Image')
+    PIL.new('RGB', (2, 2)).save(out / 'mine.png')
+    (out / 'notes.txt').write_text('kept')
+    (out / 'broken.png').write_bytes(b'not a png')
+    assert atomic.written_here(out / 'track.png')
+    assert not atomic.written_here(out / 'mine.png')
+    assert not atomic.written_here(out / 'broken.png')
+    assert not atomic.written_here(out / 'notes.txt')
+    with atomic.FileSet(out) as fs:
+        atomic.make_dirs(fs.staging)
+        paths = fs.commit([_figure(fs.staging / 'deviation.png')])
+    assert paths == [out / 'deviation.png']
+    assert sorted(p.name for p in out.iterdir()) == [
+        'broken.png', 'deviation.png', 'mine.png', 'notes.txt']
+
+
 def test_a_write_that_fails_at_close_leaves_no_temporary_and_names_the_file(tmp_path,
                                                                            monkeypatch):
     """A full disk: the buffered data cannot be flushed, so closing the temporary file

@@ -243,7 +243,8 @@ class OutDir(atomic.FileSet):
     :func:`~robust_traj_ros.core.atomic.discard`, which runs the hooks of the steps inside
     it first) removes the staging directory and the lock file, and the directory itself if
     this run created it and left nothing in it. So a run leaves the directory with the
-    files of one whole run, its own or the ones that were there, and no lock file; a run
+    files of one whole run, its own or the ones that were there (an earlier run's figures
+    that the new set does not replace are removed with the commit), and no lock file; a run
     killed by SIGKILL leaves its lock file (unlocked) and staging directory, which the next
     run into the directory takes over and removes.
 

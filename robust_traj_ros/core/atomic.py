@@ -16,8 +16,9 @@ completed after it.
 
 A set of files that belong together (the figures of one run) is written to a
 temporary directory (:func:`temp_path`, created with :func:`make_dirs`) and moved into
-place with :func:`replace_all`: the renames happen under the same lock, so an interrupt
-sees all of them done or none. :class:`FileSet` does both for a directory (the campaign's
+place with :func:`replace_all`: the renames (and the removal of an earlier run's figures
+that the set does not replace) happen under the same lock, so an interrupt sees all of
+them done or none. :class:`FileSet` does both for a directory (the campaign's
 figures; :class:`robust_traj_ros.apps.common.OutDir` adds the lock of an ``--out-dir``).
 
 The hooks run in the reverse order of their registration, as nested blocks unwind: the
@@ -37,13 +38,15 @@ from typing import Callable, Iterator, Optional
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
            "on_discard", "discarded", "temp_files_of", "temp_files_in", "temp_path",
-           "replace_all", "make_dirs", "FileSet"]
+           "replace_all", "make_dirs", "FileSet", "written_here", "FIGURE_MARK"]
 
 _lock = threading.Lock()
 _discarded = False
 _temps: set[Path] = set()
 _hooks: dict[int, Callable[[], None]] = {}
 _counter = itertools.count()
+#: the PNG text chunk (keyword, text) of every figure :func:`save_figure` writes
+FIGURE_MARK = ("Software", "robust_traj_ros")
 
 
 def _after_fork_in_child() -> None:
@@ -96,14 +99,17 @@ def temp_path(path) -> Path:
     return _temp_name(Path(path))
 
 
-def replace_all(moves) -> None:
-    """Rename each ``(source, target)`` of ``moves`` onto its target (``os.replace``), all of
-    them under the lock of :func:`discard`: an interrupt sees every target replaced or
-    none (after :func:`discard` this blocks until the process is gone)."""
+def replace_all(moves, remove=()) -> None:
+    """Rename each ``(source, target)`` of ``moves`` onto its target (``os.replace``), then
+    delete the files ``remove``, all of it under the lock of :func:`discard`: an interrupt
+    sees every target replaced and every file removed, or nothing done (after
+    :func:`discard` this blocks until the process is gone)."""
     moves = [(Path(a), Path(b)) for a, b in moves]
     with _lock:
         for src, dst in moves:
             os.replace(src, dst)
+        for f in remove:
+            Path(f).unlink(missing_ok=True)
 
 
 def make_dirs(path) -> Path:
@@ -124,7 +130,10 @@ class FileSet:
     (at the end; entered as a context manager, also on an interrupt: an :func:`on_discard`
     hook) removes the staging directory, and ``directory`` if it did not exist before and
     is left empty. The staging directories that killed runs left in ``directory`` are
-    removed at the start: the caller holds the directory (no other run writes there)."""
+    removed at the start: the caller holds the directory (no other run writes there).
+    :meth:`commit` also removes the figures of an earlier run that the new set does not
+    replace (e.g. ``track.png`` of a model with a ground track, then a model without):
+    only PNGs :func:`save_figure` wrote, never other files."""
 
     def __init__(self, directory, name: str = "figures"):
         self.directory = Path(directory)
@@ -141,10 +150,15 @@ class FileSet:
         return self.directory / path.name if path.parent == self.staging else path
 
     def commit(self, paths) -> list[Path]:
-        """Move the files ``paths`` (in :attr:`staging`) into the directory, together;
-        return their new paths."""
+        """Move the files ``paths`` (in :attr:`staging`) into the directory, together, and
+        remove the figures an earlier run wrote there (:func:`written_here`) that this set
+        does not replace, in the same step: the directory then holds the files of one run
+        (a user's own files stay). Return the new paths."""
         moves = [(Path(p), self.directory / Path(p).name) for p in paths]
-        replace_all(moves)
+        new = {dst.name for _, dst in moves}
+        stale = [f for f in sorted(self.directory.glob("*.png"))
+                 if f.name not in new and written_here(f)]
+        replace_all(moves, remove=stale)
         return [dst for _, dst in moves]
 
     def close(self) -> None:
@@ -226,6 +240,7 @@ def save_figure(fig, path, dpi=None, **png_kw) -> Path:
     layout, then the rendering one, which runs the constrained layout again): the same
     pixels in about twice the time."""
     import PIL.Image  # noqa: PLC0415 (figures only)
+    import PIL.PngImagePlugin  # noqa: PLC0415 (as above)
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 (as above)
     path = Path(path)
     if path.suffix.lower() not in ("", ".png"):
@@ -236,9 +251,23 @@ def save_figure(fig, path, dpi=None, **png_kw) -> Path:
     canvas.draw()
     w, h = canvas.get_width_height()
     img = PIL.Image.frombuffer("RGBA", (w, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+    info = PIL.PngImagePlugin.PngInfo()
+    info.add_text(*FIGURE_MARK)          # what FileSet.commit recognizes as a run's figure
     with atomic_open(path, "wb") as fh:
-        img.save(fh, format="png", dpi=(fig.dpi, fig.dpi), **png_kw)
+        img.save(fh, format="png", dpi=(fig.dpi, fig.dpi), pnginfo=info, **png_kw)
     return path
+
+
+def written_here(path) -> bool:
+    """Is ``path`` a PNG that :func:`save_figure` wrote (its text chunk
+    :data:`FIGURE_MARK`)? A file that is not a readable PNG, or has no such chunk (a
+    user's own image), is not."""
+    import PIL.Image  # noqa: PLC0415 (figures only)
+    try:
+        with PIL.Image.open(path, formats=["PNG"]) as img:
+            return img.text.get(FIGURE_MARK[0]) == FIGURE_MARK[1]
+    except (OSError, ValueError, SyntaxError):   # not a PNG, unreadable, malformed chunks
+        return False
 
 
 def emit(stream, text: str) -> None:
