@@ -15,6 +15,7 @@ and checked where those are not installed (``tests/test_launch.py``).
 
 
 import os
+import re
 from dataclasses import dataclass, field
 
 PACKAGE = 'robust_traj_ros'
@@ -49,7 +50,8 @@ class NodeSpec:
 class ProcessSpec:
     """A non-ROS process of the package (a console script in ``lib/robust_traj_ros``),
     started when the launch argument ``condition`` is true; ``{name}`` in an argument is
-    replaced by the launch argument ``name``."""
+    replaced by the launch argument ``name`` (also within one: ``--config={config}``, which
+    stays one argument when the value is empty)."""
 
     executable: str
     arguments: tuple
@@ -70,6 +72,12 @@ COMMON_ARGUMENTS = (
 #: a string). launch_ros reads an argument as YAML, so ``speed:=2`` would reach the node as
 #: an integer and ``true_cd0:=1e-2`` as a string, which the double parameters refuse.
 ARGUMENT_TYPES = {'true_cd0': float, 'speed': float, 'case': int, 'allow_mode_change': bool}
+
+
+def placeholders(argument: str) -> list:
+    """A process argument split into text and ``{name}`` parts (see :class:`ProcessSpec`):
+    ``'--config={config}'`` -> ``['--config=', '{config}']``."""
+    return [part for part in re.split(r'(\{[A-Za-z_][A-Za-z0-9_]*\})', argument) if part]
 
 
 def argument_type(name: str) -> type:
@@ -124,8 +132,8 @@ def launch_description(arguments, nodes, processes=()):
     ns = LaunchConfiguration('namespace')
     for proc in processes:
         exe = executable_path(proc.executable)
-        cmd = [exe] + [LaunchConfiguration(a[1:-1]) if a.startswith('{') else a
-                       for a in proc.arguments]
+        cmd = [exe] + [[LaunchConfiguration(part[1:-1]) if part.startswith('{') else part
+                        for part in placeholders(a)] for a in proc.arguments]
         entities.append(ExecuteProcess(cmd=cmd, output='screen',
                                        condition=IfCondition(LaunchConfiguration(
                                            proc.condition))))

@@ -10,7 +10,8 @@ other node runs on it; the estimator learns from the controls the bridge actuall
 configured at start and activated once inactive (``activate:=false``: leave them inactive,
 ``ros2 lifecycle set /mavlink_bridge activate`` engages later; a pilot's mode change
 deactivates the bridge). ``sim_vehicle:=true`` also starts ``robust-traj sitl``, the
-simulated UAV as a MAVLink vehicle with ``true_cd0``. The state topic defaults to the
+simulated UAV as a MAVLink vehicle with ``true_cd0``, of the problem file the nodes read
+(``config``). The state topic defaults to the
 sensor-data QoS here (a radio link). Parameters: ``config/params/<node>.yaml``, then the
 values below.
 """
@@ -53,8 +54,8 @@ NODES = (
                    from_arguments={'config_file': 'config', 'case': 'case'}),
 )
 PROCESSES = (
-    _loop.ProcessSpec('robust-traj', ('sitl', '--true-cd0', '{true_cd0}', '--autopilot',
-                                      '{autopilot}'), condition='sim_vehicle'),
+    _loop.ProcessSpec('robust-traj', ('sitl', '--config={config}', '--true-cd0', '{true_cd0}',
+                                      '--autopilot', '{autopilot}'), condition='sim_vehicle'),
 )
 
 

@@ -38,6 +38,15 @@ def test_shipped_configs_load_with_units_converted():
     assert wl.model.controls[1].fixed == 0.0 and m.controls[1].fixed is None
 
 
+def test_an_empty_config_is_the_shipped_problem():
+    """'' is the shipped problem for the CLI's --config as for the nodes' config_file and
+    the launch files' config argument (sitl.launch.py passes --config={config} on)."""
+    shipped = load_problem(CONFIG / 'uav_climb.yaml')
+    for pb in (load_problem(''), load_problem(None)):
+        assert Path(pb.source).resolve() == Path(shipped.source).resolve()
+        assert pb.raw == shipped.raw and pb.name == shipped.name
+
+
 def test_dynamics_match_spec_equations(problem):
     """f at a point against the equations (16)-(24) written out independently."""
     x = np.array([1.0, 2.0, 40.0, 0.2, 0.1, 18.0])

@@ -56,7 +56,11 @@ def test_the_launch_file_parses_and_names_what_exists(name, problem):
     for proc in mod.PROCESSES:
         assert proc.executable in eps and proc.condition in declared
         used.add(proc.condition)
-        used.update(a[1:-1] for a in proc.arguments if a.startswith('{'))
+        used.update(part[1:-1] for a in proc.arguments for part in mod._loop.placeholders(a)
+                    if part.startswith('{'))
+        # a process that reads the problem file reads the loop's (the nodes' config_file)
+        if proc.arguments[0] in ('sitl', 'fly', 'stress'):
+            assert '--config={config}' in proc.arguments, (name, proc.arguments)
     assert used == declared, f'{name}: declared but unused: {sorted(declared - used)}'
 
 
@@ -127,6 +131,12 @@ def test_generate_launch_description_with_stand_ins(name, monkeypatch):
     assert all(h.kwargs['goal_state'] == 'inactive' for h in made['OnStateTransition'])
     assert len(made['DeclareLaunchArgument']) == len(mod.ARGUMENTS)
     assert len(made.get('ExecuteProcess', [])) == len(mod.PROCESSES)
+    for proc, ep in zip(mod.PROCESSES, made.get('ExecuteProcess', [])):
+        cmd = ep.kwargs['cmd']                 # each argument one token, placeholders filled
+        assert len(cmd) == 1 + len(proc.arguments)
+        for arg, parts in zip(proc.arguments, cmd[1:]):
+            assert ''.join(p if isinstance(p, str) else '{%s}' % p.args[0]
+                           for p in parts) == arg
 
 
 def test_sim_launch_runs():

@@ -474,8 +474,9 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
 
 
 def load_problem(path: os.PathLike | str | None = None) -> Problem:
-    """Load and validate a problem file (default: the shipped ``uav_climb.yaml``)."""
-    path = Path(path) if path is not None else find_config("uav_climb.yaml")
+    """Load and validate a problem file (None or '': the shipped ``uav_climb.yaml``, as the
+    nodes' ``config_file`` and the launch files' ``config`` argument say)."""
+    path = Path(path) if path not in (None, "") else find_config("uav_climb.yaml")
     return load_yaml_file(path, problem_from_dict)
 
 
