@@ -186,6 +186,22 @@ def test_variance_non_increasing_with_constant_inputs():
     assert all(b < a for a, b in zip(learned, learned[1:]))
 
 
+@pytest.mark.parametrize("sigmas", [dict(sigma_h=0.0, sigma_V=0.0, rate_model_sigma=1e-170),
+                                    dict(sigma_h=1e-170, sigma_V=1e-170, rate_model_sigma=0.0)])
+def test_noise_stds_that_square_to_zero_do_not_raise(sigmas):
+    """Accepted noise stds whose squares underflow give a measurement variance R = 0: the
+    first update took P to 0 and the next one inverted H P H + R = 0 (numpy LinAlgError out
+    of update(), which never raises; in the node, out of its state callback)."""
+    cfg = EstimatorConfig(process_noise_std=0.0, **sigmas)
+    est = DragEstimator(cfg)
+    V, CL, dT = 17.0, 0.3, 0.7
+    for i in range(400):
+        r = est.update(i / FS, 100.0 + 0.3 * i, V, CL, dT)
+        assert cfg.cd0_min <= r.cd0 <= cfg.cd0_max and math.isfinite(r.variance)
+        assert r.variance >= 0.0
+    assert est.stats["updates"] >= 5
+
+
 # ------------------------------------------------------------------ gating
 def _feed(est, n, t0=0.0, **over):
     data = simulate(0.0105)

@@ -96,6 +96,9 @@ __all__ = ["EstimatorConfig", "EstimateResult", "DragEstimator", "ESTIMATED", "e
 
 #: the uncertain parameter this EKF estimates (the others of a model stay at p0)
 ESTIMATED = "CD0"
+#: the smallest measurement variance R of an update (the smallest normal double): the
+#: innovation variance H P H + R stays invertible when P has reached 0
+_MIN_VARIANCE = float(np.finfo(float).tiny)
 
 
 def estimated_index(parameter_names) -> int:
@@ -473,6 +476,9 @@ class DragEstimator:
         baseline = cur.mean_t() - ref.mean_t()
         R = (ref.var_mean_e() + cur.var_mean_e() + ref.var_pred() + cur.var_pred()
              + (c.rate_model_sigma * baseline) ** 2)
+        # noise stds whose squares underflow (1e-170) give R = 0: the first update then
+        # takes P to 0 and the next one would invert H P H + R = 0 (LinAlgError)
+        R = max(R, _MIN_VARIANCE)
 
         meas = self._meas_fn
 
