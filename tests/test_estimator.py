@@ -202,6 +202,43 @@ def test_noise_stds_that_square_to_zero_do_not_raise(sigmas):
     assert est.stats["updates"] >= 5
 
 
+def test_energy_rate_jacobians_match_finite_differences_and_the_model():
+    """The CasADi energy rate p = dE/dt and its Jacobians dp/dCD0 (the block sensitivity
+    Cs) and dp/dV (the V noise of the predicted integral) against central differences, and
+    p against g hdot + V Vdot of the package's own model; H = dh/dCD0 of the block
+    measurement against a central difference too."""
+    from robust_traj_ros.core.estimation.drag_estimator import estimator_config
+    from robust_traj_ros.core.problem import load_problem
+    model = load_problem().model
+    est = DragEstimator(estimator_config(model))
+    g = est.config.g
+    ih, iV = model.state_names.index("h"), model.state_names.index("V")
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        cd0, V = rng.uniform(0.005, 0.03), rng.uniform(8.0, 30.0)
+        CL, dT, gam, mu = rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(-1, 1), 0.1
+        p, p_cd0, p_v = (float(v) for v in est._rate_fn(cd0, V, CL, dT))
+
+        def rate(c, v):
+            return float(est._rate_fn(c, v, CL, dT)[0])
+        e_c, e_v = 1e-6, 1e-5
+        assert p_cd0 == pytest.approx((rate(cd0 + e_c, V) - rate(cd0 - e_c, V)) / (2 * e_c),
+                                      rel=1e-7)
+        assert p_v == pytest.approx((rate(cd0, V + e_v) - rate(cd0, V - e_v)) / (2 * e_v),
+                                    rel=1e-6)
+        x = np.array([0.0, 0.0, 100.0, 0.3, gam, V])
+        u = np.zeros(model.nu)
+        u[model.control_names.index("C_L")] = CL
+        u[model.control_names.index("mu")] = mu
+        u[model.control_names.index("delta_T")] = dT
+        xdot = np.array(model.f(x, u, [cd0])).ravel()
+        assert p == pytest.approx(g * xdot[ih] + V * xdot[iV], rel=1e-9, abs=1e-9)
+        d_c0, d_cs = rng.uniform(-50, 50), rng.uniform(-300, -10)
+        h_fd = (float(est._meas_fn(cd0 + e_c, d_c0, d_cs)[0])
+                - float(est._meas_fn(cd0 - e_c, d_c0, d_cs)[0])) / (2 * e_c)
+        assert float(est._meas_fn(cd0, d_c0, d_cs)[1]) == pytest.approx(h_fd, rel=1e-6)
+
+
 # ------------------------------------------------------------------ gating
 def _feed(est, n, t0=0.0, **over):
     data = simulate(0.0105)
