@@ -125,7 +125,8 @@ def test_estimator_drops_a_time_base_in_the_future():
 def body_estimator(poison: str):
     """The drag estimator node on sim time, fed the nominal climb at 50 Hz (state and
     control of each instant), with one message of kind ``poison`` ('state', 'controls' or
-    '') stamped now + 1e6 s at t = 2 s; 'zero_stamps': every message stamped 0 (unset);
+    '') stamped now + 1e6 s at t = 2 s; 'before_epoch': a state and a control stamped -5 s
+    first (header.stamp.sec = -5); 'zero_stamps': every message stamped 0 (unset);
     'state_loss': no states from t = 1 s to 8 s, the controls go on. Returns what it
     published, its counters and the most controls it kept at once."""
     import time
@@ -174,6 +175,12 @@ def body_estimator(poison: str):
             pub_state.publish(state_to_odometry(t + FAR, plan.state(0.02 * k)))
         if k == 50 and poison == 'controls':
             pub_ctl.publish(controls_to_joint_state(t + FAR, plan.control(0.02 * k), names))
+        if k == 0 and poison == 'before_epoch':
+            old_ctl = controls_to_joint_state(t, plan.control(0.0), names)
+            old_state = state_to_odometry(t, plan.state(0.0))
+            old_ctl.header.stamp.sec = old_state.header.stamp.sec = -5
+            pub_ctl.publish(old_ctl)
+            pub_state.publish(old_state)
         stamp = 0.0 if poison == 'zero_stamps' else t      # 0: unset, the receipt time
         pub_ctl.publish(controls_to_joint_state(stamp, plan.control(0.02 * k), names))
         lost = poison == 'state_loss' and 50 <= k < 400
@@ -284,6 +291,19 @@ def test_controller_node_refuses_a_future_estimate():
     assert 'keeping the last valid one' in r['modes'][1]
     assert 'future' not in r['modes'][2]
     assert not math.isnan(r['used'][2])
+
+
+@pytest.mark.ros
+def test_estimator_node_refuses_stamps_before_the_epoch(estimator_clean):
+    """A state and a control stamped -5 s as the first messages: refused and counted, and
+    the run is the one without them. (Taken, the state was paired with the control and its
+    estimate published stamped -5 s, which a ROS time cannot be: MessageError out of the
+    callback, and the node's process ended.)"""
+    r = run_ros('test_reliability_stamps:body_estimator', {'poison': 'before_epoch'},
+                timeout=90)
+    assert r['counters'].get('rejected_before_epoch_state') == 1
+    assert r['counters'].get('rejected_before_epoch_controls') == 1
+    assert r['estimates'] == estimator_clean['estimates']
 
 
 @pytest.mark.ros

@@ -19,8 +19,10 @@ Unset (zero) stamps are taken as the receipt time on the node's clock, as the co
 takes them. While no state arrives, the controls of the last ``CONTROL_HISTORY_S`` (5 s)
 are kept, no more.
 
-Input checks: messages that fail conversion (NaN, missing names, wrong frame) and state
-samples or controls not newer than the previous one are rejected and counted; so are
+Input checks: messages that fail conversion (NaN, missing names, wrong frame), those
+stamped before the epoch (a negative stamp: ``rejected_before_epoch_state``,
+``rejected_before_epoch_controls``) and state samples or controls not newer than the
+previous one are rejected and counted; so are
 those stamped more than ``future_tolerance`` (0.25 s) ahead of the node's clock, which
 therefore never become the stamp later messages must follow (while the clock reads 0,
 before a simulated clock has started, the check waits for it: what is then found queued
@@ -211,6 +213,15 @@ class DragEstimatorNode(Node):
         t = self.get_clock().now().nanoseconds * 1e-9
         return t if t > 0 else None
 
+    def _before_epoch(self, what: str, t: float) -> bool:
+        """Refuse (count and log) a message stamped before the epoch: older than any clock
+        reading, and not a stamp the estimate it would be published with can carry."""
+        if t >= 0.0:
+            return False
+        self._reject(f"rejected_before_epoch_{what}",
+                     f"{what} rejected: stamp {t:.6f} s is before the epoch")
+        return True
+
     def _future(self, t: float, now: Optional[float]) -> bool:
         """Is stamp ``t`` too far ahead of the clock (first dropping what is queued from a
         stamp that the clock shows to be in the future)?"""
@@ -237,6 +248,8 @@ class DragEstimatorNode(Node):
             return
         now = self._now()
         t = conversions.stamp_or_receipt(t, now)
+        if self._before_epoch("controls", t):
+            return
         if self._future(t, now):
             self._reject("rejected_future_controls",
                          f"controls rejected: stamp {t:.6f} s is more than "
@@ -265,6 +278,8 @@ class DragEstimatorNode(Node):
             return
         now = self._now()
         t = conversions.stamp_or_receipt(t, now)
+        if self._before_epoch("state", t):
+            return
         if self._future(t, now):
             self._reject("rejected_future_state",
                          f"state rejected: stamp {t:.6f} s is more than "
