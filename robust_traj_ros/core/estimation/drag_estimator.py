@@ -252,9 +252,11 @@ class DragEstimator:
     that sample on (zero-order hold until the next sample).
 
     ``stats`` counts samples: ``accepted`` (chained for learning),
-    ``rejected_nan``, ``rejected_out_of_order``, ``skipped_uninformative``
+    ``rejected_nan`` (non-finite or implausible input), ``rejected_out_of_order``,
+    ``rejected_future`` (stamped ahead of ``now``), ``skipped_uninformative``
     (low ``V``, unknown thrust, or a gap > ``max_dt`` -- that sample seeds a
-    new chain), plus ``updates`` (EKF measurement updates) and ``clamped``.
+    new chain), plus ``time_base_resets``, ``updates`` (EKF measurement updates) and
+    ``clamped``.
     """
 
     def __init__(self, config: Optional[EstimatorConfig] = None) -> None:
