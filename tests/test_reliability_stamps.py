@@ -197,6 +197,10 @@ def body_estimator(poison: str):
         ex.spin_once(timeout_sec=0.01)
     out = {'estimates': got, 'counters': dict(node.counters),
            'stats': dict(node.estimator.stats), 'controls_kept': kept}
+    from std_srvs.srv import Trigger
+    reason = node.last_result.reason if node.last_result else None
+    node._on_reset(Trigger.Request(), Trigger.Response())       # ~/reset
+    out['last_reason'] = (reason, node.last_result.reason if node.last_result else None)
     node.destroy_node()
     drv.destroy_node()
     rclpy.try_shutdown()
@@ -322,6 +326,14 @@ def test_estimator_node_takes_unset_stamps_as_the_receipt_time(estimator_clean):
     lo, hi = problem().model.p_lb[0], problem().model.p_ub[0]
     assert all(lo <= e <= hi for _, e in r['estimates'])
     assert abs(r['estimates'][-1][1] - clean['estimates'][-1][1]) < 0.1 * (hi - lo)
+
+
+@pytest.mark.ros
+def test_estimator_node_reset_forgets_the_last_sample_reason(estimator_clean):
+    """After ~/reset the diagnostics' last_reason is that of a sample after the reset
+    ('none' until one comes), not the reason of a sample the reset discarded."""
+    before, after = estimator_clean['last_reason']
+    assert before is not None and after is None
 
 
 @pytest.mark.ros

@@ -334,6 +334,7 @@ class DragEstimatorNode(Node):
         self._pending.clear()
         self._controls.clear()
         self._last_state_t = self._last_control_t = None
+        self.last_result = None               # diagnostics: no sample since the reset
         response.success = True
         response.message = f"estimator reset to CD0 = {self.estimator.cd0:.6g}"
         self.get_logger().info(response.message)
