@@ -376,6 +376,24 @@ def test_plan_file_is_checked_against_the_problem(problem, tmp_path):
         load_plan_for(tmp_path / 'missing.npz', m, raw)
 
 
+def test_a_plan_of_another_model_is_refused_without_a_problem_file(problem, tmp_path):
+    """A plan saved by ``Plan.save`` (no problem file in it, as the API writes it) of a
+    model with other constants but the same names and bounds: its node derivatives are not
+    the problem's dynamics, and ``fly --plan`` / ``plan_file`` refuse it naming the state
+    and node (it was flown, 22 m off its own nominal trajectory)."""
+    from robust_traj_ros.core.problem import problem_from_dict
+    plan = get_plan(3)
+    plan.config = {}
+    path = plan.save(tmp_path / 'api.npz')
+    assert load_plan_for(path, problem.model, problem.raw).tf == plan.tf   # its own model
+    raw = copy.deepcopy(problem.raw)
+    raw['constants']['m'] = 7.5
+    other = problem_from_dict(raw).model
+    with pytest.raises(ConfigError, match=r'^plan file .*api\.npz: xdot: d\w+/dt = .* at node '
+                                          r'\d+ .*solved for another model'):
+        load_plan_for(path, other, raw)
+
+
 @pytest.mark.ros
 def test_fly_plan_flies_a_saved_plan_without_solving(tmp_path):
     """solve --flight --out, then fly --plan: the planner publishes the file's plan (no

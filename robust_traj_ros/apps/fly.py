@@ -425,7 +425,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help=f"{CASE_HELP} (default 3, or the --plan file's)")
     p.add_argument("--plan", default=None, metavar="FILE",
                    help="fly this plan of 'robust-traj solve --out' instead of solving "
-                        "(checked against the problem: names, sizes, bounds, version)")
+                        "(checked against the problem: names, sizes, bounds, dynamics, "
+                        "version)")
     p.add_argument("--mode", choices=LAW_CHOICES, default=None,
                    help="controller law (default: the case's own); cases 0 and 1 have "
                         "no gains and fly open_loop only, feedback and predicted need case 2 "

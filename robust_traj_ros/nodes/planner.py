@@ -75,8 +75,8 @@ Parameters (the table :func:`parameters`):
   plan before it starts
 * ``plan_file`` (string, read-only; default ''): a plan file of robust-traj solve --out
   to publish at start instead of solving ('' = solve); checked against the problem
-  (names, sizes, bounds, version) and the case parameter; re-plans solve, warm-started
-  from it
+  (names, sizes, bounds, dynamics, version) and the case parameter; re-plans solve,
+  warm-started from it
 
 A failed solve publishes nothing on the reference: the last good plan stays latched
 (transient local) and in use. Parameters are checked by the table (ranges, choices) and

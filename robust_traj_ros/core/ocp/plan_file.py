@@ -5,8 +5,10 @@ values) and refuses, with a :class:`~robust_traj_ros.core.checks.ConfigError` na
 what differs, one that does not belong to the problem: another package version, other
 state, control or parameter names, another nominal parameter or interval P, another
 model (the constants, states, controls and uncertain parameters of the problem file it
-was solved from), another initial state, a final state off its targets, or states and
-controls outside their bounds and rate limits. ``robust-traj fly --plan`` and the planner
+was solved from), another initial state, a final state off its targets, states and
+controls outside their bounds and rate limits, or node derivatives ``xdot`` that are not
+the problem's dynamics f(x, u, p0) (a plan of another model, also one saved by
+:meth:`Plan.save` without a problem file). ``robust-traj fly --plan`` and the planner
 node's ``plan_file`` parameter fly such a plan without solving.
 """
 
@@ -67,6 +69,7 @@ def check_plan_for(plan: Plan, model: Model, config: Optional[Mapping] = None) -
                               "file's")
     _check_states(plan, m)
     _check_controls(plan, m)
+    _check_dynamics(plan, m)
 
 
 def _close(a, b, scale) -> bool:
@@ -97,3 +100,17 @@ def _check_controls(plan: Plan, m: Model) -> None:
         if np.any(rate[:, j] < c.rate_lower - tol) or np.any(rate[:, j] > c.rate_upper + tol):
             raise ConfigError(f"{c.name} exceeds its rate limits [{c.rate_lower:.6g}, "
                               f"{c.rate_upper:.6g}] {c.unit}/s")
+
+
+def _check_dynamics(plan: Plan, m: Model) -> None:
+    """The plan's xdot is f(x, u, p0) of the model that solved it, node by node: another
+    model's plan (other constants or dynamics, with the same names and bounds) is refused
+    even when the plan carries no problem file to compare."""
+    f = m.derivatives_along(plan.x, plan.u, m.p0)[0]
+    for i, s in enumerate(m.states):
+        err = np.abs(plan.xdot[:, i] - f[:, i])
+        k = int(np.argmax(err))
+        if err[k] > TOL * max(1.0, float(np.max(np.abs(f[:, i])))):
+            raise ConfigError(f"xdot: d{s.name}/dt = {plan.xdot[k, i]:.6g} {s.unit}/s at node "
+                              f"{k} (t = {plan.t[k]:.6g} s), the problem's dynamics f(x, u, "
+                              f"p0) give {f[k, i]:.6g} there: solved for another model")
