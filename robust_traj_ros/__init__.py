@@ -35,9 +35,11 @@ The public API, importable from the package root whatever the layout below it::
 with :class:`PathConstraints` (``RobustOCP(..., path_constraints=...)``), the
 transcriptions :class:`Trapezoidal` and :class:`HermiteSimpson`, :func:`simulate` (the
 independent simulation of a plan's control law), :func:`load_problem`, and the errors
-:class:`ConfigError` (invalid input; the message names the field) and
-:class:`SolveError` (IPOPT failed). docs/api.md documents them. The names are resolved on
-first use, so that importing a light submodule does not load CasADi.
+:class:`ConfigError` (invalid input; the message names the field), :class:`ModelError`
+(an invalid model), :class:`PlanFileError` (a plan file that cannot be read or a plan
+whose fields disagree) and :class:`SolveError` (IPOPT failed). docs/api.md documents
+them. The names are resolved on first use, so that importing a light submodule does not
+load CasADi.
 """
 
 from robust_traj_ros.version import __version__
@@ -58,6 +60,8 @@ _PUBLIC = {
     "HermiteSimpson": "robust_traj_ros.core.ocp.transcription",
     "simulate": "robust_traj_ros.core.sim.simulate",
     "ConfigError": "robust_traj_ros.core.checks",
+    "ModelError": "robust_traj_ros.core.model.model",
+    "PlanFileError": "robust_traj_ros.core.ocp.plan",
 }
 
 __all__ = ["__version__", *_PUBLIC]

@@ -49,7 +49,9 @@ def test_public_api_from_the_package_root():
                 'Control': model_mod.Control, 'Parameter': model_mod.Parameter,
                 'OCPSettings': settings.OCPSettings, 'RobustOCP': robust_ocp.RobustOCP,
                 'Case': case.Case, 'Plan': plan.Plan,
-                'PathConstraints': description.PathConstraints}
+                'PathConstraints': description.PathConstraints,
+                # the errors docs/api.md says are raised, to be caught by their names
+                'ModelError': model_mod.ModelError, 'PlanFileError': plan.PlanFileError}
     for name, obj in expected.items():
         assert getattr(rt, name) is obj, name
         assert name in rt.__all__ and name in dir(rt)
