@@ -367,7 +367,10 @@ def test_plan_file_is_checked_against_the_problem(problem, tmp_path):
             'solved by robust_traj_ros 0.0.1')
     refused(lambda p: p.state_names.reverse(), 'state names')
     refused(lambda p: p.p_ub.__setitem__(0, 0.02), 'p_ub')
-    refused(lambda p: p.config['constants'].update(m=7.0), "'constants' section")
+    refused(lambda p: p.config['constants'].update(m=7.0), "'constants' section than the "
+            "problem file's: constants.m is 7.0 in the plan, 6.0 in the problem file$")
+    refused(lambda p: p.config['states']['V'].update(scale=3), r"file's: states\.V\.scale "
+            r"is 3 in the plan, 20 in the problem file$")
     refused(lambda p: p.x.__setitem__((-1, 2), 99.0), 'final h')
     refused(lambda p: p.x.__setitem__((0, 5), 16.0), 'initial V')
     refused(lambda p: p.u.__setitem__((5, 0), p.u[4, 0] + 0.1), 'C_L exceeds its rate limits')

@@ -5,11 +5,12 @@ values) and refuses, with a :class:`~robust_traj_ros.core.checks.ConfigError` na
 what differs, one that does not belong to the problem: another package version, other
 state, control or parameter names, another nominal parameter or interval P, another
 model (the constants, states, controls and uncertain parameters of the problem file it
-was solved from), another initial state, a final state off its targets, states and
-controls outside their bounds and rate limits, or node derivatives ``xdot`` that are not
-the problem's dynamics f(x, u, p0) (a plan of another model, also one saved by
-:meth:`Plan.save` without a problem file). ``robust-traj fly --plan`` and the planner
-node's ``plan_file`` parameter fly such a plan without solving.
+was solved from; the error names the first entry that differs, ``constants.m``), another
+initial state, a final state off its targets, states and controls outside their bounds
+and rate limits, or node derivatives ``xdot`` that are not the problem's dynamics f(x, u,
+p0) (a plan of another model, also one saved by :meth:`Plan.save` without a problem
+file). ``robust-traj fly --plan`` and the planner node's ``plan_file`` parameter fly such
+a plan without solving.
 """
 
 from __future__ import annotations
@@ -65,11 +66,27 @@ def check_plan_for(plan: Plan, model: Model, config: Optional[Mapping] = None) -
     raw = config or {}
     for section in MODEL_SECTIONS:
         if plan.config and section in raw and plan.config.get(section) != raw.get(section):
+            where, got, want = _difference(section, plan.config.get(section), raw[section])
             raise ConfigError(f"solved for another '{section}' section than the problem "
-                              "file's")
+                              f"file's: {where} is {got!r:.60} in the plan, {want!r:.60} in "
+                              "the problem file")
     _check_states(plan, m)
     _check_controls(plan, m)
     _check_dynamics(plan, m)
+
+
+def _difference(where: str, got, want) -> tuple[str, object, object]:
+    """The first entry (dotted path) where two parts of a problem file differ, with both
+    values (``None``: absent)."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        for key in [*want, *(k for k in got if k not in want)]:
+            if got.get(key) != want.get(key):
+                return _difference(f"{where}.{key}", got.get(key), want.get(key))
+    if isinstance(got, list) and isinstance(want, list) and len(got) == len(want):
+        for i, (a, b) in enumerate(zip(got, want)):
+            if a != b:
+                return _difference(f"{where}[{i}]", a, b)
+    return where, got, want
 
 
 def _close(a, b, scale) -> bool:
