@@ -356,6 +356,16 @@ def test_an_interrupted_fly_leaves_its_out_dir_as_it_was(tmp_path, where, hold, 
     _check_outputs(out)
 
 
+def test_an_interrupted_fly_recording_into_its_new_out_dir_leaves_nothing(tmp_path):
+    """``fly --out-dir D --record D/bag`` interrupted mid-flight: the bag is removed before
+    the --out-dir is closed, so the directory the run created goes as well (it was left
+    behind, empty: the bag was still in it when the --out-dir was closed)."""
+    out = tmp_path / 'fly'
+    _interrupted_into(tmp_path, out, None, ['fly', '--case', '0', '--out-dir', out,
+                                            '--record', out / 'bag', '--json'],
+                      None, 'flying to tf', 0.3, 'INT')
+
+
 KILLED_HOLDER = r'''
 import os, signal, sys, time
 from robust_traj_ros.ros.isolation import DirectoryLock

@@ -170,6 +170,9 @@ def fly(case: Optional[int] = None, mode: Optional[str] = None,
             stack.enter_context(out)      # figure process (entered inside it) is gone
         # forked before the nodes (no ROS thread yet): imports matplotlib meanwhile
         figures = None if out is None else stack.enter_context(FigureProcess(out.staging))
+        # inside the --out-dir: an interrupt removes a bag in it before the directory is
+        # closed (and removed, if this run created it)
+        stack.enter_context(_recording_removed_on_interrupt(record_dir))
         return _fly(ph, case, mode, true_cd0, config, record_dir, figures, out, noise_std,
                     seed, hold_time, plan_file, overwrite, discovery, sim_params,
                     **bringup_kw)
@@ -533,14 +536,13 @@ def run(args) -> int:
 
     out_dir = args.out_dir or None
     try:
-        with _recording_removed_on_interrupt(args.record):
-            summary = fly(case=args.case, mode=args.mode, true_cd0=args.true_cd0,
-                          config=args.config, record_dir=args.record, out_dir=out_dir,
-                          noise_std=args.noise_std, seed=args.seed,
-                          hold_time=args.hold_time, plan_file=args.plan,
-                          vehicle=args.vehicle, aircraft=args.aircraft,
-                          overwrite=args.overwrite,
-                          discovery="localhost" if args.discoverable else "off")
+        summary = fly(case=args.case, mode=args.mode, true_cd0=args.true_cd0,
+                      config=args.config, record_dir=args.record, out_dir=out_dir,
+                      noise_std=args.noise_std, seed=args.seed,
+                      hold_time=args.hold_time, plan_file=args.plan,
+                      vehicle=args.vehicle, aircraft=args.aircraft,
+                      overwrite=args.overwrite,
+                      discovery="localhost" if args.discoverable else "off")
     except DirectoryInUseError as e:
         print(f"robust-traj fly: {e}", file=sys.stderr)
         return 2
