@@ -269,6 +269,27 @@ def body_stale_state(plan_file):
     return out
 
 
+def body_refusals_logged_per_kind():
+    """A refusal of one kind right after one of another kind, in the controller and the
+    estimator: each node logs both (its throttle is per kind, not per call site), and the
+    second of one kind within the throttle period not."""
+    from robust_traj_ros.nodes.drag_estimator import DragEstimatorNode
+    rig = Rig()
+    node = rig.start_controller()
+    est = DragEstimatorNode()
+    rig.ex.add_node(est)
+    node._rejected('state', ValueError('NaN in x'))
+    node._rejected('estimate', ValueError('stale'))
+    node._rejected('state', ValueError('NaN in x again'))
+    est._reject('rejected_future_state', 'state stamped 1 s in the future')
+    est._reject('rejected_invalid_controls', 'controls rejected: NaN')
+    est._reject('rejected_future_state', 'state stamped 2 s in the future')
+    out = {'invalid': dict(node.invalid), 'counters': dict(est.counters)}
+    est.destroy_node()
+    rig.close()
+    return out
+
+
 # ================================================================ tests
 def test_no_reference_no_controls_and_mode_says_why():
     r = run_ros('test_controller_node:body_no_reference', timeout=TIMEOUT)
@@ -497,3 +518,30 @@ def test_an_estimate_of_some_parameters_holds_the_others_at_p0(plan_file):
     assert r['invalid'] == 0
     assert r['p_used'] == r['p0'][:2] + [0.018]
     assert r['mode'] == 'predicted: update (13) with the parameter estimate'
+
+
+def test_refusals_of_two_kinds_are_both_logged():
+    r = run_ros('test_controller_node:body_refusals_logged_per_kind', timeout=TIMEOUT)
+    assert r['invalid'] == {'reference': 0, 'state': 2, 'estimate': 1}
+    log = r.stderr_tail
+    assert 'invalid state message #1 ignored: NaN in x' in log, r
+    assert 'invalid estimate message #1 ignored: stale' in log, r
+    assert 'invalid state message #2' not in log, r          # the same kind: throttled
+    assert 'state stamped 1 s in the future' in log, r
+    assert 'controls rejected: NaN (rejected_invalid_controls: 1 so far)' in log, r
+    assert 'state stamped 2 s in the future' not in log, r
+
+
+def test_keyed_throttle_allows_each_key_once_per_period():
+    from robust_traj_ros.ros.throttle import KeyedThrottle
+    now = [0.0]
+    th = KeyedThrottle(2.0, clock=lambda: now[0])
+    assert th.allow('a') and th.allow('b') and not th.allow('a')
+    now[0] = 1.9
+    assert not th.allow('a') and not th.allow('b') and th.allow('c')
+    assert th.allow('a', period_s=1.0)           # a shorter period for this message
+    now[0] = 2.0
+    assert th.allow('b') and not th.allow('a')   # 'a' logged again at 1.9
+    now[0] = 3.9
+    assert th.allow('a')
+

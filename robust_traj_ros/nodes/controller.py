@@ -122,6 +122,7 @@ from robust_traj_ros.ros.params import (
     declare_parameters,
     state_qos_param,
 )
+from robust_traj_ros.ros.throttle import KeyedThrottle
 
 NODE_NAME = 'controller'
 ESTIMATE_WEIGHTINGS = ('none', 'shrink')
@@ -245,6 +246,7 @@ class ControllerNode(LifecycleNode):
         self._plan_gc = None
         self._lock = threading.Lock()
         self.invalid = {'reference': 0, 'state': 0, 'estimate': 0}
+        self._log_throttle = KeyedThrottle(_LOG_THROTTLE_S)
         self.ticks = 0
         self.references = 0
         self.active = False
@@ -412,8 +414,9 @@ class ControllerNode(LifecycleNode):
 
     def _rejected(self, what: str, err: Exception) -> None:
         self.invalid[what] += 1
-        self.get_logger().warning(f'invalid {what} message #{self.invalid[what]} ignored: {err}',
-                                  throttle_duration_sec=_LOG_THROTTLE_S)
+        if self._log_throttle.allow(what):        # per kind: one kind does not hide another
+            self.get_logger().warning(
+                f'invalid {what} message #{self.invalid[what]} ignored: {err}')
 
     def _stamp(self, header) -> float:
         """The message stamp, or the receipt time if the stamp is unset (0)."""

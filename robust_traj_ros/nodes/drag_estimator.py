@@ -98,6 +98,7 @@ from robust_traj_ros.ros.params import (
     declare_parameters,
     state_qos_param,
 )
+from robust_traj_ros.ros.throttle import KeyedThrottle
 
 PARAMETER = ESTIMATED
 #: Energy averaging block (EstimatorConfig's own default is 1 s). In the loop the first EKF
@@ -184,6 +185,7 @@ class DragEstimatorNode(Node):
         si = self.problem.model.state_names
         self._si = {n: si.index(n) for n in ("h", "gamma", "V")}
         self.counters = collections.Counter()
+        self._log_throttle = KeyedThrottle(_LOG_THROTTLE_S)
         self._controls: collections.deque = collections.deque()   # (t, u), increasing t
         self._pending: collections.deque = collections.deque()    # (t, x), increasing t
         self._last_state_t: Optional[float] = None
@@ -205,8 +207,8 @@ class DragEstimatorNode(Node):
     # --------------------------------------------------------------- inputs
     def _reject(self, kind: str, text: str) -> None:
         self.counters[kind] += 1
-        self.get_logger().warning(f"{text} ({kind}: {self.counters[kind]} so far)",
-                                  throttle_duration_sec=_LOG_THROTTLE_S)
+        if self._log_throttle.allow(kind):        # per kind: one kind does not hide another
+            self.get_logger().warning(f"{text} ({kind}: {self.counters[kind]} so far)")
 
     def _now(self) -> Optional[float]:
         """The node's clock [s], or None while it reads 0 (no simulated clock yet)."""

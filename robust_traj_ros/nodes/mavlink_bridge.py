@@ -239,6 +239,7 @@ from robust_traj_ros.ros.params import (
     declare_parameters,
     state_qos_param,
 )
+from robust_traj_ros.ros.throttle import KeyedThrottle
 
 NODE_NAME = 'mavlink_bridge'
 _LOG_THROTTLE_S = 2.0
@@ -399,7 +400,7 @@ class _RosOutputs(SessionOutputs):
 
     def __init__(self, node: 'MavlinkBridgeNode'):
         self.node = node
-        self._logged: dict = {}          # throttle key -> wall time of its last message
+        self._throttle = KeyedThrottle(_LOG_THROTTLE_S)   # per key (the session's kinds)
 
     def ros_time(self) -> float:
         return self.node.get_clock().now().nanoseconds * 1e-9
@@ -431,12 +432,8 @@ class _RosOutputs(SessionOutputs):
         self.node._set_release_timer(wait)
 
     def log(self, level, text, key=None, throttle=None) -> None:
-        if throttle:
-            now = time.monotonic()
-            last = self._logged.get(key)
-            if last is not None and now - last < throttle:
-                return
-            self._logged[key] = now
+        if throttle and not self._throttle.allow(key, throttle):
+            return
         # (one call site per severity: rclpy ties a call site to its severity)
         logger = self.node.get_logger()
         if level == 'error':

@@ -18,6 +18,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from robust_traj_ros.ros import conversions, topics
+from robust_traj_ros.ros.throttle import KeyedThrottle
 
 __all__ = ["FlightLog", "FlightMonitor"]
 
@@ -47,6 +48,7 @@ class FlightMonitor(Node):
         self.control_names = list(control_names)
         self.parameter_names = list(parameter_names)
         self.ignored = {"controls": 0, "estimate": 0, "mode": 0, "diagnostics": 0}
+        self._log_throttle = KeyedThrottle(_LOG_THROTTLE_S)
         self.create_subscription(JointState, topics.CONTROLS_TOPIC, self._on_controls,
                                  topics.CONTROLS_QOS)
         self.create_subscription(JointState, topics.ESTIMATE_TOPIC, self._on_estimate,
@@ -62,8 +64,8 @@ class FlightMonitor(Node):
             yield
         except Exception as e:  # noqa: BLE001 - a malformed message must not end the flight
             self.ignored[what] += 1
-            self.get_logger().warning(f"{what} message ignored: {e!r}",
-                                      throttle_duration_sec=_LOG_THROTTLE_S)
+            if self._log_throttle.allow(what):    # per kind: one kind does not hide another
+                self.get_logger().warning(f"{what} message ignored: {e!r}")
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
