@@ -45,6 +45,19 @@ def test_own_aircraft_is_found_before_the_wheels_and_others_by_name():
         F.aircraft_dir('../rtr_uav')
 
 
+def test_wheel_aircraft_open_without_their_data_logging(capfd):
+    """c172x declares a CSV <output> next to JSBSim's root (the installed wheel): opened
+    here it logs nothing, so no file is written there and no run_ic prints an error."""
+    fdm = F.open_fdm('c172x')
+    assert fdm.get_output_filename(0) == ''
+    fdm['ic/vt-fps'] = 50 / F.FT
+    fdm['ic/h-sl-ft'] = 500 / F.FT
+    for _ in range(2):
+        fdm.run_ic()
+    assert 'ERROR' not in capfd.readouterr().out
+    assert fdm.get_model_name() == 'c172x'
+
+
 def test_aircraft_has_the_spec_mass_area_and_polar():
     fdm = F.open_fdm('rtr_uav', rho=1.225)
     fdm['ic/vt-fps'] = 17 / F.FT

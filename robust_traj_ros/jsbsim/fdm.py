@@ -2,7 +2,8 @@
 
 Aircraft are found by name: the package's own ``aircraft/<name>/<name>.xml`` first
 (:data:`OWN_AIRCRAFT` is the spec's UAV), then the aircraft shipped with the ``jsbsim``
-wheel. :func:`open_fdm` returns a loaded ``jsbsim.FGFDMExec``.
+wheel. :func:`open_fdm` returns a loaded ``jsbsim.FGFDMExec``,
+without the data logging an aircraft file may declare (its ``<output>`` elements).
 
 What the point mass means, read from the 6-DOF (:func:`read`):
 
@@ -35,11 +36,14 @@ second order in distance / earth radius: 1e-9 relative over a 200 m manoeuvre).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import tempfile
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -117,15 +121,47 @@ def open_fdm(aircraft: str = OWN_AIRCRAFT, rate_hz: float = 400.0,
     base = aircraft_dir(aircraft)
     fdm = jsbsim.FGFDMExec(str(jsbsim_root()), None)
     fdm.set_debug_level(0)
+    with _without_logging(base, aircraft) as path:
+        fdm.set_aircraft_path(str(path))
+        if not fdm.load_model(aircraft):
+            raise JSBSimError(f"aircraft: {aircraft!r} did not load from {base}")
     fdm.set_aircraft_path(str(base))
-    if not fdm.load_model(aircraft):
-        raise JSBSimError(f"aircraft: {aircraft!r} did not load from {base}")
     fdm.set_dt(1.0 / rate_hz)
     if rho is not None:
         if not (isinstance(rho, (int, float)) and 0.01 <= rho <= 3.0):
             raise JSBSimError(f"rho: expected a density in [0.01, 3] kg/m^3, got {rho!r}")
         fdm["atmosphere/override/density"] = rho / SLUG_FT3
     return fdm
+
+
+@contextlib.contextmanager
+def _without_logging(base: Path, name: str) -> Iterator[Path]:
+    """An aircraft directory holding ``name`` without its data logging: the wheel's
+    aircraft files may declare ``<output>`` elements (c172x, B17, ...: a CSV file next to
+    JSBSim's root, reopened at every ``run_ic`` with an error on stdout when that fails).
+    If ``name.xml`` has any, it is loaded from a temporary copy without them (the
+    aircraft's other files linked); else ``base`` itself."""
+    xml = base / name / f"{name}.xml"
+    try:
+        tree = ET.parse(xml)
+    except (ET.ParseError, OSError):        # JSBSim reports what it cannot load
+        yield base
+        return
+    root = tree.getroot()
+    outputs = root.findall("output")
+    if not outputs:
+        yield base
+        return
+    for el in outputs:
+        root.remove(el)
+    with tempfile.TemporaryDirectory(prefix="rtr-aircraft-") as tmp:
+        copy = Path(tmp) / name
+        copy.mkdir()
+        for entry in (base / name).iterdir():
+            if entry.name != xml.name:
+                (copy / entry.name).symlink_to(entry)
+        tree.write(copy / xml.name, encoding="utf-8", xml_declaration=True)
+        yield Path(tmp)
 
 
 def set_frozen(fdm, frozen: bool) -> None:
