@@ -209,6 +209,29 @@ def test_vehicle_noise_is_seeded_and_arguments_are_checked(model):
     assert np.std(np.array(a)[:, 2]) > 0 and np.all(np.array(a)[:, 0] == v.x[0])
 
 
+def test_vehicle_reports_what_it_cannot_fly_as_the_point_mass_simulators_do(vehicle, model):
+    """A first command no attitude gives (C_L 1 at 28.6 deg bank: the elevator at its stop)
+    is a failure (the state frozen, time advancing), not an exception out of step; an
+    initial state it cannot trim, a negative CD0 and a bad cd0_base are argument errors
+    naming the argument."""
+    vehicle.reset()
+    x0 = vehicle.x.copy()
+    vehicle.step([1.0, 0.5, 1.0], 0.02)
+    assert not vehicle.ok and 'first command cannot be flown' in vehicle.failure
+    assert 'np.float64' not in vehicle.failure
+    assert np.array_equal(vehicle.step([1.0, 0.5, 1.0], 0.02), x0)
+    assert vehicle.t == pytest.approx(0.04)
+    vehicle.reset()
+    assert vehicle.ok
+    x = [0, 0, 100, 0, 0, 17]
+    with pytest.raises(JSBSimVehicleError, match='^x0: trim .*V'):
+        JSBSimVehicle(model, [0.015], [0, 0, 100, 0, 0, 0.5])
+    with pytest.raises(JSBSimVehicleError, match='^p_true: CD0 must be finite and >= 0'):
+        JSBSimVehicle(model, [-0.001], x)
+    with pytest.raises(JSBSimVehicleError, match='^cd0_base: '):
+        JSBSimVehicle(model, [0.015], x, cd0_base=0.0)
+
+
 # ----------------------------------------------------------------------- fit
 def test_fit_recovers_the_aircraft_polar_and_writes_a_problem(tmp_path):
     from robust_traj_ros.core.problem import load_problem

@@ -334,8 +334,8 @@ def trim(aircraft: str | object = OWN_AIRCRAFT, V: float = 17.0, gamma: float = 
     if not np.all(np.abs(np.append(r, _side_coefficient(fdm))) < max(tol, ACCEPT)):
         raise JSBSimError(f"trim of {name} at V={V} m/s, gamma={math.degrees(gamma):.2f} deg, "
                           f"bank={math.degrees(bank):.2f} deg failed: residuals "
-                          f"{dict(zip(RESIDUALS, np.round(r, 9)))} at "
-                          f"{dict(zip(UNKNOWNS, np.round(z, 5)))}")
+                          f"{dict(zip(RESIDUALS, np.round(r, 9).tolist()))} at "
+                          f"{dict(zip(UNKNOWNS, np.round(z, 5).tolist()))}")
     return _result(fdm, name, V, gamma, bank, heading[0], alt, omega, z, r, rev, best.nfev,
                    t0)
 
@@ -483,8 +483,9 @@ def trim_to_controls(fdm, V: float, gamma: float, psi: float, alt: float, C_L: f
     if not np.all(np.abs(f) < max(tol, ACCEPT)):
         raise JSBSimError(f"{name}: no attitude and controls give C_L={C_L:.4g}, bank="
                           f"{math.degrees(bank):.3g} deg, thrust={thrust:.4g} N at V={V} m/s, "
-                          f"gamma={math.degrees(gamma):.3g} deg (residuals {np.round(f, 9)} "
-                          f"at {dict(zip(UNKNOWNS, np.round(z, 5)))})")
+                          f"gamma={math.degrees(gamma):.3g} deg (residuals "
+                          f"{np.round(f, 9).tolist()} "
+                          f"at {dict(zip(UNKNOWNS, np.round(z, 5).tolist()))})")
     rates = point_mass_rates(V, gamma, z[0], C_L, bank, qS, mass, grav)
     rev = rpm(fdm)
     return _result(fdm, name, V, gamma, bank, heading[0], alt, 0.0, z, _residuals(fdm), rev,

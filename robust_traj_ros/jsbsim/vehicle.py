@@ -24,9 +24,10 @@ aircraft through :class:`~.inner_loops.InnerLoops`:
   gravity (WGS84 with J2) less the centrifugal acceleration of the earth's rotation is
   the spec's g = 9.81 m/s^2 (measured: the level-flight trim's effective lift / mass).
 
-Failures (non-finite state, airspeed at or below ``v_min``, ground contact) stop the
-vehicle like ``VehicleSim``: :attr:`failure` says why, the state is frozen, time still
-advances.
+Failures (non-finite state, airspeed at or below ``v_min``, ground contact, a first
+command the aircraft cannot take on at launch) stop the vehicle like ``VehicleSim``:
+:attr:`failure` says why, the state is frozen, time still advances. An initial state the
+aircraft cannot trim is an argument error (``x0``), as a non-finite one is.
 """
 
 from __future__ import annotations
@@ -119,6 +120,10 @@ class JSBSimVehicle(VehicleBase):
         if list(model.parameter_names) not in ([], ["CD0"]):
             raise JSBSimVehicleError(f"p_true: only CD0 can be uncertain on the JSBSim vehicle, "
                                      f"got parameters {model.parameter_names}")
+        if cd0_base is not None and not (isinstance(cd0_base, (int, float))
+                                         and math.isfinite(cd0_base) and cd0_base > 0):
+            raise JSBSimVehicleError(f"cd0_base: expected the finite CD0 > 0 of the drag "
+                                     f"function at aero/cd0-scale 1, got {cd0_base!r}")
         self.cd0_base = cd0_base if cd0_base is not None else CD0_BASE.get(aircraft)
         self.x0 = _vector("x0", x0, model.nx)
         self.noise_std = check_noise_std(noise_std, model, JSBSimVehicleError)
@@ -150,6 +155,8 @@ class JSBSimVehicle(VehicleBase):
     def _set_cd0(self, cd0: Optional[float]) -> None:
         if cd0 is None:
             return
+        if not (math.isfinite(cd0) and cd0 >= 0):
+            raise JSBSimVehicleError(f"p_true: CD0 must be finite and >= 0, got {cd0!r}")
         if self.cd0_base is None:
             raise JSBSimVehicleError(
                 f"aircraft {self.aircraft!r}: no CD0 scale known; pass cd0_base (the CD0 of "
@@ -171,8 +178,11 @@ class JSBSimVehicle(VehicleBase):
                 raise JSBSimVehicleError(f"x0: the aircraft would start at altitude {alt:.3g} m "
                                          "(< 1 m above the ground)")
             psi = chi_to_course(float(x0[3]), self.frame)
-            self._trims[key] = trim(self.fdm, V=float(x0[5]), gamma=float(x0[4]), bank=0.0,
-                                    psi=psi, alt=alt, lat=lat, lon=lon)
+            try:
+                self._trims[key] = trim(self.fdm, V=float(x0[5]), gamma=float(x0[4]),
+                                        bank=0.0, psi=psi, alt=alt, lat=lat, lon=lon)
+            except JSBSimError as e:     # the aircraft cannot fly the initial state
+                raise JSBSimVehicleError(f"x0: {e}") from e
         return self._trims[key]
 
     def _thrust_map(self, tr: TrimResult) -> ThrustMap:
@@ -212,8 +222,6 @@ class JSBSimVehicle(VehicleBase):
         """The aircraft's CD0 scale from ``p_true`` (which a caller may change)."""
         cd0 = self._cd0_true()
         if cd0 is not None and (self.cd0_scale is None or cd0 != self._cd0_applied):
-            if not (math.isfinite(cd0) and cd0 >= 0):
-                raise JSBSimVehicleError(f"p_true: CD0 must be finite and >= 0, got {cd0!r}")
             self._set_cd0(cd0)
 
     def _hold_start(self) -> None:
@@ -262,9 +270,7 @@ class JSBSimVehicle(VehicleBase):
         self.u_applied = ua
         if self.failure is None:
             self._apply_p_true()
-            if self._ticks == 0 and self.launch and (
-                    self._launched is None or np.any(ua != self._launched)):
-                self._launch(ua)
+            self._launch_with(ua)
         C_L, phi, T = float(ua[0]), -float(ua[1]), float(ua[2]) * self.Tmax
         # the commands' rate fed forward by the inner loops (a sampled controller's
         # commands step every hold; the point mass applies each at once)
@@ -300,12 +306,22 @@ class JSBSimVehicle(VehicleBase):
         self.u_applied = ua
         if self.failure is None:
             self._apply_p_true()
-            if self._ticks == 0 and self.launch and (
-                    self._launched is None or np.any(ua != self._launched)):
-                self._launch(ua)
+            self._launch_with(ua)
         self._hold_start()
         self.steps += n
         return self.x.copy()
+
+    def _launch_with(self, ua: np.ndarray) -> None:
+        """Launch with the first command ``ua`` (see :meth:`step`) if it is one; a command
+        the aircraft cannot take on at the initial state (no attitude and controls give
+        it: too little thrust, an elevator at its stop) is a :attr:`failure`, as a state
+        it cannot fly would be."""
+        if self._ticks == 0 and self.launch and (
+                self._launched is None or np.any(ua != self._launched)):
+            try:
+                self._launch(ua)
+            except JSBSimError as e:
+                self.failure = f"t={self.t:.4f} s: the first command cannot be flown: {e}"
 
     def _launch(self, ua: np.ndarray) -> None:
         key = (tuple(np.round(self.x0, 12)), tuple(np.round(ua, 12)), self.cd0_scale)
