@@ -342,6 +342,22 @@ def test_fit_out_is_checked_before_the_fit(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / 'no').exists()
 
 
+def test_fit_aircraft_is_checked_before_the_fit(monkeypatch, capsys):
+    """An unknown ``--aircraft`` is a configuration error naming the option and the
+    aircraft that exist, before the fit (and before its name makes the default --out)."""
+    from robust_traj_ros.apps.cli import main
+    from robust_traj_ros.jsbsim import fit as fit_module
+
+    def no_fit(*a, **k):
+        raise AssertionError('the fit ran before --aircraft was checked')
+    monkeypatch.setattr(fit_module, 'fit_aircraft', no_fit)
+    for name, says in (('no_such_aircraft', 'available: rtr_uav, '),
+                       ('../rtr_uav', 'plain aircraft name')):
+        assert main(['jsbsim', 'fit', '--aircraft', name]) == 2
+        err = capsys.readouterr().err
+        assert 'configuration error: --aircraft: ' in err and says in err
+
+
 def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, monkeypatch):
     from robust_traj_ros.core import atomic
     from robust_traj_ros.core.checks import ConfigError

@@ -105,10 +105,14 @@ def check_grid(args) -> None:
 
 def cmd_fit(args) -> int:
     from robust_traj_ros.core.problem import find_config, load_problem  # noqa: PLC0415
-    from robust_traj_ros.jsbsim.fdm import JSBSimError  # noqa: PLC0415 (needs jsbsim)
+    from robust_traj_ros.jsbsim.fdm import JSBSimError, aircraft_dir  # noqa: PLC0415
     from robust_traj_ros.jsbsim.fit import fit_aircraft, write_problem  # noqa: PLC0415
 
     check_grid(args)
+    try:
+        aircraft_dir(args.aircraft)             # (its name is in the default --out)
+    except JSBSimError as e:                    # "aircraft: ..." -> "--aircraft: ..."
+        raise ConfigError(f"--{e}") from e
     out = output_path(args)                     # before the fit (seconds), not after it
     try:
         rho = None if args.standard_atmosphere else \
