@@ -226,6 +226,10 @@ def test_vehicle_reports_what_it_cannot_fly_as_the_point_mass_simulators_do(vehi
     x = [0, 0, 100, 0, 0, 17]
     with pytest.raises(JSBSimVehicleError, match='^x0: trim .*V'):
         JSBSimVehicle(model, [0.015], [0, 0, 100, 0, 0, 0.5])
+    with pytest.raises(JSBSimVehicleError, match='^x0: '):
+        vehicle.reset([0, 0, 100, 0, 0, 0.5])
+    vehicle.reset()                      # from the previous initial state, not the refused
+    assert vehicle.ok and vehicle.x == pytest.approx(x0, abs=1e-9)
     with pytest.raises(JSBSimVehicleError, match='^p_true: CD0 must be finite and >= 0'):
         JSBSimVehicle(model, [-0.001], x)
     with pytest.raises(JSBSimVehicleError, match='^cd0_base: '):

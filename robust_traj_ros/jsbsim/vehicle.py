@@ -195,11 +195,12 @@ class JSBSimVehicle(VehicleBase):
     # ----------------------------------------------------------------- state
     def reset(self, x0=None) -> None:
         """Back to the initial state (or ``x0``), trimmed, time ``t0``, the noise generator
-        re-seeded."""
-        if x0 is not None:
-            self.x0 = _vector("x0", x0, self.model.nx)
+        re-seeded. An ``x0`` it cannot trim at raises (:class:`JSBSimVehicleError`) and is
+        not kept: ``reset()`` then starts from the previous initial state."""
+        x0 = self.x0 if x0 is None else _vector("x0", x0, self.model.nx)
         self._apply_p_true()
-        tr = self._trim_at(self.x0)
+        tr = self._trim_at(x0)
+        self.x0 = x0
         tm = self._thrust_map(tr)
         restore_trim(self.fdm, tr)
         self.trim_result = tr
