@@ -362,6 +362,27 @@ def test_fit_aircraft_is_checked_before_the_fit(monkeypatch, capsys):
         assert 'configuration error: --aircraft: ' in err and says in err
 
 
+def test_fit_refuses_speeds_below_the_aircrafts_stall_before_the_fit(tmp_path, monkeypatch,
+                                                                    capsys):
+    """The default speeds are the UAV's: on c172p (stall 22.6 m/s) every trim would fail,
+    minutes each; a configuration error naming --speeds and the range instead, in a
+    second, nothing written. The UAV's own defaults pass the check."""
+    from robust_traj_ros.apps.cli import main
+    from robust_traj_ros.jsbsim import fit as fit_module
+
+    def no_fit(*a, **k):
+        raise AssertionError('the fit ran over speeds the aircraft cannot trim at')
+    monkeypatch.setattr(fit_module, 'fit_aircraft', no_fit)
+    out = tmp_path / 'c172p.yaml'
+    assert main(['jsbsim', 'fit', '--aircraft', 'c172p', '--out', str(out)]) == 2
+    err = capsys.readouterr().err
+    assert 'configuration error: --speeds: 14, 15.5, 17, 18.5, 20 m/s below' in err
+    assert 'stall speed' in err and "default speeds are the package's UAV's" in err
+    assert not out.exists()
+    v_min, v_stall, clmax = fit_module.lowest_speed('rtr_uav', (0.0, 25.0), V=14.0)
+    assert v_min < v_stall < 14.0 and clmax > 1.0
+
+
 def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, monkeypatch):
     from robust_traj_ros.core import atomic
     from robust_traj_ros.core.checks import ConfigError

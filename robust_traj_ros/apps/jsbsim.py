@@ -2,10 +2,12 @@
 
 ``jsbsim fit --aircraft NAME [--out FILE]`` trims the aircraft over a grid of speeds and
 flight-path angles, fits the point mass (CD0, k, Tmax, C_L range) and writes a problem
-file (:mod:`robust_traj_ros.jsbsim.fit`), atomically (complete or absent). ``--out`` is
-checked before the fit: a file name in an existing, writable directory (a directory, or a
-missing parent directory, is a configuration error); only the default
-``out/jsbsim/<aircraft>.yaml`` has its directory created. :func:`register` adds the
+file (:mod:`robust_traj_ros.jsbsim.fit`), atomically (complete or absent). ``--aircraft``,
+``--speeds`` (not below the aircraft's stall speed:
+:func:`~robust_traj_ros.jsbsim.fit.lowest_speed`) and ``--out`` are checked before the fit;
+``--out``: a file name in an existing, writable directory (a directory, or a missing parent
+directory, is a configuration error); only the default ``out/jsbsim/<aircraft>.yaml`` has
+its directory created. :func:`register` adds the
 subcommand to the command line's subparsers; :func:`run` runs the chosen tool. Exit
 codes: 0 success, 2 an unknown aircraft, a failed trim or invalid arguments (``--out``
 included).
@@ -30,6 +32,8 @@ from robust_traj_ros.jsbsim.fdm import GAMMA_RANGE, V_RANGE
 
 #: the largest |--gammas| [deg]: the trim's range
 GAMMA_MAX_DEG = round(math.degrees(GAMMA_RANGE[1]), 2)
+#: --speeds' default [m/s]: the package's UAV's (the fit of docs/jsbsim.md)
+DEFAULT_SPEEDS = [14.0, 15.5, 17.0, 18.5, 20.0]
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -45,8 +49,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                            "Trim the aircraft over a grid of airspeeds and flight-path "
                            "angles, fit CD0 + k C_L^2, Tmax and the C_L range, and write a "
                            "problem file (the template's states, controls and settings)."),
-                       epilog="example: robust-traj jsbsim fit --aircraft c172p --out "
-                              "c172p.yaml; " + exit_codes(own="") + " (an unknown aircraft "
+                       epilog="example: robust-traj jsbsim fit --aircraft c172p --speeds "
+                              "45 50 55 --gammas 0 2 4 --standard-atmosphere --out c172p.yaml "
+                              "(the default speeds are the UAV's, below a C172's stall); "
+                              + exit_codes(own="") + " (an unknown aircraft "
                               "or a failed trim is a configuration error)")
     f.add_argument("--aircraft", default="rtr_uav",
                    help="aircraft name: the package's own (rtr_uav) or one of the jsbsim "
@@ -56,9 +62,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "out/jsbsim/<aircraft>.yaml, its directory created if missing)")
     f.add_argument("--template", default="uav_climb.yaml",
                    help="problem file whose states, controls and settings are kept")
-    f.add_argument("--speeds", type=float, nargs="+", default=[14.0, 15.5, 17.0, 18.5, 20.0],
+    f.add_argument("--speeds", type=float, nargs="+", default=DEFAULT_SPEEDS,
                    metavar="V", help=f"trim airspeeds [m/s], each in [{V_RANGE[0]:g}, "
-                                     f"{V_RANGE[1]:g}]")
+                                     f"{V_RANGE[1]:g}] and not far below the aircraft's "
+                                     "stall speed (checked before the fit)")
     f.add_argument("--gammas", type=float, nargs="+", default=[0.0, 5.0, 10.0, 15.0, 20.0,
                                                                 25.0],
                    metavar="DEG", help=f"trim flight-path angles [deg], each in "
@@ -106,7 +113,11 @@ def check_grid(args) -> None:
 def cmd_fit(args) -> int:
     from robust_traj_ros.core.problem import find_config, load_problem  # noqa: PLC0415
     from robust_traj_ros.jsbsim.fdm import JSBSimError, aircraft_dir  # noqa: PLC0415
-    from robust_traj_ros.jsbsim.fit import fit_aircraft, write_problem  # noqa: PLC0415
+    from robust_traj_ros.jsbsim.fit import (  # noqa: PLC0415
+        fit_aircraft,
+        lowest_speed,
+        write_problem,
+    )
 
     check_grid(args)
     try:
@@ -117,6 +128,16 @@ def cmd_fit(args) -> int:
     try:
         rho = None if args.standard_atmosphere else \
             load_problem(find_config(args.template)).model.constants["rho"]
+        v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas, V=min(args.speeds),
+                                             rho=rho)
+        slow = sorted({v for v in args.speeds if v < v_min})
+        if slow:
+            raise ConfigError(
+                f"--speeds: {', '.join(f'{v:g}' for v in slow)} m/s below what "
+                f"{args.aircraft} can trim at: its stall speed is {v_stall:.3g} m/s (C_L max "
+                f"{clmax:.3g} of an alpha sweep), the fit needs speeds in [{v_min:.3g}, "
+                f"{V_RANGE[1]:g}] m/s" + (" (the default speeds are the package's UAV's)"
+                                          if args.speeds == DEFAULT_SPEEDS else ""))
         fit = fit_aircraft(args.aircraft, speeds=args.speeds, gammas_deg=args.gammas, rho=rho)
         if args.out is None:
             out.parent.mkdir(parents=True, exist_ok=True)     # the default directory only

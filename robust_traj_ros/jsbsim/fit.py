@@ -38,7 +38,7 @@ from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, yaml_load
 from robust_traj_ros.core.problem import find_config, problem_from_dict
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
-from robust_traj_ros.jsbsim.trim import set_state, set_throttle, spin_up, trim
+from robust_traj_ros.jsbsim.trim import LOWER, UPPER, set_state, set_throttle, spin_up, trim
 from robust_traj_ros.jsbsim.vehicle import LATITUDE_DEG, LONGITUDE_DEG
 
 
@@ -152,6 +152,37 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
         rms_residual=float(np.sqrt(np.mean(res**2))), max_residual=float(np.max(np.abs(res))),
         max_trim_residual=float(max(p["max_trim_residual"] for p in points)),
         points=points, full_throttle=full, seconds=time.perf_counter() - t0)
+
+
+#: the share of the weight the thrust's normal component may carry near the stall
+#: (T sin alpha): :func:`lowest_speed` refuses only speeds that cannot trim with it
+THRUST_LIFT_MARGIN = 1.2
+
+
+def lowest_speed(aircraft: str = OWN_AIRCRAFT, gammas_deg: Sequence[float] = (0.0,),
+                 V: float = 20.0, rho: Optional[float] = 1.225, alt: float = 100.0,
+                 latitude_deg: float = LATITUDE_DEG) -> tuple[float, float, float]:
+    """``(V_min, V_stall, C_L_max)``: the stall speed of ``aircraft`` at the grid's steepest
+    flight-path angle, V_stall = sqrt(2 m g cos(gamma) / (rho S C_L_max)) with C_L_max the
+    largest lift coefficient of an alpha sweep over the trim's alpha range at ``V`` (controls
+    neutral, engine off), and V_min = V_stall / sqrt(:data:`THRUST_LIFT_MARGIN`), below which
+    no trim can succeed; a fit over such speeds would spend seconds per failed trim (the
+    wheel's aircraft: minutes) to find that out. ``rho``: as :func:`fit_aircraft`."""
+    fdm = open_fdm(aircraft, rho=rho)
+    lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
+    cls, q = [], None
+    for a in np.linspace(LOWER[0], UPPER[0], 65):
+        set_state(fdm, V, 0.0, float(a), 0.0, 0.0, alt, 0.0, lat=lat, lon=lon)
+        fdm.run_ic()
+        q = read(fdm)
+        cls.append(q["C_L"])
+    clmax = float(max(cls))
+    if not clmax > 0:
+        raise JSBSimError(f"fit of {aircraft}: its lift coefficient is not positive over "
+                          f"alpha in [{LOWER[0]}, {UPPER[0]}] rad (largest {clmax:.3g})")
+    cos_g = math.cos(math.radians(max(abs(g) for g in gammas_deg)))
+    v_stall = math.sqrt(2 * q["mass"] * q["g"] * cos_g / (q["rho"] * q["S"] * clmax))
+    return v_stall / math.sqrt(THRUST_LIFT_MARGIN), v_stall, clmax
 
 
 def problem_dict(fit: FitResult, template: str | Path = "uav_climb.yaml") -> dict:
