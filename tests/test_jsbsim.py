@@ -366,7 +366,8 @@ def test_fit_refuses_speeds_below_the_aircrafts_stall_before_the_fit(tmp_path, m
                                                                     capsys):
     """The default speeds are the UAV's: on c172p (stall 22.6 m/s) every trim would fail,
     minutes each; a configuration error naming --speeds and the range instead, in a
-    second, nothing written. The UAV's own defaults pass the check."""
+    second, nothing written (and naming --aircraft for a glider, which has no thrust to
+    fit). The UAV's own defaults pass the check."""
     from robust_traj_ros.apps.cli import main
     from robust_traj_ros.jsbsim import fit as fit_module
 
@@ -379,6 +380,8 @@ def test_fit_refuses_speeds_below_the_aircrafts_stall_before_the_fit(tmp_path, m
     assert 'configuration error: --speeds: 14, 15.5, 17, 18.5, 20 m/s below' in err
     assert 'stall speed' in err and "default speeds are the package's UAV's" in err
     assert not out.exists()
+    assert main(['jsbsim', 'fit', '--aircraft', 'SGS', '--out', str(out)]) == 2   # a glider
+    assert "configuration error: --aircraft: 'SGS' has no engine" in capsys.readouterr().err
     v_min, v_stall, clmax = fit_module.lowest_speed('rtr_uav', (0.0, 25.0), V=14.0)
     assert v_min < v_stall < 14.0 and clmax > 1.0
 

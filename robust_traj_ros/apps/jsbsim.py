@@ -128,8 +128,11 @@ def cmd_fit(args) -> int:
     try:
         rho = None if args.standard_atmosphere else \
             load_problem(find_config(args.template)).model.constants["rho"]
-        v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas, V=min(args.speeds),
-                                             rho=rho)
+        try:
+            v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas,
+                                                 V=min(args.speeds), rho=rho)
+        except JSBSimError as e:                # "aircraft: ..." (no engine, no lift)
+            raise ConfigError(f"--{e}") from e
         slow = sorted({v for v in args.speeds if v < v_min})
         if slow:
             raise ConfigError(

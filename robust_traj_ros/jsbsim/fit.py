@@ -38,7 +38,15 @@ from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, yaml_load
 from robust_traj_ros.core.problem import find_config, problem_from_dict
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
-from robust_traj_ros.jsbsim.trim import LOWER, UPPER, set_state, set_throttle, spin_up, trim
+from robust_traj_ros.jsbsim.trim import (
+    LOWER,
+    UPPER,
+    engines,
+    set_state,
+    set_throttle,
+    spin_up,
+    trim,
+)
 from robust_traj_ros.jsbsim.vehicle import LATITUDE_DEG, LONGITUDE_DEG
 
 
@@ -78,7 +86,7 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
         raise JSBSimError("fit: need at least 3 distinct trim points (distinct speeds x "
                           f"distinct gammas), got {len(speeds)} x {len(gammas)}")
     t0 = time.perf_counter()
-    fdm = open_fdm(aircraft, rho=rho)
+    fdm = _open_powered(aircraft, rho)
     lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
     points, failures, level = [], [], {}
     guess = None
@@ -154,6 +162,16 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
         points=points, full_throttle=full, seconds=time.perf_counter() - t0)
 
 
+def _open_powered(aircraft: str, rho: Optional[float]):
+    """The aircraft opened (:func:`~.fdm.open_fdm`); JSBSimError naming ``aircraft`` if it
+    has no engine (a glider, a ball): the point mass's thrust cannot be fitted to it."""
+    fdm = open_fdm(aircraft, rho=rho)
+    if engines(fdm) == 0:
+        raise JSBSimError(f"aircraft: {aircraft!r} has no engine, so the point mass's thrust "
+                          "(Tmax) cannot be fitted to it")
+    return fdm
+
+
 #: the share of the weight the thrust's normal component may carry near the stall
 #: (T sin alpha): :func:`lowest_speed` refuses only speeds that cannot trim with it
 THRUST_LIFT_MARGIN = 1.2
@@ -168,7 +186,7 @@ def lowest_speed(aircraft: str = OWN_AIRCRAFT, gammas_deg: Sequence[float] = (0.
     neutral, engine off), and V_min = V_stall / sqrt(:data:`THRUST_LIFT_MARGIN`), below which
     no trim can succeed; a fit over such speeds would spend seconds per failed trim (the
     wheel's aircraft: minutes) to find that out. ``rho``: as :func:`fit_aircraft`."""
-    fdm = open_fdm(aircraft, rho=rho)
+    fdm = _open_powered(aircraft, rho)
     lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
     cls, q = [], None
     for a in np.linspace(LOWER[0], UPPER[0], 65):
@@ -178,8 +196,8 @@ def lowest_speed(aircraft: str = OWN_AIRCRAFT, gammas_deg: Sequence[float] = (0.
         cls.append(q["C_L"])
     clmax = float(max(cls))
     if not clmax > 0:
-        raise JSBSimError(f"fit of {aircraft}: its lift coefficient is not positive over "
-                          f"alpha in [{LOWER[0]}, {UPPER[0]}] rad (largest {clmax:.3g})")
+        raise JSBSimError(f"aircraft: {aircraft!r} makes no lift over alpha in "
+                          f"[{LOWER[0]}, {UPPER[0]}] rad (largest C_L {clmax:.3g})")
     cos_g = math.cos(math.radians(max(abs(g) for g in gammas_deg)))
     v_stall = math.sqrt(2 * q["mass"] * q["g"] * cos_g / (q["rho"] * q["S"] * clmax))
     return v_stall / math.sqrt(THRUST_LIFT_MARGIN), v_stall, clmax
