@@ -337,6 +337,23 @@ def test_reset():
         est.reset(sigma=0.0)
 
 
+def test_time_alone_widens_the_variance_at_most_to_the_clamp_range():
+    """A clock jump forward (boot time to Unix time: 1.7e9 s) adds process noise for the
+    whole gap; the variance stops at the clamp range's half width squared, the widest
+    spread an estimate clamped to that range can have (a wider prior is kept)."""
+    cfg = EstimatorConfig()
+    cap = ((cfg.cd0_max - cfg.cd0_min) / 2) ** 2
+    est = DragEstimator(cfg)
+    est.update(0.0, 100.0, 17.0, 0.3, 0.7)
+    est.update(1.7e9, 100.0, 17.0, 0.3, 0.7)
+    assert est.variance == cap
+    assert cfg.process_noise_std ** 2 * 1.7e9 > 10 * cap           # what it would have been
+    est.reset(sigma=1.0)                                           # a wider prior is kept
+    est.update(0.0, 100.0, 17.0, 0.3, 0.7)
+    est.update(10.0, 100.0, 17.0, 0.3, 0.7)
+    assert est.variance == 1.0
+
+
 # -------------------------------------------------------------- validation
 @pytest.mark.parametrize("field, value", [
     ("m", 0.0), ("m", -6.0), ("g", math.nan), ("rho", math.inf), ("S", -0.7), ("Tmax", 0.0),

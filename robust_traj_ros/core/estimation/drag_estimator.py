@@ -63,7 +63,10 @@ Gating
   becomes the time base that would make every later sample "out of order"; a time base
   already ahead of ``now`` by more than that (a clock reset, or samples given without
   ``now``) is dropped (``time_base_resets``) and the next sample starts a new chain.
-* Every other sample advances time: ``P += process_noise_std^2 * dt``.
+* Every other sample advances time: ``P += process_noise_std^2 * dt``, at most
+  ``((cd0_max - cd0_min) / 2)^2`` or the prior's variance if that is larger (the estimate
+  is clamped to that range; a long gap or a clock jump forward would otherwise report a
+  spread of the order of CD0 itself).
 * The sample is learned from only if ``V >= v_floor``, ``delta_T`` lies in
   ``[0, 1]`` and the gap to the previous sample is ``<= max_dt``.  A
   non-informative sample breaks the chain of contiguous blocks (the partial
@@ -326,6 +329,9 @@ class DragEstimator:
         self._ekf.x = np.array([[float(cd0)]])
         self._ekf.P = np.array([[float(sigma) ** 2]])
         self._ekf.Q = np.zeros((1, 1))
+        #: the largest variance time alone gives: the clamp range's half width squared
+        #: (or the prior's, if wider)
+        self._variance_cap = max(((c.cd0_max - c.cd0_min) / 2) ** 2, float(sigma) ** 2)
         self._last_t: Optional[float] = None
         self._reset_chain()
         self.stats = {
@@ -393,6 +399,8 @@ class DragEstimator:
         if dt is not None:
             self._ekf.Q = np.array([[c.process_noise_std ** 2 * dt]])
             self._ekf.predict()
+            if self._ekf.P[0, 0] > self._variance_cap:   # a long gap, a clock jump forward
+                self._ekf.P = np.array([[self._variance_cap]])
         self._last_t = t
 
         if V < c.v_floor:
