@@ -51,6 +51,6 @@
     #   that subscribers have the plan before it starts (double; read-only; [0, 3600])
     start_delay: 0.0
     # a plan file of robust-traj solve --out to publish at start instead of solving ('' =
-    #   solve); checked against the problem (names, sizes, bounds, version) and the case
-    #   parameter; re-plans solve, warm-started from it (string; read-only)
+    #   solve); checked against the problem (names, sizes, bounds, dynamics, version) and the
+    #   case parameter; re-plans solve, warm-started from it (string; read-only)
     plan_file: ''

@@ -234,8 +234,8 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
               range=(0.0, 3600.0), read_only=True),
         Param("plan_file", "", "a plan file of robust-traj solve --out to publish at start "
               "instead of solving ('' = solve); checked against the problem (names, sizes, "
-              "bounds, version) and the case parameter; re-plans solve, warm-started from "
-              "it", read_only=True),
+              "bounds, dynamics, version) and the case parameter; re-plans solve, warm-started "
+              "from it", read_only=True),
     )
 
 
