@@ -16,7 +16,8 @@ node process on SIGINT / SIGTERM.
   a teardown that hangs is cut short after ``runner.TEARDOWN_S`` with the same status, a
   line saying so and every thread's stack (or, stuck holding the GIL, by faulthandler);
   the planner destroyed in the middle of a solve stops the solve instead of waiting for it,
-  and a solve parameter changed during a solve stops it and solves anew.
+  and a solve parameter changed during a solve stops it and solves anew;
+* the planner on simulated time before the first /clock: nothing stamped 0.
 
 Every ROS body runs in its own subprocess (tests/ros_harness.py).
 """
@@ -799,3 +800,61 @@ def test_a_planner_solve_that_raises_is_not_reported_as_an_ipopt_status():
     assert message == f'solve failed: {err}' and 'IPOPT' not in message, r
     assert values['error'] == err and values['status'] == 'exception', r
     assert values['reference'] == 'last good plan kept' and 'iterations' not in values, r
+
+
+def body_planner_stamps_on_simulated_time():
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+    from trajectory_msgs.msg import JointTrajectory
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+    from robust_traj_ros.ros import conversions, topics
+
+    rclpy.init()
+    node = PlannerNode(parameter_overrides=[Parameter('use_sim_time', value=True),
+                                            Parameter('case', value=0),
+                                            Parameter('nodes', value=10)])
+    ears = rclpy.create_node('ears')
+    diags, refs = [], []
+    ears.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, lambda m: diags.append(
+        [conversions.from_time_msg(m.header.stamp), m.status[0].message]),
+        topics.DIAGNOSTICS_QOS)
+    ears.create_subscription(JointTrajectory, topics.REFERENCE_TOPIC, lambda m: refs.append(
+        conversions.from_time_msg(m.header.stamp)), topics.REFERENCE_QOS)
+    clock = ears.create_publisher(Clock, '/clock', 10)
+    ex = SingleThreadedExecutor()
+    for n in (node, ears):
+        ex.add_node(n)
+    end = time.monotonic() + 60.0
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    quiet = time.monotonic() + 1.0                     # discovery and delivery
+    while time.monotonic() < quiet:
+        ex.spin_once(timeout_sec=0.05)
+    out = {'solved': node.plan is not None, 'before_clock': list(diags) + list(refs)}
+    msg = Clock(clock=conversions.to_time_msg(5.0))
+    while not (refs and diags) and time.monotonic() < end:
+        clock.publish(msg)
+        ex.spin_once(timeout_sec=0.05)
+    for _ in range(10):
+        ex.spin_once(timeout_sec=0.05)
+    out.update(diags=diags, refs=refs)
+    node.destroy_node()
+    ears.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_planner_stamps_on_the_simulated_clock_only():
+    """With ``use_sim_time`` and no /clock yet, the planner publishes nothing stamped 0: its
+    diagnostics wait for the clock as the reference does, the latest status only (here the
+    plan's: the 'solving' status it superseded is not published stale), stamped with the
+    clock's first reading. Before, 'solving case 0 (start)' was published at stamp 0."""
+    r = run_ros('test_lifecycle:body_planner_stamps_on_simulated_time', timeout=TIMEOUT)
+    assert r['solved'] and r['before_clock'] == [], r
+    assert r['refs'] == [5.0], r
+    assert [d[0] for d in r['diags']] == [5.0], r
+    assert r['diags'][0][1].startswith('plan published (case 0)'), r

@@ -26,7 +26,9 @@ Publications
   the flown system, core/ocp/certificate.py), ERROR with IPOPT's status and iteration
   count after a failed solve (after a solve that raised outside IPOPT, e.g. while
   building the NLP: status ``exception`` and the error), and OK "solving" while a solve
-  runs.
+  runs. Stamped with the node's clock: with ``use_sim_time`` before the first /clock
+  nothing is stamped 0; the latest status is held and published, stamped, at the clock's
+  first reading (the reference waits for the clock the same way).
 
 A change of a solve parameter (``case``, ``nodes``, ``method``, ``sensitivity_weight``,
 ``gain_lower``, ``gain_upper``, ``final_time_upper``, ``max_iter``, ``formulation``)
@@ -361,9 +363,15 @@ class PlannerNode(Node):
                                                topics.DIAGNOSTICS_QOS)
         self._srv = self.create_service(Trigger, topics.REPLAN_SERVICE, self._on_replan)
         self._done_gc = self.create_guard_condition(self._on_solve_done)
-        # Publication deferred until a clock is available (use_sim_time before /clock):
-        # retried on a steady (wall) timer, which runs whether or not simulated time moves.
+        # Publications deferred until a clock is available (use_sim_time before /clock: the
+        # reference's t = 0 and the diagnostics' stamps are times of that clock) or until the
+        # reference has min_subscribers: retried on a steady (wall) timer, which runs whether
+        # or not simulated time moves. Before the clock, the latest diagnostics are held.
         self._deferred_timer = None
+        self._deferred_why: Optional[str] = None       # what the plan waits for (logged once)
+        self._held_diag: Optional[DiagnosticArray] = None
+        if self._now_available() is None:
+            self._defer(None)
         self._worker = threading.Thread(target=self._worker_loop, name="planner-solver",
                                         daemon=True)
         self._worker.start()
@@ -572,11 +580,8 @@ class PlannerNode(Node):
             need = int(self.get_parameter("min_subscribers").value)
             have = self._ref_pub.get_subscription_count()
             if have < need:
-                if self._deferred_timer is None:
-                    self.get_logger().info(f"plan ready; waiting for {need} subscriber(s) of "
-                                           f"{topics.REFERENCE_TOPIC} (have {have})")
-                    self._deferred_timer = self.create_timer(
-                        0.05, self._retry_publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+                self._defer(f"plan ready; waiting for {need} subscriber(s) of "
+                            f"{topics.REFERENCE_TOPIC} (have {have})", "subscribers")
                 return
             st = float(self.get_parameter("start_time").value)
             if st >= 0:
@@ -584,11 +589,7 @@ class PlannerNode(Node):
             else:
                 now = self._now_available()
                 if now is None:
-                    if self._deferred_timer is None:
-                        self.get_logger().info("plan ready; waiting for a clock to stamp it")
-                        self._deferred_timer = self.create_timer(
-                            0.05, self._retry_publish,
-                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+                    self._defer("plan ready; waiting for a clock to stamp it", "clock")
                     return
                 self.start_time = now.nanoseconds * 1e-9 + float(
                     self.get_parameter("start_delay").value)
@@ -615,13 +616,32 @@ class PlannerNode(Node):
             ("nodes", p.N), ("method", p.method),
             ("start_time", f"{self.start_time:.9f}")])
 
+    def _defer(self, message: Optional[str], why: Optional[str] = None) -> None:
+        """Retry the deferred publications (:meth:`_retry_publish`) on a steady timer; log
+        ``message`` once per thing the plan waits for (``why``)."""
+        if why is not None and why != self._deferred_why:
+            self._deferred_why = why
+            self.get_logger().info(message)
+        if self._deferred_timer is None:
+            self._deferred_timer = self.create_timer(
+                0.05, self._retry_publish, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
     def _retry_publish(self) -> None:
-        if self._now_available() is None or self._ref_pub.get_subscription_count() < int(
-                self.get_parameter("min_subscribers").value):
+        now = self._now_available()
+        if now is None:
             return
-        self.destroy_timer(self._deferred_timer)
-        self._deferred_timer = None
-        self._publish_plan()
+        if self._deferred_why is not None and self._ref_pub.get_subscription_count() >= int(
+                self.get_parameter("min_subscribers").value):
+            self._deferred_why = None
+            self._publish_plan()            # (its diagnostics supersede those held)
+        with self._lock:
+            held, self._held_diag = self._held_diag, None
+        if held is not None:                # stamped with the first reading of the clock
+            held.header.stamp = now.to_msg()
+            self._diag_pub.publish(held)
+        if self._deferred_why is None:
+            self.destroy_timer(self._deferred_timer)
+            self._deferred_timer = None
 
     def _publish_diag_solving(self, req: SolveRequest) -> None:
         self._publish_diag(DiagnosticStatus.OK, f"solving case {req.case} ({req.reason})", req,
@@ -642,7 +662,15 @@ class PlannerNode(Node):
             seen.add(k)
             st.values.append(KeyValue(key=str(k), value=str(v)))
         msg = DiagnosticArray(status=[st])
-        msg.header.stamp = self.get_clock().now().to_msg()
+        now = self._now_available()
+        with self._lock:
+            # no clock yet (use_sim_time before /clock): held, the latest only, until the
+            # first reading of the clock stamps it (:meth:`_retry_publish`); a status
+            # published later supersedes it
+            self._held_diag = msg if now is None else None
+        if now is None:
+            return
+        msg.header.stamp = now.to_msg()
         try:
             self._diag_pub.publish(msg)
         except Exception:  # noqa: BLE001 - during shutdown
