@@ -467,6 +467,31 @@ def test_the_planner_starts_with_the_config_values_or_names_the_config_field():
     assert r['nodes=5,given'] == [10, 3000], r
 
 
+def body_planner_start_times():
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    def start(st):
+        return lambda: PlannerNode(parameter_overrides=[
+            Parameter('case', value=0), Parameter('nodes', value=10),
+            Parameter('start_time', value=st)])
+
+    return _start_each({'ns': start(1.8e18), 'latest': start(2147483647.0)},
+                       lambda node: node.get_parameter('start_time').value)
+
+
+def test_the_planner_refuses_a_start_time_no_ros_time_can_hold():
+    """A ``start_time`` above the latest ROS time (int32 seconds), e.g. a time in
+    nanoseconds, is refused at start naming the parameter and the bound. Before, the node
+    started, solved, and raised out of its executor when it stamped the reference."""
+    r = run_ros('test_params:body_planner_start_times', timeout=60)
+    assert r['ns'] == ('planner: invalid configuration: start_time: 1.8e+18 is above '
+                       '2147483647, the latest ROS time [s] (builtin_interfaces/Time has '
+                       'int32 seconds; a time in seconds, not nanoseconds)'), r
+    assert r['latest'] == 2147483647.0, r
+
+
 def body_sim_start(overrides):
     from rclpy.parameter import Parameter
 

@@ -41,7 +41,7 @@
     #   or 3000)
     # max_iter: 3000
     # time [s, ROS clock] of t = 0 of the plan; < 0: the time of the first publication +
-    #   start_delay. Re-plans keep it. (double; read-only)
+    #   start_delay. Re-plans keep it. (double; read-only; <= 2147483647)
     start_time: -1.0
     # the first publication waits until this many subscribers of the reference are matched
     #   (then t = 0 is stamped), so that a plan that starts soon after its publication is not

@@ -66,8 +66,9 @@ Parameters (the table :func:`parameters`):
   [1, 1e+09]): upper bound of the free final time tf [s]
 * ``max_iter`` (integer; default solver.max_iter of the problem or 3000; [1,
   2147483647]): IPOPT iteration limit
-* ``start_time`` (double, read-only; default -1): time [s, ROS clock] of t = 0 of the
-  plan; < 0: the time of the first publication + start_delay. Re-plans keep it.
+* ``start_time`` (double, read-only; default -1; <= 2147483647): time [s, ROS clock] of
+  t = 0 of the plan; < 0: the time of the first publication + start_delay. Re-plans keep
+  it.
 * ``min_subscribers`` (integer, read-only; default 0; [0, 1000]): the first publication
   waits until this many subscribers of the reference are matched (then t = 0 is
   stamped), so that a plan that starts soon after its publication is not missed by a
@@ -226,7 +227,8 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
         Param("max_iter", _config_max_iter(problem), "IPOPT iteration limit",
               range=MAX_ITER_RANGE, doc_default="solver.max_iter of the problem or 3000"),
         Param("start_time", -1.0, "time [s, ROS clock] of t = 0 of the plan; < 0: the time of "
-              "the first publication + start_delay. Re-plans keep it.", read_only=True),
+              "the first publication + start_delay. Re-plans keep it.", read_only=True,
+              check=_start_time_ok, constraint=f"<= {conversions.TIME_MAX_S:.0f}"),
         Param("min_subscribers", 0, "the first publication waits until this many subscribers "
               "of the reference are matched (then t = 0 is stamped), so that a plan that "
               "starts soon after its publication is not missed by a late-discovered "
@@ -239,6 +241,15 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
               "bounds, dynamics, version) and the case parameter; re-plans solve, warm-started "
               "from it", read_only=True),
     )
+
+
+def _start_time_ok(value: float) -> Optional[str]:
+    """Why ``start_time`` cannot stamp the reference (a ROS time has int32 seconds)."""
+    if value > conversions.TIME_MAX_S:
+        return (f"{value:g} is above {conversions.TIME_MAX_S:.0f}, the latest ROS time [s] "
+                f"(builtin_interfaces/Time has int32 seconds; a time in seconds, not "
+                f"nanoseconds)")
+    return None
 
 
 def _base_weights(problem: Problem) -> np.ndarray:

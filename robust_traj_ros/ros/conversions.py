@@ -66,6 +66,8 @@ _METHOD_NAMES = {v: k for k, v in METHOD_CODES.items()}
 ODOMETRY_STATE_NAMES = ('x', 'y', 'h', 'chi', 'gamma', 'V')
 
 _INT32_MAX = 2**31 - 1
+#: the latest ROS time [s] (``builtin_interfaces/Time`` has int32 seconds)
+TIME_MAX_S = float(_INT32_MAX)
 _NS = 1_000_000_000
 #: The largest reference a receiver accepts: points of the message (the planner sends at most
 #: 2 * 2000 + 1) and bytes of its serialized form (checked before it is deserialized: a
