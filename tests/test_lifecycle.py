@@ -858,3 +858,55 @@ def test_the_planner_stamps_on_the_simulated_clock_only():
     assert r['refs'] == [5.0], r
     assert [d[0] for d in r['diags']] == [5.0], r
     assert r['diags'][0][1].startswith('plan published (case 0)'), r
+
+
+def body_planner_unpublishable_plan():
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+    from robust_traj_ros.ros import conversions, topics
+
+    rclpy.init()
+    # t = 0 of the plan 7 s before the latest ROS time: its path's last poses cannot be stamped
+    node = PlannerNode(parameter_overrides=[
+        Parameter('case', value=0), Parameter('nodes', value=10),
+        Parameter('start_time', value=float(conversions.TIME_MAX_S - 7))])
+    ears = rclpy.create_node('ears')
+    diags = []
+    ears.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC,
+                             lambda m: diags.append(m.status[0]), topics.DIAGNOSTICS_QOS)
+    ex = SingleThreadedExecutor()
+    for n in (node, ears):
+        ex.add_node(n)
+    end = time.monotonic() + 60.0
+    while node.solves == 0 and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    quiet = time.monotonic() + 1.0
+    while time.monotonic() < quiet:
+        ex.spin_once(timeout_sec=0.05)
+    last = diags[-1] if diags else None
+    out = {'solves': node.solves, 'failures': node.failures, 'status': node.last_status,
+           'plan': node.plan is not None, 'published': node.plans_published,
+           'level': int.from_bytes(last.level, 'little') if last else None,
+           'message': last.message if last else None,
+           'values': {kv.key: kv.value for kv in last.values} if last else {}}
+    node.destroy_node()
+    ears.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_plan_no_message_can_carry_is_a_failure_and_the_node_lives():
+    """A plan whose path cannot be stamped (t = 0 7 s before the latest ROS time, tf ~9 s)
+    is not published and not kept: diagnostics ERROR naming why, counted as a failure, the
+    node spinning on. Before, the conversion's error came out of the executor and ended
+    the node."""
+    r = run_ros('test_lifecycle:body_planner_unpublishable_plan', timeout=TIMEOUT)
+    assert r['solves'] == 1 and r['failures'] == 1 and r['published'] == 0, r
+    assert r['status'] == 'unpublishable' and not r['plan'], r
+    assert r['level'] == 2 and r['message'].startswith('plan not published: '), r
+    assert 'int32' in r['message'] and r['values']['reference'] == 'none', r
+

@@ -82,14 +82,18 @@ Parameters (the table :func:`parameters`):
   warm-started from it
 
 A failed solve publishes nothing on the reference: the last good plan stays latched
-(transient local) and in use. Parameters are checked by the table (ranges, choices) and
-by :func:`check_values` (cross checks: gain_lower <= gain_upper, final_time_upper >= the
-formulation's update_delay, nodes >= ocp.gain_hold, and the OCP settings of the request
-built as a solve builds them) both at start (the node refuses to start) and live (the
-``SetParametersResult`` carries the reason, naming the parameter). The defaults of
-``nodes`` and ``max_iter`` are the problem's ocp.nodes and solver.max_iter as they are,
-never clamped: a problem value outside the parameter's range is refused at start naming
-the problem's field (:func:`check_problem_defaults`), unless the parameter is given.
+(transient local) and in use. So does a plan that no reference message can carry (a stamp
+of its path past the latest ROS time, 2^31 - 1 s): diagnostics ERROR ``plan not
+published: <why>`` with status ``unpublishable``, counted as a failure.
+
+Parameters are checked by the table (ranges, choices) and by :func:`check_values` (cross
+checks: gain_lower <= gain_upper, final_time_upper >= the formulation's update_delay,
+nodes >= ocp.gain_hold, and the OCP settings of the request built as a solve builds them)
+both at start (the node refuses to start) and live (the ``SetParametersResult`` carries
+the reason, naming the parameter). The defaults of ``nodes`` and ``max_iter`` are the
+problem's ocp.nodes and solver.max_iter as they are, never clamped: a problem value
+outside the parameter's range is refused at start naming the problem's field
+(:func:`check_problem_defaults`), unless the parameter is given.
 """
 
 from __future__ import annotations
@@ -350,6 +354,7 @@ class PlannerNode(Node):
         #: order, for the executor (a solve can finish before the last one is handled)
         self._results: list = []
         self.plan: Optional[Plan] = None   # last good plan (published)
+        self._published: Optional[Plan] = None   # the plan the reference carries now
         self.start_time: Optional[float] = None    # [s] ROS time of t = 0 of the plan
         self.solves = 0
         self.failures = 0
@@ -605,8 +610,15 @@ class PlannerNode(Node):
                 self.start_time = now.nanoseconds * 1e-9 + float(
                     self.get_parameter("start_delay").value)
         stamp = self.start_time
-        self._ref_pub.publish(conversions.plan_to_trajectory(self.plan, stamp))
-        self._path_pub.publish(conversions.plan_to_path(self.plan, stamp))
+        try:
+            ref = conversions.plan_to_trajectory(self.plan, stamp)
+            path = conversions.plan_to_path(self.plan, stamp)
+        except conversions.MessageError as e:     # no message can carry it: not flown
+            self._refuse_plan(e)
+            return
+        self._ref_pub.publish(ref)
+        self._path_pub.publish(path)
+        self._published = self.plan
         self.plans_published += 1
         p = self.plan
         cert = p.certificate
@@ -653,6 +665,20 @@ class PlannerNode(Node):
         if self._deferred_why is None:
             self.destroy_timer(self._deferred_timer)
             self._deferred_timer = None
+
+    def _refuse_plan(self, err: Exception) -> None:
+        """A plan no reference message can carry (a stamp past the latest ROS time, a
+        non-finite value): a failure like a failed solve, the last published plan kept."""
+        case = self.plan.case
+        self.failures += 1
+        self.last_status, self.last_error = "unpublishable", err
+        self.plan = self._published
+        kept = "last good plan kept" if self.plan is not None else "none"
+        self.get_logger().error(f"case {case} plan not published: {err}; " + (
+            "keeping the last good plan" if self.plan is not None else "no plan published yet"))
+        self._publish_diag(DiagnosticStatus.ERROR, f"plan not published: {err}", None,
+                           [("status", "unpublishable"), ("error", str(err)),
+                            ("reference", kept)])
 
     def _publish_diag_solving(self, req: SolveRequest) -> None:
         self._publish_diag(DiagnosticStatus.OK, f"solving case {req.case} ({req.reason})", req,
