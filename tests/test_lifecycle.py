@@ -910,3 +910,56 @@ def test_a_plan_no_message_can_carry_is_a_failure_and_the_node_lives():
     assert r['level'] == 2 and r['message'].startswith('plan not published: '), r
     assert 'int32' in r['message'] and r['values']['reference'] == 'none', r
 
+
+def body_planner_repeats_its_status():
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+    from robust_traj_ros.ros import conversions, topics
+
+    rclpy.init()
+    node = PlannerNode(parameter_overrides=[Parameter('use_sim_time', value=True),
+                                            Parameter('case', value=0),
+                                            Parameter('nodes', value=10)])
+    ears = rclpy.create_node('ears')
+    diags = []
+    ears.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, lambda m: diags.append(
+        [conversions.from_time_msg(m.header.stamp), m.status[0].message]),
+        topics.DIAGNOSTICS_QOS)
+    clock = ears.create_publisher(Clock, '/clock', 10)
+    ex = SingleThreadedExecutor()
+    for n in (node, ears):
+        ex.add_node(n)
+    end = time.monotonic() + 60.0
+    t = 1.0
+    while not any(m.startswith('plan published') for _, m in diags) and \
+            time.monotonic() < end:
+        clock.publish(Clock(clock=conversions.to_time_msg(t)))
+        ex.spin_once(timeout_sec=0.05)
+    first = len(diags)                      # the plan's status is diags[first - 1]
+    for k in range(1, 36):                  # 3.5 s of simulated time after the plan
+        clock.publish(Clock(clock=conversions.to_time_msg(t + 0.1 * k)))
+        for _ in range(3):
+            ex.spin_once(timeout_sec=0.01)
+    out = {'first': first, 'diags': diags}
+    node.destroy_node()
+    ears.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_planner_repeats_its_latest_status_every_second():
+    """Between events the planner publishes its latest status again once a second of its
+    clock (a diagnostic aggregator marks a node stale that stays silent); before, only a
+    solve's start and end were published."""
+    r = run_ros('test_lifecycle:body_planner_repeats_its_status', timeout=TIMEOUT)
+    after = r['diags'][r['first']:]
+    assert 3 <= len(after) <= 4, r
+    assert all(m.startswith('plan published (case 0)') for _, m in after), r
+    stamps = [t for t, _ in r['diags'][r['first'] - 1:]]       # from the plan's status on
+    assert all(b - a >= 1.0 - 1e-6 for a, b in zip(stamps, stamps[1:])), r
+

@@ -28,7 +28,9 @@ Publications
   building the NLP: status ``exception`` and the error), and OK "solving" while a solve
   runs. Stamped with the node's clock: with ``use_sim_time`` before the first /clock
   nothing is stamped 0; the latest status is held and published, stamped, at the clock's
-  first reading (the reference waits for the clock the same way).
+  first reading (the reference waits for the clock the same way). The latest status is
+  published again every second of the node's clock without a newer one, as the other
+  nodes publish theirs (a diagnostic aggregator would mark a silent planner stale).
 
 A change of a solve parameter (``case``, ``nodes``, ``method``, ``sensitivity_weight``,
 ``gain_lower``, ``gain_upper``, ``final_time_upper``, ``max_iter``, ``formulation``)
@@ -159,6 +161,8 @@ _SETTING_PARAMETER = {
 }
 #: ``SolveError.status`` of a solve that raised outside IPOPT (building the NLP, a setting)
 EXCEPTION_STATUS = "exception"
+#: the latest status is published again after this long without a newer one [s, node clock]
+DIAGNOSTICS_PERIOD_S = 1.0
 
 
 class PlannerConfigError(ConfigError):
@@ -388,6 +392,11 @@ class PlannerNode(Node):
         self._held_diag: Optional[DiagnosticArray] = None
         if self._now_available() is None:
             self._defer(None)
+        # the latest status again every second of the node's clock without a newer one, as
+        # the other nodes publish theirs (a diagnostic aggregator marks a silent one stale)
+        self._last_diag: Optional[DiagnosticArray] = None
+        self._last_diag_t: Optional[float] = None
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._repeat_diag)
         self._worker = threading.Thread(target=self._worker_loop, name="planner-solver",
                                         daemon=True)
         self._worker.start()
@@ -660,8 +669,7 @@ class PlannerNode(Node):
         with self._lock:
             held, self._held_diag = self._held_diag, None
         if held is not None:                # stamped with the first reading of the clock
-            held.header.stamp = now.to_msg()
-            self._diag_pub.publish(held)
+            self._send_diag(held, now)
         if self._deferred_why is None:
             self.destroy_timer(self._deferred_timer)
             self._deferred_timer = None
@@ -707,11 +715,26 @@ class PlannerNode(Node):
             self._held_diag = msg if now is None else None
         if now is None:
             return
+        self._send_diag(msg, now)
+
+    def _send_diag(self, msg: DiagnosticArray, now) -> None:
+        """Publish ``msg`` stamped ``now``; it is the status :meth:`_repeat_diag` repeats."""
         msg.header.stamp = now.to_msg()
+        with self._lock:
+            self._last_diag, self._last_diag_t = msg, now.nanoseconds * 1e-9
         try:
             self._diag_pub.publish(msg)
         except Exception:  # noqa: BLE001 - during shutdown
             pass
+
+    def _repeat_diag(self) -> None:
+        now = self._now_available()
+        with self._lock:
+            msg, last = self._last_diag, self._last_diag_t
+        if now is None or msg is None or (
+                now.nanoseconds * 1e-9 - last < DIAGNOSTICS_PERIOD_S * (1 - 1e-9)):
+            return
+        self._send_diag(msg, now)
 
     def destroy_node(self):
         """End the worker: a solve in progress stops at its next IPOPT iteration
