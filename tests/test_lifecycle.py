@@ -963,3 +963,47 @@ def test_the_planner_repeats_its_latest_status_every_second():
     stamps = [t for t, _ in r['diags'][r['first'] - 1:]]       # from the plan's status on
     assert all(b - a >= 1.0 - 1e-6 for a, b in zip(stamps, stamps[1:])), r
 
+
+def body_planner_same_value_set():
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.planner import PlannerNode
+
+    rclpy.init()
+    node = PlannerNode(parameter_overrides=[Parameter('case', value=0),
+                                            Parameter('nodes', value=10)])
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+
+    def settle():
+        end = time.monotonic() + 60.0
+        while (node.busy or node.plan is None) and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        for _ in range(5):
+            ex.spin_once(timeout_sec=0.01)
+    settle()
+    out = {'after_start': node.solves}
+    same = node.set_parameters([Parameter('nodes', value=10), Parameter('case', value=0)])
+    out['same_ok'] = all(r.successful for r in same)
+    out['busy_after_same'] = node.busy
+    settle()
+    out['after_same'] = node.solves
+    node.set_parameters([Parameter('nodes', value=12)])
+    settle()
+    out['after_change'] = node.solves
+    out['nodes_of_plan'] = node.plan.N
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_solve_parameter_set_to_its_value_solves_nothing_anew():
+    """Setting a solve parameter to the value the latest solve was made for neither stops
+    that solve nor starts another (before, every set re-solved); a real change does."""
+    r = run_ros('test_lifecycle:body_planner_same_value_set', timeout=TIMEOUT)
+    assert r['after_start'] == 1 and r['same_ok'] and not r['busy_after_same'], r
+    assert r['after_same'] == 1, r
+    assert r['after_change'] == 2 and r['nodes_of_plan'] == 12, r
+

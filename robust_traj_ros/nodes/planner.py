@@ -34,8 +34,10 @@ Publications
 
 A change of a solve parameter (``case``, ``nodes``, ``method``, ``sensitivity_weight``,
 ``gain_lower``, ``gain_upper``, ``final_time_upper``, ``max_iter``, ``formulation``)
-re-solves. ``sensitivity_weight`` is w of cost (1) for (``sensitivity_state``, the first
-uncertain parameter): the article weights S_x only, so one scalar tunes its
+re-solves; a set to the values of the latest solve requested (running or done) does not
+(it neither stops that solve nor starts another; ``~/replan`` solves again).
+``sensitivity_weight`` is w of cost (1) for (``sensitivity_state``, the first uncertain
+parameter): the article weights S_x only, so one scalar tunes its
 robustness/time trade-off; the rest of the weight matrix stays as in the config.
 ``formulation`` ``flight`` (default) is the config's ``ocp`` with its ``flight`` options,
 the plans meant to be flown by a sampled, rate-limited loop with the estimator in it;
@@ -373,6 +375,8 @@ class PlannerNode(Node):
         except ConfigError as e:
             self.destroy_node()
             raise PlannerConfigError(f"planner: invalid configuration: {e}") from e
+        #: the solve parameters of the latest solve requested (running, queued or done)
+        self._requested_key: Optional[tuple] = None
         self.add_post_set_parameters_callback(self._after_set_parameters)
 
         self._ref_pub = self.create_publisher(JointTrajectory, topics.REFERENCE_TOPIC,
@@ -450,8 +454,15 @@ class PlannerNode(Node):
 
     def _after_set_parameters(self, params) -> None:
         changed = [p.name for p in params if p.name in SOLVE_PARAMETERS]
-        if changed:
-            self.request_solve("parameter change: " + ", ".join(changed), force=True)
+        if not changed:
+            return
+        if self.solve_request().key() == self._requested_key:
+            # set to the values of the solve running or done: nothing to solve anew (a
+            # running solve is not stopped; ~/replan solves again)
+            self.get_logger().info(f"{', '.join(changed)} set to the value solved for: no "
+                                   "new solve")
+            return
+        self.request_solve("parameter change: " + ", ".join(changed), force=True)
 
     def solve_request(self, reason: str = "") -> SolveRequest:
         return request_of(self._values(), reason)
@@ -472,6 +483,7 @@ class PlannerNode(Node):
             if (self._in_flight > 0 or self._pending is not None) and not force:
                 return False
             self._pending = req
+            self._requested_key = req.key()
             if self._in_flight > 0 and not self._stop_solve.is_set():
                 # (also when that solve has just finished and its result waits for the
                 # executor: it is then not published, :meth:`_handle_result`)
