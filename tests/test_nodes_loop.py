@@ -833,6 +833,46 @@ def test_sim_uav_validates_parameters():
     assert r['states_published'] == 1 + 5           # initial + one per 20 ms
 
 
+def body_sim_clock_per_instant():
+    import time as _time
+
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+
+    rclpy.init()
+    out = {}
+    for mode, over in (('lockstep', []), ('coarse', [Parameter('rate_hz', value=10.0),
+                                                     Parameter('publish_rate_hz', value=10.0)])):
+        node = SimUavNode(lockstep=mode == 'lockstep', parameter_overrides=over)
+        clocks = [node.t]                       # the start-up message
+        publish = node._clock_pub.publish
+        node._clock_pub.publish = lambda msg, publish=publish: (
+            clocks.append(msg.clock.sec + 1e-9 * msg.clock.nanosec), publish(msg))
+        if mode == 'lockstep':
+            for duration in (0.0, 0.4 * node.dt, 0.02, 0.0, 0.3 * node.dt, 0.02):
+                node.advance(duration)
+        else:        # standalone: wall ticks of 0.4 and 1 physics step, alternately
+            for lag in (0.4, 1.0, 0.4, 1.0):
+                node._wall0 = _time.monotonic() - lag * node.dt - (node.t - node._sim0)
+                node._on_wall_timer()
+            node.destroy_timer(node._wall_timer)
+        out[mode] = clocks
+        node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_sim_uav_publishes_one_clock_message_per_instant():
+    """A duration that rounds to no physics step (advance(0), a wall tick shorter than half
+    a step: speed_factor 0.01 at 500 Hz, or rate_hz 10 at speed 1) published the unchanged
+    time again, so half the /clock messages of such a run were duplicates."""
+    r = run_ros('test_nodes_loop:body_sim_clock_per_instant', timeout=TIMEOUT)
+    assert r['lockstep'] == pytest.approx([1.0, 1.02, 1.04]), r
+    assert r['coarse'] == pytest.approx([1.0, 1.1, 1.2]), r
+
+
 def test_fly_cli_json(tmp_path):
     r = run_ros('test_nodes_loop:body_fly_cli', {'out_dir': str(tmp_path / 'fig')},
                 timeout=TIMEOUT)

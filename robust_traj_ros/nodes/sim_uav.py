@@ -10,7 +10,8 @@ It publishes
 * ``/clock`` (``rosgraph_msgs/Clock``): the simulated time. The node itself runs on
   wall time (``use_sim_time`` false: it *is* the clock); every other node of a simulated
   flight uses ``use_sim_time: true``. Simulated time starts at ``initial_time`` (default
-  1 s, not 0: a ROS clock reading 0 means "no /clock received yet");
+  1 s, not 0: a ROS clock reading 0 means "no /clock received yet"), one message per
+  instant (strictly increasing: a wall tick too short for a physics step publishes nothing);
 * ``uav/state`` (``nav_msgs/Odometry``) every ``1 / publish_rate_hz`` of simulated time
   (rounded to whole physics steps), with optional seeded Gaussian measurement noise,
   roll = -mu of the applied bank angle;
@@ -357,9 +358,12 @@ class SimUavNode(Node):
     def advance(self, duration: float) -> float:
         """Advance simulated time by ``duration`` (whole physics steps); publish the state at
         every publication instant passed and the clock at the end (once: not again when the
-        end is a publication instant). Returns the new time."""
+        end is a publication instant). A duration that rounds to no step publishes nothing
+        (the clock has not moved: one /clock message per instant). Returns the new time."""
         v = self.vehicle
         n = v.steps_for(duration)
+        if n == 0:
+            return v.t
         clock_at = None
         while n > 0:
             to_pub = self.publish_every - (v.steps % self.publish_every)
