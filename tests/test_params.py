@@ -519,6 +519,24 @@ def test_the_sim_refuses_an_initial_state_without_trim_and_takes_every_seed():
     assert 'initial_state: h = -1 m is outside' in r['h=-1'], r
 
 
+def test_the_sim_keeps_every_true_constant_within_its_physical_range():
+    """With m and Tmax uncertain (uav_climb_np3.yaml), true_m -6 or 0 and true_tmax -70
+    flew: a negative mass, a negative thrust (true_m 0 was refused as 'no trim control
+    at the initial_state'). Each true constant is now refused outside the constant's range,
+    as the problem file refuses it."""
+    from robust_traj_ros.core.problem import find_config
+    cfg = str(find_config('uav_climb_np3.yaml'))
+    r = run_ros('test_params:body_sim_start', {'overrides': {
+        key: {'config_file': cfg, name: value} for key, name, value in (
+            ('m=-6', 'true_m', -6.0), ('m=0', 'true_m', 0.0), ('Tmax=-70', 'true_tmax', -70.0),
+            ('m=6.3', 'true_m', 6.3), ('Tmax=80', 'true_tmax', 80.0))}}, timeout=60)
+    for key, name in (('m=-6', 'true_m'), ('m=0', 'true_m'), ('Tmax=-70', 'true_tmax')):
+        assert isinstance(r[key], str) and r[key].startswith(
+            f'sim_uav: invalid configuration: {name}: '), r
+        assert 'physical range (0, 1e+09]' in r[key], r
+    assert isinstance(r['m=6.3'], dict) and isinstance(r['Tmax=80'], dict), r
+
+
 def body_sim_speed_factor_live():
     import rclpy
     from rclpy.parameter import Parameter

@@ -241,13 +241,22 @@ def _parse_controls(d: Mapping) -> list[Control]:
 
 #: the constants that must be > 0 (the others, CD0 and k, >= 0)
 POSITIVE_CONSTANTS = ("m", "g", "rho", "S", "Tmax")
+#: the largest value of a model constant
+MAX_CONSTANT = 1e9
+
+
+def constant_range(name: str) -> tuple[float, float, bool]:
+    """The physical range of the model constant ``name`` as (lo, hi, lo excluded): (0, 1e9]
+    for m, g, rho, S and Tmax, [0, 1e9] for CD0 and k."""
+    return 0.0, MAX_CONSTANT, name in POSITIVE_CONSTANTS
 
 
 def _check_constant(path: str, name: str, val) -> float:
-    """A model constant's value (also an uncertain constant's bounds): m, g, rho, S and
-    Tmax > 0, CD0 and k >= 0, all up to 1e9."""
-    val = check_number(path, val, 0.0, 1e9)
-    if name in POSITIVE_CONSTANTS and val <= 0:
+    """A model constant's value (also an uncertain constant's bounds) within
+    :func:`constant_range`: m, g, rho, S and Tmax > 0, CD0 and k >= 0, all up to 1e9."""
+    lo, hi, open_low = constant_range(name)
+    val = check_number(path, val, lo, hi)
+    if open_low and val <= lo:
         raise ConfigError(f"{path}: must be > 0 (up to 1e9), got {val}")
     return val
 

@@ -45,8 +45,8 @@ Two drive modes:
   so a flight runs as fast as the CPU allows and is deterministic.
 
 Parameters (the table :func:`parameters`; one ``true_<name>`` per uncertain parameter
-of the model, lower case, with its physical range where :data:`TRUE_PARAMETER_RANGES` knows
-it):
+of the model, lower case, with its physical range: :data:`TRUE_PARAMETER_RANGES`'s, else
+that of the model constant, e.g. ``true_m`` and ``true_tmax`` in (0, 1e+09]):
 
 * ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
   uav_climb.yaml)
@@ -101,7 +101,8 @@ from trajectory_msgs.msg import JointTrajectory
 import robust_traj_ros.jsbsim  # noqa: F401  (registers the jsbsim vehicle)
 from robust_traj_ros.core.checks import MAX_SEED, ConfigError
 from robust_traj_ros.core.model.trim import trim_control
-from robust_traj_ros.core.problem import Problem, load_problem
+from robust_traj_ros.core.model.uav import CONSTANT_NAMES
+from robust_traj_ros.core.problem import Problem, constant_range, load_problem
 from robust_traj_ros.core.sim.vehicles import vehicle_factory
 from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT
 from robust_traj_ros.nodes.runner import run_node
@@ -117,7 +118,8 @@ from robust_traj_ros.ros.params import (
 
 #: Physical range of the true value of an uncertain parameter, by model name (the lower
 #: end excluded): a drag coefficient is > 0, and above 0.2 it is no aircraft of this kind.
-#: A parameter not listed may take any finite value.
+#: Another model constant keeps its range (:func:`~robust_traj_ros.core.problem.constant_range`:
+#: m, Tmax, ... in (0, 1e9], k in [0, 1e9]).
 TRUE_PARAMETER_RANGES = {"CD0": (0.0, 0.2)}
 _LOG_THROTTLE_S = 5.0
 HOLD_MODES = ("none", "control", "reference_start")
@@ -133,15 +135,27 @@ def true_parameter_name(name: str) -> str:
     return f"true_{name.lower()}"
 
 
+def true_parameter_range(name: str) -> tuple[Optional[tuple[float, float]], bool]:
+    """The physical range of the true value of the model parameter ``name`` and whether its
+    lower end is excluded (:data:`TRUE_PARAMETER_RANGES`, else the model constant's; None:
+    any finite value)."""
+    if name in TRUE_PARAMETER_RANGES:
+        return TRUE_PARAMETER_RANGES[name], True
+    if name in CONSTANT_NAMES:
+        lo, hi, open_low = constant_range(name)
+        return (lo, hi), open_low
+    return None, False
+
+
 def parameters(problem: Problem) -> tuple[Param, ...]:
     """The simulator's parameter table (see :mod:`robust_traj_ros.ros.params`)."""
     m = problem.model
     true = tuple(
         Param(true_parameter_name(q.name), float(q.nominal),
               f"true {q.name} of the simulated aircraft; may change in flight",
-              range=TRUE_PARAMETER_RANGES.get(q.name), open_low=q.name in TRUE_PARAMETER_RANGES,
-              range_label="physical range", doc_default=f"the nominal {q.name}")
-        for q in m.parameters)
+              range=rng, open_low=open_low, range_label="physical range",
+              doc_default=f"the nominal {q.name}")
+        for q in m.parameters for rng, open_low in [true_parameter_range(q.name)])
 
     def noise_ok(v) -> Optional[str]:
         noise = [float(x) for x in v]
