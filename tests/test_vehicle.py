@@ -80,6 +80,40 @@ def test_stall_stops_the_integration(model):
     assert v.ok and v.t == 0.0 and np.array_equal(v.x, np.asarray(x0, float))
 
 
+def test_a_stall_inside_one_step_call_is_a_failure_however_the_flight_is_split(model):
+    """A ballistic climb (C_L 0, no thrust) slows below v_min and speeds up again: held for
+    3 s in one call the unrolled steps checked only the last state and flew on through the
+    stall that 1500 calls of one step each stop at t = 0.224 s."""
+    x0 = [0.0, 0.0, 30.0, 0.0, 0.5, 17.0]
+    whole = VehicleSim(model, model.p0, x0, 0.002, v_min=16.0)
+    whole.step([0.0, 0.0, 0.0], 3.0)
+    split = VehicleSim(model, model.p0, x0, 0.002, v_min=16.0)
+    for _ in range(1500):
+        split.step([0.0, 0.0, 0.0], 0.002)
+    assert split.failure is not None and split.failure.startswith('t=0.2240 s: airspeed'), \
+        split.failure
+    assert whole.failure == split.failure
+    assert np.array_equal(whole.x, split.x) and whole.t == pytest.approx(split.t)
+
+
+def test_rk4_matches_an_independent_fine_integration(model):
+    """VehicleSim's RK4 at 2 ms against scipy's DOP853 at 1e-11 tolerance over 3 s of held
+    controls (one beyond its bounds: both fly the saturated command)."""
+    from scipy.integrate import solve_ivp
+    x0 = np.asarray(x0_of(model), float)
+    p = np.array([0.0195])
+    commands = ([0.55, 0.3, 0.6], [0.4, -0.4, 0.2], [0.6, 0.0, 1.5])
+    v = VehicleSim(model, p, x0, 0.002)
+    x = x0.copy()
+    for u in commands:
+        v.step(u, 1.0)
+        ua = np.clip(u, model.u_lb, model.u_ub)
+        x = solve_ivp(lambda t, y, ua=ua: np.array(model.f(y, ua, p), float).ravel(),
+                      (0.0, 1.0), x, method='DOP853', rtol=1e-11, atol=1e-11).y[:, -1]
+    assert v.ok and v.t == pytest.approx(3.0)
+    assert np.abs(v.x - x).max() < 1e-8, v.x - x     # (4e-11)
+
+
 def test_measurement_noise_is_seeded(model):
     x0 = x0_of(model)
     noise = {'h': 0.05, 'V': 0.05}

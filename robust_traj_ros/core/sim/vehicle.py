@@ -174,10 +174,11 @@ class VehicleSim(VehicleBase):
             x = ca.SX.sym("x", self.model.nx)
             u = ca.SX.sym("u", self.model.nu)
             p = ca.SX.sym("p", self.model.np)
-            xs = x
+            xs, states = x, []
             for _ in range(n):
                 xs = self._rk4(xs, u, p)
-            fn = ca.Function(f"rk4_{n}_steps", [x, u, p], [xs])
+                states.append(xs)
+            fn = ca.Function(f"rk4_{n}_steps", [x, u, p], [ca.horzcat(*states)])
             if len(self._multi_cache) > 16:
                 self._multi_cache.clear()
             self._multi_cache[n] = fn
@@ -203,11 +204,12 @@ class VehicleSim(VehicleBase):
         ua = self.saturate(u)
         self.u_applied = ua
         if self.failure is None and n > 1:
-            # fast path: the n steps as one unrolled CasADi call; on any problem redo
-            # them one by one to locate the failing step
-            xn = np.array(self._multi(n)(self.x, ua, self.p_true)).ravel()
-            if self._check(xn) is None:
-                self.x = xn
+            # fast path: the n steps as one unrolled CasADi call (every step's state, each
+            # checked: a state out of the domain in between is a failure however the caller
+            # splits the flight); on any problem redo them one by one to locate the step
+            xs = np.array(self._multi(n)(self.x, ua, self.p_true))
+            if self._in_domain(xs):
+                self.x = xs[:, -1].copy()
                 self.steps += n
                 return self.x.copy()
         for _ in range(n):
@@ -229,7 +231,15 @@ class VehicleSim(VehicleBase):
         self.steps += n
         return self.x.copy()
 
+    def _in_domain(self, xs: np.ndarray) -> bool:
+        """Is every state (the columns of ``xs``) finite and within the model's domain?"""
+        return bool(np.all(np.isfinite(xs))
+                    and (self._iv is None or np.all(xs[self._iv] > self.v_min)))
+
     def _check(self, xn: np.ndarray) -> Optional[str]:
+        """Why the state ``xn`` is out of the domain (:meth:`_in_domain`), or None."""
+        if self._in_domain(xn[:, None]):
+            return None
         if not np.all(np.isfinite(xn)):
             return f"non-finite state {xn.tolist()}"
         if self._iv is not None and xn[self._iv] <= self.v_min:
