@@ -254,6 +254,28 @@ def test_tables_name_the_models_parameter():
     assert 'worst of Tmax = p_lb, p_ub' in table and 'Tmax err%' in table and 'CD0' not in table
 
 
+def test_stress_names_the_runs_whose_simulation_failed(problem, monkeypatch):
+    """A run whose vehicle failed (a stall) was a 'diverged yes' row with no reason
+    anywhere (the point-mass summary left each run's failure out); now the case lists
+    them, in the table and the JSON, as the JSBSim table does."""
+    import functools
+
+    from robust_traj_ros.core.evaluation import flight
+    from robust_traj_ros.core.sim.vehicle import VehicleSim
+    monkeypatch.setattr(flight, 'VehicleSim', functools.partial(VehicleSim, v_min=17.5))
+    plans = {'0': get_plan(0)}
+    summary = stress.run_stress(problem, seeds=(3,), plans=plans, progress=lambda m: None)
+    c = summary['cases']['0']
+    assert c['diverged'] is True and len(c['failures']) == 2, c['failures']
+    assert c['failures'][0].startswith('CD0 = 0.0105, seed 3: t=0.0020 s: airspeed') and \
+        c['failures'][1].startswith('CD0 = 0.0195, seed 3: '), c['failures']
+    table = stress.format_stress(summary, problem.model.parameter_names)
+    assert c['failures'][-1] in table.splitlines()[-1], table
+    monkeypatch.undo()
+    assert stress.run_stress(problem, seeds=(3,), plans=plans,
+                             progress=lambda m: None)['cases']['0']['failures'] == []
+
+
 # ---------------------------------------------------------------------- deviation.png
 def test_deviation_figure_shows_the_validation_runs(problem, plans):
     """The curves of deviation.png are the validation's worst-case runs (spec section 6):

@@ -7,7 +7,8 @@ article's unconstrained case 2 for comparison) is flown with
 Table 2 says, seeded measurement noise, the EKF in the loop, at both ends of P
 and several seeds. Per case the worst over runs is reported, with the plan's certificate
 (:mod:`~robust_traj_ros.core.ocp.certificate`: ``certificate`` ok, tolerance and the
-relative sensitivity error per state).
+relative sensitivity error per state) and the runs whose simulation failed (``failures``:
+parameter, seed and the vehicle's reason, also after the case's row of the table).
 
 ``--vehicle jsbsim [--aircraft NAME]`` flies the same loop on the 6-DOF JSBSim aircraft
 (:func:`robust_traj_ros.jsbsim.flight.stress_rows`) at CD0 = p0 x 0.7, 1.0, 1.3 and
@@ -174,15 +175,19 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
     settings = _loop_settings(problem, rate_hz, estimator, **loop_changes)
     m = problem.model
     out = _summary_head(problem, settings, seeds, estimator)
+    names = ", ".join(m.parameter_names)
     for key, plan in plans.items():
         t0 = time.perf_counter()
-        runs = []
+        runs, failures = [], []
         with Ticker(progress, f"case {key}: flying {2 * len(seeds)} runs"):
             for p in (m.p_lb, m.p_ub):
                 for seed in seeds:
                     ocp = problem.flight_ocp if key in ("2", "3") else problem.ocp
                     runs.append(run_metrics(plan, problem, fly_loop(
                         plan, m, p, settings, seed=seed, ocp_settings=ocp)))
+                    if runs[-1]["failure"]:
+                        failures.append(f"{names} = {', '.join(f'{v:g}' for v in p)}, seed "
+                                        f"{seed}: {runs[-1]['failure']}")
         worst = {
             "x_dev_max_m": max(r["x_dev_max_m"] for r in runs),
             "x_dev_final_m": max(r["x_dev_final_m"] for r in runs),
@@ -196,7 +201,7 @@ def run_stress(problem: Problem, seeds=(0, 1, 2, 3, 4), rate_hz=None, estimator=
             "control_bound_excess": max(r["control_bound_excess"] for r in runs),
             "control_rate_excess": max(r["control_rate_excess"] for r in runs),
             "tf": plan.tf, "law": plan.control_law, "runs": len(runs),
-            "certificate": _certificate_brief(plan.certificate),
+            "certificate": _certificate_brief(plan.certificate), "failures": failures,
         }
         out["cases"][key] = {**worst, "per_run": runs}
         progress(f"case {key}: {len(runs)} runs flown in {time.perf_counter() - t0:.1f} s, "
@@ -342,7 +347,8 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
                      f"{te.get('V', float('nan')):7.3f} {c['saturation_s']:7.2f} "
                      f"{'-' if not np.isfinite(est) else f'{est:.2f}':>8} "
                      f"{'yes' if c['diverged'] else 'no':>8} "
-                     f"{certificate.summary(c.get('certificate')):>11}")
+                     f"{certificate.summary(c.get('certificate')):>11}"
+                     + (f"  ({'; '.join(c['failures'])})" if c.get("failures") else ""))
     return "\n".join(lines)
 
 
