@@ -873,6 +873,44 @@ def test_sim_uav_publishes_one_clock_message_per_instant():
     assert r['coarse'] == pytest.approx([1.0, 1.1, 1.2]), r
 
 
+def body_sim_released_stays_released():
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+    from trajectory_msgs.msg import JointTrajectory
+
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+    from robust_traj_ros.ros import conversions
+
+    def reference(t0):
+        msg = JointTrajectory()
+        msg.header.stamp = conversions.to_time_msg(t0)
+        return serialize_message(msg)
+
+    rclpy.init()
+    node = SimUavNode(lockstep=True, parameter_overrides=[
+        Parameter('hold_until', value='reference_start')])
+    node._on_reference(reference(1.1))          # the plan starts at t = 1.1 s
+    node.advance(0.3)
+    x, states = float(node.vehicle.x[0]), node.states_published
+    node._on_reference(reference(2.0))          # a restarted planner's later start
+    node.advance(0.2)
+    out = {'held': node.held(), 'dx': float(node.vehicle.x[0]) - x,
+           'states': node.states_published - states, 'release_time': node.release_time}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_sim_uav_off_the_rail_stays_off_the_rail():
+    """hold_until reference_start: a reference with a later start (a restarted planner)
+    put the flying vehicle back on the launch rail, frozen in the air with no state
+    published until that time."""
+    r = run_ros('test_nodes_loop:body_sim_released_stays_released', timeout=TIMEOUT)
+    assert r['held'] is False and r['release_time'] == pytest.approx(1.1), r
+    assert r['dx'] == pytest.approx(0.2 * 17.0, rel=0.05) and r['states'] == 10, r
+
+
 def test_fly_cli_json(tmp_path):
     r = run_ros('test_nodes_loop:body_fly_cli', {'out_dir': str(tmp_path / 'fig')},
                 timeout=TIMEOUT)

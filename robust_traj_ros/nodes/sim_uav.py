@@ -30,9 +30,10 @@ state does not change) so that the flight begins exactly at the plan's initial s
 * ``hold_until: reference_start``: until the time ``header.stamp`` of the reference (the
   plan's t = 0; the sim subscribes ``robust_traj/reference`` for it), then it flies with
   the latest control (the controller holds u(0) before the plan starts; the planner's
-  ``start_delay`` gives it the time to receive the plan). For separate processes, where
-  the latencies are not known, and for the lockstep bringup, where the controller's
-  first tick may come one period before the plan's start. No state is published while
+  ``start_delay`` gives it the time to receive the plan; once released it stays released:
+  a later reference, e.g. of a restarted planner, does not hold it again). For separate
+  processes, where the latencies are not known, and for the lockstep bringup, where the
+  controller's first tick may come one period before the plan's start. No state is published while
   held in this mode: the controller already sends u(0), and an estimator fed a motionless
   vehicle together with flight controls would learn nonsense from the energy balance.
 
@@ -334,6 +335,8 @@ class SimUavNode(Node):
         except MessageError as e:
             self.get_logger().warning(f"reference stamp rejected: {e}")
             return
+        if self.release_time is not None and not self.held():
+            return    # off the rail for good: a later plan's start does not hold it again
         if self.release_time is None:
             self.get_logger().info(f"holding the initial state until the plan starts at "
                                    f"t = {t0:.3f} s (now {self.vehicle.t:.3f} s)")
