@@ -911,6 +911,37 @@ def test_sim_uav_off_the_rail_stays_off_the_rail():
     assert r['dx'] == pytest.approx(0.2 * 17.0, rel=0.05) and r['states'] == 10, r
 
 
+def body_sim_slip_keeps_real_time():
+    import time as _time
+
+    import rclpy
+
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+
+    rclpy.init()
+    node = SimUavNode()                         # standalone, speed 1
+    node.destroy_timer(node._wall_timer)        # ticks by hand
+    node._wall0 -= 5.0                          # 5 s behind: a starved CPU
+    t0 = node.t
+    node._on_wall_timer()
+    burst = node.t - t0
+    _time.sleep(0.1)
+    node._on_wall_timer()
+    out = {'burst': burst, 'after': node.t - t0 - burst}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_sim_uav_slips_behind_time_and_goes_on_in_real_time():
+    """A standalone sim 5 s behind the wall clock advances at most 0.25 s in one tick and
+    drops the rest; anchored before that burst, it then stood still for 0.25 s of wall time
+    (the burst counted twice), so the next tick 0.1 s later advanced nothing."""
+    r = run_ros('test_nodes_loop:body_sim_slip_keeps_real_time', timeout=TIMEOUT)
+    assert r['burst'] == pytest.approx(0.25), r
+    assert 0.09 <= r['after'] <= 0.25, r
+
+
 def test_fly_cli_json(tmp_path):
     r = run_ros('test_nodes_loop:body_fly_cli', {'out_dir': str(tmp_path / 'fig')},
                 timeout=TIMEOUT)

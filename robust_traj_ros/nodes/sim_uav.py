@@ -40,7 +40,8 @@ state does not change) so that the flight begins exactly at the plan's initial s
 Two drive modes:
 
 * standalone (``ros2 run`` / ``sim_uav_node``): a wall timer advances simulated time at
-  ``speed_factor`` x real time (catching up in whole physics steps after a late tick);
+  ``speed_factor`` x real time (catching up in whole physics steps after a late tick;
+  more than 0.25 s of wall time behind, it advances that much and drops the rest);
 * lockstep (constructor ``lockstep=True``, used by :mod:`robust_traj_ros.apps.bringup`): no
   timer; the owner calls :meth:`SimUavNode.advance` and spins the executor in between,
   so a flight runs as fast as the CPU allows and is deterministic.
@@ -412,9 +413,10 @@ class SimUavNode(Node):
         if lag <= 0:
             return
         max_step = 0.25 * speed           # never more than 0.25 wall-s worth in one tick
-        if lag > max_step:
-            self._anchor()                # too far behind (CPU starved): slip, don't spiral
-            lag = max_step
+        if lag > max_step:                # too far behind (CPU starved): slip, don't spiral
+            self.advance(max_step)
+            self._anchor()                # real time again from here, not max_step ahead
+            return
         self.advance(lag)
 
 
