@@ -226,6 +226,110 @@ def test_another_model_goes_through_all_cases(worst_case):
     assert np.abs(S - S_fd).max() < 0.05 * max(np.abs(S_fd).max(), 1e-3)
 
 
+# ------------------------------------------- the plan against the equations it cites
+def _jacobians(model):
+    """(x, u, p) -> (f, f_x, f_u, f_p), built here from the model's f by CasADi AD."""
+    x, u, p = (ca.SX.sym(n, k) for n, k in (('x', model.nx), ('u', model.nu), ('p', model.np)))
+    f = model.f(x, u, p)
+    return ca.Function('f_jacobians', [x, u, p], [f, ca.jacobian(f, x), ca.jacobian(f, u),
+                                          ca.jacobian(f, p)])
+
+
+def _rates_of(jac, model, X, U, S, K=None, G=None, closed=True):
+    """Sdot at each point: open loop (3), closed loop (9) with K, or with the flown
+    update gain G (case 3 between the nodes)."""
+    out = []
+    for k in range(len(X)):
+        _, fx, fu, fp = (np.array(v) for v in jac(X[k], U[k], model.p0))
+        if G is not None:
+            out.append(fx @ S[k] + fu @ G[k] + fp)
+        elif K is not None and closed:
+            out.append((fx + fu @ K[k]) @ S[k] + fp)
+        else:
+            out.append(fx @ S[k] + fp)
+    return np.array(out)
+
+
+def _defects(plan, Sd, Sd_mid):
+    h = plan.tf / plan.N
+    if plan.method == 'trapezoidal':
+        return [plan.S[1:] - plan.S[:-1] - h / 2 * (Sd[:-1] + Sd[1:])]
+    return [plan.S_mid - (plan.S[:-1] + plan.S[1:]) / 2 - h / 8 * (Sd[:-1] - Sd[1:]),
+            plan.S[1:] - plan.S[:-1] - h / 6 * (Sd[:-1] + 4 * Sd_mid + Sd[1:])]
+
+
+@pytest.mark.parametrize('formulation', ['ocp', 'flight'])
+@pytest.mark.parametrize('method', ['trapezoidal', 'hermite-simpson'])
+def test_plan_sensitivities_and_costs_are_the_cited_equations(problem, method, formulation):
+    """Recomputed from the plan's own arrays, with Jacobians of f built here by CasADi:
+    S of case 1 satisfies the transcription's defects of the open-loop ODE (3), S of cases 2
+    and 3 those of the closed-loop ODE (9), Sdot = (f_x + f_u K) S + f_p, and not those of
+    (3) (at Hermite-Simpson midpoints case 3 takes the flown update gain, the mean of the
+    node products K S, docs/method.md 7.3); the sensitivity cost is the transcription's
+    quadrature of sum_ij w_ij S_ij^2 (1), (29) plus the terminal penalty, the gain
+    regularization the trapezoidal rule of rho ||K||_F^2 over the nodes; the worst-case
+    updated controls u + K S d of case 3 are within their bounds and rate limits (14),
+    (15) at the nodes and, G = K S interpolated linearly, on a fine grid."""
+    m = problem.model
+    N = 12 if method == 'hermite-simpson' else 20
+    st = (problem.ocp if formulation == 'ocp' else problem.flight_ocp).with_(
+        nodes=N, method=method)
+    jac = _jacobians(m)
+    w = problem.ocp.weights
+    wf = st.terminal_weights
+    guess = RobustOCP(m, st, 0).solve()
+    for case in (1, 2, 3):
+        rho = 1e-4 if case == 3 else 0.0
+        plan = RobustOCP(m, st.with_(gain_regularization=rho), case).solve(guess)
+        h = plan.tf / plan.N
+        Sd = _rates_of(jac, m, plan.x, plan.u, plan.S, plan.K)
+        np.testing.assert_allclose(plan.Sdot, Sd, rtol=1e-9, atol=1e-9 * np.abs(Sd).max())
+        Sd_mid = Sd_mid_open = None
+        if method == 'hermite-simpson':
+            Um = (plan.u[:-1] + plan.u[1:]) / 2
+            Km = None if plan.K is None else (plan.K[:-1] + plan.K[1:]) / 2
+            Gm = None
+            if case == 3:
+                G = plan.node_update_gains()
+                Gm = (G[:-1] + G[1:]) / 2
+            Sd_mid = _rates_of(jac, m, plan.x_mid, Um, plan.S_mid, Km, Gm)
+            Sd_mid_open = _rates_of(jac, m, plan.x_mid, Um, plan.S_mid)
+        s_scale = 0.1 * np.array([s.scale for s in m.states])[:, None] / \
+            np.array([q.half_width for q in m.parameters])[None, :]
+        for d in _defects(plan, Sd, Sd_mid):
+            assert np.abs(d / s_scale).max() < 1e-6, (case, np.abs(d / s_scale).max())
+        if case >= 2:   # the gains act: the open-loop ODE (3) is not what was collocated
+            Sd_open = _rates_of(jac, m, plan.x, plan.u, plan.S)
+            worst = max(np.abs(d / s_scale).max() for d in _defects(plan, Sd_open, Sd_mid_open))
+            assert worst > 1e-2, (case, worst)
+        # the sensitivity cost (1): the transcription's quadrature of the node values
+        def phi(S):
+            return np.einsum('ij,...ij->...', w, S ** 2)
+        if method == 'trapezoidal':
+            quad = np.sum(h / 2 * (phi(plan.S[:-1]) + phi(plan.S[1:])))
+        else:
+            quad = np.sum(h / 6 * (phi(plan.S[:-1]) + 4 * phi(plan.S_mid) + phi(plan.S[1:])))
+        if wf is not None:
+            quad += np.sum(wf * plan.S[-1] ** 2)
+        assert plan.cost['sensitivity'] == pytest.approx(quad, rel=1e-10)
+        reg = 0.0
+        if rho:
+            kn = np.sum(plan.K ** 2, axis=(1, 2))
+            reg = rho * h * (kn.sum() - 0.5 * (kn[0] + kn[-1]))
+            assert plan.cost['gain_regularization'] == pytest.approx(reg, rel=1e-10)
+        assert plan.cost['total'] == pytest.approx(plan.tf + quad + reg, rel=1e-10)
+        if plan.K is not None:
+            assert np.all(np.abs(plan.K) <= 0.5 + 1e-9)                 # (11), (30)
+        if case == 3 or (case == 2 and st.bounded_updates):
+            t = np.linspace(0.0, plan.tf, 40 * N + 1)
+            for p in (m.p_lb, m.p_ub):
+                for tt in (plan.t, t):
+                    up = plan.control(tt) + plan.predicted_update(tt, p)
+                    assert np.all(up >= m.u_lb - 1e-7) and np.all(up <= m.u_ub + 1e-7)
+                    rate = np.diff(up, axis=0) / np.diff(tt)[:, None]
+                    assert np.all(rate <= m.rate_ub + 1e-6) and np.all(rate >= m.rate_lb - 1e-6)
+
+
 # ------------------------------------------------------------- transcriptions
 def test_transcriptions_are_exact_for_their_polynomial_degree():
     """Independent of any OCP: the trapezoidal defect vanishes for quadratic y (linear y')
