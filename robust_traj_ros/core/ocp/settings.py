@@ -107,8 +107,9 @@ class OCPSettings:
     #: push-over (for the UAV C_L 0.12 and gamma falling at 26 deg/s at tf). Cases 0, 1, 3
     #: (see RobustProblem.has_terminal_trim for case 2)
     terminal_trim: bool = False
-    #: coarser gain parameterization: K(t) piecewise constant over blocks of this many
-    #: intervals (1: one gain per node, piecewise linear, the article's)
+    #: coarser gain parameterization: one K per block of this many intervals, held over
+    #: the block's nodes (K(t) linear between nodes, so it ramps to the next block's K over
+    #: the block's last interval; 1: one gain per node, the article's)
     gain_hold: int = 1
     #: rho of the gain regularization rho int ||K(t)||_F^2 dt added to cost (29). For one
     #: uncertain parameter only K S enters (9), (13)-(15), so the rest of K is not
