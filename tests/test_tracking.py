@@ -576,6 +576,23 @@ def test_non_finite_law_command_falls_back_to_the_nominal_control(model):
     assert np.all(np.isfinite(out.u))
 
 
+def test_non_finite_hold_command_falls_back_to_the_trim(model, plan3):
+    c = TrackingController(model, mode=MODE_PREDICTED)
+    prepared = c.prepare_reference(plan3, T0)
+    prepared.hold.K[:] = 1e10                            # finite gains ...
+    c.install_reference(prepared)
+    t = T0 + plan3.tf + 1.0
+    x = plan3.x[-1].copy()
+    x[prepared.hold.states[:2]] = [1e300, -1e300]        # ... and state; inf - inf
+    with np.errstate(over='ignore', invalid='ignore'):
+        out = c.step(t, x, t, [0.017], t)
+    assert out.mode == MODE_HOLD and out.valid
+    assert out.reasons[-1] == ('hold produced a non-finite command: holding the trim without '
+                               'feedback')
+    np.testing.assert_array_equal(out.u_law, prepared.hold.command(None, [0.017]))
+    assert np.all(np.isfinite(out.u))
+
+
 def test_reset_restarts_the_rate_limiter_and_forgets_the_estimate(model, plan2):
     c = make(model, plan2, MODE_FEEDBACK)
     t = T0 + 2.0

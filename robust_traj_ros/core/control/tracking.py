@@ -29,9 +29,10 @@ the situation does):
   (:class:`~robust_traj_ros.core.control.hold.HoldLaw`): the states with a final
   target (for the UAV altitude, course, flight-path angle and speed) held at their
   final values by LQR feedback on the measured state about the trim of the final
-  state, the trim corrected for the parameter estimate; without a valid state the
-  trim alone. Before the plan's start: ``hold`` on the initial nominal control (both
-  saturated and rate-limited like every command);
+  state, the trim corrected for the parameter estimate; without a valid state, or
+  when the feedback's command is not finite, the trim alone. Before the plan's start:
+  ``hold`` on the initial nominal control (both saturated and rate-limited like every
+  command);
 * a plan without gains (cases 0, 1) runs ``open_loop`` whatever law is asked;
 * ``p_fixed``: the predicted law uses this fixed parameter instead of the estimate;
 * a non-finite command of the law: the nominal control instead; a clock that does not
@@ -437,6 +438,10 @@ class TrackingController:
                 x = None
             p_used = self._parameter(t, estimate, estimate_stamp, [], estimate_variance)
             cmd = self._hold.command(x, p_used)
+            if x is not None and not np.isfinite(cmd).all():
+                reasons.append('hold produced a non-finite command: holding the trim without '
+                               'feedback')
+                cmd = self._hold.command(None, p_used)
         else:
             law = self._mode
             if law != MODE_OPEN_LOOP and plan.K is None:
