@@ -563,16 +563,18 @@ def test_confidence_weighting(model, plan3):
         c.set_estimate_weighting('x')
 
 
-def test_non_finite_law_command_falls_back_to_the_nominal_control(model):
+@pytest.mark.parametrize('lead', [0.0, 0.01])
+def test_non_finite_law_command_falls_back_to_the_nominal_control(model, lead):
     plan2 = get_plan(2)
     plan2.K = plan2.K * 1e10                             # finite gains ...
-    c = make(model, plan2, MODE_FEEDBACK)
+    c = make(model, plan2, MODE_FEEDBACK, lead=lead)
     t = T0 + 2.0
     with np.errstate(over='ignore', invalid='ignore'):
         out = c.step(t, np.full(model.nx, 1e300), t)     # ... and state; (8) overflows
     assert out.mode == MODE_FEEDBACK and out.valid
     assert out.reasons[-1] == 'law produced a non-finite command: nominal control used'
-    np.testing.assert_array_equal(out.u_law, plan2.control(2.0))
+    # the nominal control the law itself takes: mid-hold with the sample-and-hold lead
+    np.testing.assert_array_equal(out.u_law, plan2.control(2.0 + lead))
     assert np.all(np.isfinite(out.u))
 
 

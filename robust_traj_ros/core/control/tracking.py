@@ -35,8 +35,8 @@ the situation does):
   command);
 * a plan without gains (cases 0, 1) runs ``open_loop`` whatever law is asked;
 * ``p_fixed``: the predicted law uses this fixed parameter instead of the estimate;
-* a non-finite command of the law: the nominal control instead; a clock that does not
-  move forward: the previous command held.
+* a non-finite command of the law: the nominal control instead (the open loop, with the
+  same lead); a clock that does not move forward: the previous command held.
 
 Every valid output is finite, within the control bounds and within the rate
 limits with respect to the previous output.
@@ -474,7 +474,7 @@ class TrackingController:
             cmd = command(plan, law, tau, x=x, p_est=p_used, lead=self._lead)   # (8), (13)
             if not np.isfinite(cmd).all():
                 reasons.append('law produced a non-finite command: nominal control used')
-                cmd = plan.control(tau)
+                cmd = command(plan, MODE_OPEN_LOOP, tau, lead=self._lead)
         u_law = np.asarray(cmd, dtype=float).copy()
         u = _clip(u_law, self._u_lb, self._u_ub)
         saturated = u != u_law
