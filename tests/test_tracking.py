@@ -363,8 +363,11 @@ def test_clock_jump_backwards_holds_command(model, plan3):
     a = c.step(T0 + 2.0)
     b = c.step(T0 + 1.0)
     assert np.array_equal(a.u, b.u) and 'clock jumped backwards' in b.reasons[-1]
-    c2 = c.step(T0 + 1.0)        # same time again: no change either
+    c2 = c.step(T0 + 1.0)        # same time again: no change either, and the mode says so
     assert np.array_equal(c2.u, a.u)
+    assert c2.reasons[-1] == 'clock did not advance: previous command held'
+    d = c.step(T0 + 1.0 + DT)
+    assert d.reasons == ('nominal controls u(t; p0)',) and d.mode_changed
 
 
 # =============================================== property: whole flights

@@ -489,8 +489,8 @@ class TrackingController:
                 rate_limited = ur != u
                 u = _clip(ur, self._u_lb, self._u_ub)
             else:
-                if dt < 0:
-                    reasons.append('clock jumped backwards: previous command held')
+                reasons.append('clock jumped backwards: previous command held' if dt < 0 else
+                               'clock did not advance: previous command held')
                 rate_limited = u != prev_u
                 u = prev_u.copy()
         return self._finish(t, u, mode, tuple(reasons), True, tau, u_law, p_used, saturated,
