@@ -12,7 +12,7 @@ import math
 import time
 
 import pytest
-from plan_cache import get_plan
+from plan_cache import get_plan, problem
 from ros_harness import run_ros
 
 pytestmark = pytest.mark.ros
@@ -545,3 +545,53 @@ def test_keyed_throttle_allows_each_key_once_per_period():
     now[0] = 3.9
     assert th.allow('a')
 
+
+
+def body_reactivation(plan_file):
+    """Predicted law on the estimate p_lb; deactivated for 0.1 s while the estimate moves
+    to p_ub (a step of (13) far beyond a tick's rate limit), activated again."""
+    from robust_traj_ros.core.ocp.plan import Plan
+    from robust_traj_ros.ros.conversions import estimate_to_joint_state, plan_to_trajectory
+    rig = Rig()
+    plan = Plan.load(plan_file)
+    node = rig.start_controller(rate_hz=50, mode='predicted', estimate_timeout_s=30.0)
+    rig.pub_ref.publish(plan_to_trajectory(plan, T0))
+    rig.wait_for(lambda: node.references > 0, 5.0)
+    rig.t = T0 + 2.0
+    rig.pub_est.publish(estimate_to_joint_state(rig.t, plan.p_lb, [1e-8], ['CD0']))
+    rig.wait_for(lambda: node._estimate is not None, 3.0)
+    rig.advance(0.2)
+    before = node._last_output
+    node.trigger_deactivate()
+    rig.pub_est.publish(estimate_to_joint_state(rig.t, plan.p_ub, [1e-8], ['CD0']))
+    rig.wait_for(lambda: node._estimate[0] == plan.p_ub[0], 3.0)
+    rig.advance(0.1)
+    n_modes = len(rig.modes)
+    node.trigger_activate()
+    ticks = node.ticks
+    rig.advance(0.02)
+    rig.wait_for(lambda: len(rig.modes) > n_modes, 3.0)
+    after = node._last_output
+    out = {'first_tick': node.ticks == ticks + 1, 't': [before.t, after.t],
+           'u': [before.u.tolist(), after.u.tolist()], 'u_law': after.u_law.tolist(),
+           'modes': [m for _, m in rig.modes[n_modes - 1:]]}
+    rig.close()
+    return out
+
+
+def test_the_first_command_after_a_reactivation_is_rate_limited(plan_file):
+    """The vehicle holds the last command through a deactivation: the first command after
+    the activation is rate-limited against it for the time between the two (the rate
+    limiter was reset, so the command jumped by what the law asked for), and the mode
+    topic, which said inactive, says the mode again."""
+    import numpy as np
+    m = problem().model
+    r = run_ros('test_controller_node:body_reactivation', {'plan_file': plan_file},
+                timeout=TIMEOUT)
+    assert r['first_tick'], r
+    (t0, t1), (u0, u1) = r['t'], r['u']
+    du, dt = np.subtract(u1, u0), t1 - t0
+    assert 0.1 <= dt <= 0.15, r
+    assert np.any(np.abs(np.subtract(r['u_law'], u0)) > m.rate_ub * dt), r   # a real step
+    assert np.all(du <= m.rate_ub * dt + 1e-12) and np.all(du >= m.rate_lb * dt - 1e-12), r
+    assert r['modes'][0].startswith('inactive') and r['modes'][-1].startswith('predicted'), r

@@ -12,7 +12,10 @@ launch files and the bringup, which drive it):
   subscribe the reference (the latched plan arrives now), the state and the estimate;
 * **activate**: command: the control timer starts and the controls are published;
 * **deactivate**: stop commanding: the timer stops, no more controls (the vehicle side's
-  input watchdog acts); the mode says ``inactive``;
+  input watchdog acts); the mode says ``inactive``. The rate limiter keeps the last command
+  sent: the first command after the next activation is rate-limited against it for the
+  time between the two (a vehicle that held it sees no step beyond the rate limits), and
+  the mode is published again;
 * **cleanup** drops the controller and the subscriptions, **shutdown** ends it.
 
 With ``autostart`` the node configures and activates itself at start (no lifecycle manager);
@@ -250,6 +253,7 @@ class ControllerNode(LifecycleNode):
         self.ticks = 0
         self.references = 0
         self.active = False
+        self._announce = False          # publish the mode at the next tick, changed or not
         self._last_output = None
         try:
             cfg = declare_config_file(self)
@@ -330,6 +334,7 @@ class ControllerNode(LifecycleNode):
     def on_activate(self, state) -> TransitionCallbackReturn:
         self._timer = self.create_timer(1.0 / self._rate, self._tick)
         self.active = True
+        self._announce = True           # the mode topic says inactive (or nothing yet)
         self.get_logger().info('controller active: commanding')
         return super().on_activate(state)
 
@@ -337,7 +342,8 @@ class ControllerNode(LifecycleNode):
         self._stop_timer()
         self.active = False
         self.pub_mode.publish(String(data=INACTIVE_MODE))
-        self.core.reset()
+        # no core.reset(): the first command after an activation is rate-limited against the
+        # last one sent, which a vehicle that holds its last input still applies
         self.get_logger().info('controller inactive: not commanding')
         return super().on_deactivate(state)
 
@@ -522,10 +528,11 @@ class ControllerNode(LifecycleNode):
         if out.valid:
             self.pub_controls.publish(
                 controls_to_joint_state(now, out.u, self.model.control_names))
-        if out.mode_changed:
+        announce, self._announce = out.mode_changed or self._announce, False
+        if announce:
             self.pub_mode.publish(String(data=out.mode_string))
             self.get_logger().info(f'mode -> {out.mode_string}')
-        if out.mode_changed or now - self._last_diag >= 1.0 or now < self._last_diag:
+        if announce or now - self._last_diag >= 1.0 or now < self._last_diag:
             self._publish_diagnostics(now, out)
 
     def _publish_diagnostics(self, now: float, out) -> None:
