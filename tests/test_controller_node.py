@@ -579,6 +579,34 @@ def body_reactivation(plan_file):
     return out
 
 
+def body_inactive_diagnostics():
+    """Configured but not activated for 2.5 s of simulated time, then activated."""
+    rig = Rig()
+    node = rig.start_controller(autostart=False)
+    node.trigger_configure()
+    rig.node = None                      # (advance waits for ticks; an inactive node has none)
+    rig.advance(2.5)
+    inactive = [d for d in rig.diags if d.get('mode') == 'inactive']
+    rig.node = node
+    node.trigger_activate()
+    rig.advance(0.1)
+    n = len(rig.diags)
+    rig.advance(2.0)
+    out = {'inactive': inactive, 'controls_inactive': 0, 'after': rig.diags[n:]}
+    rig.close()
+    return out
+
+
+def test_an_inactive_controller_says_so_once_a_second():
+    """Configured and inactive, the controller publishes its status once a second (WARN,
+    mode inactive), as the bridge does, and stops once active (its ticks publish then):
+    before, an inactive controller published nothing, and a monitor kept its last status."""
+    r = run_ros('test_controller_node:body_inactive_diagnostics', timeout=TIMEOUT)
+    assert 2 <= len(r['inactive']) <= 3, r
+    assert all(d['_level'] == 1 and d['ticks'] == '0' for d in r['inactive']), r
+    assert r['after'] and not any(d.get('mode') == 'inactive' for d in r['after']), r
+
+
 def test_the_first_command_after_a_reactivation_is_rate_limited(plan_file):
     """The vehicle holds the last command through a deactivation: the first command after
     the activation is rate-limited against it for the time between the two (the rate

@@ -41,7 +41,8 @@ it ticks on ``/clock``), while active:
   saturated and rate-limited controls; nothing while waiting for a reference),
 * ``robust_traj/controller_mode`` (String ``mode: reason``, transient local,
   published when it changes),
-* ``diagnostics`` (once per second of node time and on every mode change).
+* ``diagnostics`` (once per second of node time and on every mode change; configured
+  but inactive, once per second WARN ``inactive: not commanding ...``, as the bridge).
 
 Parameters (the table :func:`parameters`; ``ros2 param describe /controller <name>`` shows
 the ranges):
@@ -326,7 +327,10 @@ class ControllerNode(LifecycleNode):
                                      topics.state_qos(p['state_qos'])),
             self.create_subscription(JointState, topics.ESTIMATE_TOPIC, self._on_estimate,
                                      topics.ESTIMATE_QOS)]
-        self._entities = [self.pub_controls, self.pub_mode, self.pub_diag] + subs
+        # inactive (configured, not commanding): the status once a second all the same, WARN
+        # as the bridge's, so that a monitor sees the node and why it sends nothing
+        idle = self.create_timer(1.0, self._publish_inactive_diagnostics)
+        self._entities = [self.pub_controls, self.pub_mode, self.pub_diag, idle] + subs
         self.get_logger().info(
             f'controller configured: {self._rate} Hz, mode {p["mode"]}, model {m.name!r} from '
             f'{self.problem.source}; waiting for {topics.REFERENCE_TOPIC}')
@@ -534,6 +538,19 @@ class ControllerNode(LifecycleNode):
             self.get_logger().info(f'mode -> {out.mode_string}')
         if announce or now - self._last_diag >= 1.0 or now < self._last_diag:
             self._publish_diagnostics(now, out)
+
+    def _publish_inactive_diagnostics(self) -> None:
+        if self.active:
+            return                          # (the ticks publish the status)
+        st = DiagnosticStatus(level=DiagnosticStatus.WARN, message=INACTIVE_MODE,
+                              name=f'{self.get_fully_qualified_name()}: tracking',
+                              hardware_id='robust_traj_ros')
+        st.values = [KeyValue(key='mode', value='inactive'),
+                     KeyValue(key='ticks', value=str(self.ticks)),
+                     KeyValue(key='references', value=str(self.references))]
+        msg = DiagnosticArray(status=[st])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(msg)
 
     def _publish_diagnostics(self, now: float, out) -> None:
         self._last_diag = now
