@@ -219,6 +219,12 @@ def body_bad_traffic():
     src.on = False
     bad = (src.u[0], src.u[1], 0.9)
     c = bridge.counters
+    # the source's last periodic controls, published but not yet taken, are taken before
+    # the count starts (under load one was counted as the first step's: [3, 1, 1, 1])
+    end, last = time.monotonic() + 3.0, None
+    while time.monotonic() < end and c['controls'] != last:
+        last = c['controls']
+        spinner.spin(0.15)
     kinds = ('controls', 'controls_stale', 'controls_out_of_order', 'controls_future')
     before = {k: c[k] for k in kinds}
     fresh = src.now()
