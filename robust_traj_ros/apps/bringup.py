@@ -445,26 +445,45 @@ def _interp(t: np.ndarray, y: np.ndarray, tq: float) -> np.ndarray:
     return np.array([np.interp(tq, t, y[:, i]) for i in range(y.shape[1])])
 
 
+def flown_samples(b: Bringup) -> np.ndarray:
+    """Which samples of the flight log are the aircraft's: all, or after a simulation
+    failure those before it (the vehicle's state is frozen from then on)."""
+    tau = np.asarray(b.log.t) - b.start_time
+    t_fail = b.sim.vehicle.failure_t
+    if t_fail is None:
+        return np.ones(len(tau), bool)
+    return tau < t_fail - b.start_time - 1e-9
+
+
 def summarize(b: Bringup) -> dict[str, Any]:
     m, plan, log = b.model, b.plan, b.log
     t = np.asarray(log.t)
     X = np.asarray(log.x_true)
-    U = np.asarray(log.u_applied)
     tau = t - b.start_time
-    inside = (tau >= -1e-9) & (tau <= plan.tf + 1e-9)
+    flown = flown_samples(b)
+    inside = (tau >= -1e-9) & (tau <= plan.tf + 1e-9) & flown
     Xn = plan.state(np.clip(tau, 0.0, plan.tf))
     dev = X - Xn
     names = m.state_names
-    max_dev = {n: float(np.max(np.abs(dev[inside, i]))) for i, n in enumerate(names)}
-    xf = _interp(tau, X, plan.tf)
-    final_error = {s.name: float(xf[i] - s.final) for i, s in enumerate(m.states)
-                   if s.final is not None}
-    final_state = {n: float(xf[i]) for i, n in enumerate(names)}
-    # commands actually applied: within bounds / rate limits?
-    Uf = U[1:]
-    over = np.maximum(Uf - m.u_ub, 0) + np.maximum(m.u_lb - Uf, 0)
+    max_dev = {n: float(np.max(np.abs(dev[inside, i]))) if inside.any() else math.nan
+               for i, n in enumerate(names)}
+    if flown.any() and tau[flown][-1] >= plan.tf - 1e-9:
+        xf = _interp(tau[flown], X[flown], plan.tf)
+        final_error = {s.name: float(xf[i] - s.final) for i, s in enumerate(m.states)
+                       if s.final is not None}
+        final_state = {n: float(xf[i]) for i, n in enumerate(names)}
+    else:                 # the simulation failed before tf
+        final_error = final_state = None
+    v = b.sim.vehicle
+    failure = None if v.failure is None else (
+        f"t={v.failure_t - b.start_time:.4f} s: {v.failure_reason}"
+        if v.failure_t is not None else v.failure)
+    # the commands the controller sent (the simulator saturates what it applies, so the
+    # applied controls are within the bounds whatever was sent): within bounds and rate
+    # limits?
     cu = np.array([u for _, u in log.controls]) if log.controls else np.zeros((0, m.nu))
     ct = np.array([tt for tt, _ in log.controls]) if log.controls else np.zeros(0)
+    over = np.maximum(cu - m.u_ub, 0) + np.maximum(m.u_lb - cu, 0)
     rate_excess = 0.0
     if len(cu) > 1:
         dt = np.diff(ct)
@@ -474,8 +493,11 @@ def summarize(b: Bringup) -> dict[str, Any]:
                                    initial=0.0))
     # per uncertain parameter p: <p>_true, <p>_estimate, <p>_estimate_sigma (the last
     # estimate and its standard deviation; None without an estimator, or for a parameter
-    # the estimator does not estimate)
+    # the estimator does not estimate) and <p>_estimate_clamped (the estimate is at an end
+    # of the estimator's clamp range: the true value may lie beyond it)
     est = log.estimates
+    clamp = None if b.estimator is None else (b.estimator.config.cd0_min,
+                                              b.estimator.config.cd0_max)
     truth = {}
     for i, name in enumerate(m.parameter_names):
         key = name.lower()
@@ -485,6 +507,8 @@ def summarize(b: Bringup) -> dict[str, Any]:
         truth[f"{key}_estimate"] = value if math.isfinite(value) else None
         truth[f"{key}_estimate_sigma"] = math.sqrt(max(var, 0.0)) if math.isfinite(var) \
             else None
+        truth[f"{key}_estimate_clamped"] = None if clamp is None or not math.isfinite(
+            value) else not clamp[0] < value < clamp[1]
     events = [{"t": round(float(tt - b.start_time), 6), "mode": s} for tt, s in log.modes]
     planner_name = b.planner.get_fully_qualified_name()
     planner_diag = [d for d in log.diagnostics if d[1].startswith(planner_name + ":")]
@@ -502,7 +526,8 @@ def summarize(b: Bringup) -> dict[str, Any]:
             b.estimator.estimator.stats.get("updates", 0)),
         "planner_status": planner_diag[-1][3] if planner_diag else None,
         "flight_time_s": float(tau[-1]), "control_period_s": b.period,
-        "sim_failure": b.sim.vehicle.failure,
+        "sim_failure": failure,
+        "sim_failure_t": None if v.failure_t is None else v.failure_t - b.start_time,
         "ros_domain_id": b.domain_id, "foreign_nodes": list(b.foreign_nodes),
         "wall_time_solve_s": b.wall_solve_s, "wall_time_flight_s": b.wall_flight_s,
     }

@@ -5,23 +5,31 @@ controller and simulated UAV in one process, on simulated time) and returns a su
 
 * ``tf``, ``x_dev_max_m`` (max |x(t) - x_nom(t)| over [0, tf], true state),
   ``max_abs_deviation`` (the same for every state), ``final_error`` (flown - target at
-  t = tf for each state with a final target: h, chi, gamma, V), ``final_state``;
+  t = tf for each state with a final target: h, chi, gamma, V), ``final_state`` (both
+  None if the simulation failed before tf);
+* ``sim_failure`` (None, or why the simulated vehicle stopped, ``"t=... s: reason"``, t in
+  plan time) and ``sim_failure_t``: its state is frozen from then on, and the deviations,
+  final errors and hold are those of the flight before it;
 * per uncertain parameter p of the model (lower case: ``cd0`` for the shipped problem)
   ``<p>_true``, ``<p>_estimate`` and ``<p>_estimate_sigma``: the true value, the last
   estimate and its standard deviation (None without an estimator, and for a parameter
   the estimator does not estimate: the drag EKF estimates CD0 alone, the controller holds
-  the others at p0);
+  the others at p0), and ``<p>_estimate_clamped`` (the estimate is at an end of the
+  estimator's clamp range, [0.0015, 0.0285] for the shipped problem: the true value may
+  lie beyond it);
 * ``mode`` (the law flown: ``--mode``, else the case's own; cases 0 and 1, whose plans
   have no gains, fly ``open_loop`` only, and another ``--mode`` is refused with exit
   status 2) and ``watchdog_events`` (every controller mode change,
   ``t`` in plan time);
 * ``vehicle`` (``point_mass`` or ``jsbsim``: the simulator node's ``vehicle``) and
   ``aircraft`` (the JSBSim aircraft; None for the point mass);
-* ``controls_within_bounds``, ``controls_max_rate_excess`` (applied controls vs Table 2);
+* ``controls_within_bounds``, ``controls_max_bound_excess``, ``controls_max_rate_excess``
+  (the commands the controller sent vs Table 2's bounds and rate limits, per second in
+  model units; the simulator saturates what it applies);
 * ``hold``: the terminal hold after tf (:func:`hold_summary`: ``duration_s``,
   ``h_final_m``, ``h_tf_m``, ``h_loss_max_m``, ``h_dev_max_m``, ``gamma_min_deg``,
-  ``gamma_max_deg``, ``V_dev_max_mps``, ``within_targets``); the flight goes on
-  ``hold_time`` (default 5 s) past tf;
+  ``gamma_max_deg``, ``V_dev_max_mps``, ``within_targets``; None if no hold was flown);
+  the flight goes on ``hold_time`` (default 5 s) past tf;
 * ``plan_source``: ``solved`` or the plan file flown (``--plan``: no solve);
 * ``figures`` (PNG files, with ``out_dir``: ``deviation.png``, ``states.png``,
   ``controls.png``, ``track.png``, ``estimate.png``, :mod:`robust_traj_ros.apps.plots`)
@@ -303,15 +311,22 @@ def hold_summary(b) -> Optional[dict]:
     tf), ``h_loss_max_m`` (the largest drop below h(tf)), ``h_dev_max_m`` (max |h -
     h_final|), ``gamma_min_deg``, ``gamma_max_deg``, ``V_dev_max_mps`` (max |V - V_final|)
     and ``within_targets`` (h within 0.5 m of its final value and |gamma| < 3 deg
-    throughout). None if the flight ended at tf or the model has no h, gamma, V."""
+    throughout). None if the model has no h, gamma, V or no hold was flown: the flight
+    ended at the first control instant at or after tf (whose command is the hold's first:
+    ``hold_time`` 0), or the simulation failed before (the samples after a failure are
+    left out: :func:`~robust_traj_ros.apps.bringup.flown_samples`)."""
+    from robust_traj_ros.apps.bringup import flown_samples  # noqa: PLC0415 (rclpy)
+
     names = b.model.state_names
     if not {"h", "gamma", "V"} <= set(names):
         return None
-    t = np.asarray(b.log.t) - b.start_time
-    X = np.asarray(b.log.x_true)
+    flown = flown_samples(b)
+    t = np.asarray(b.log.t)[flown] - b.start_time
+    X = np.asarray(b.log.x_true)[flown]
     tf = b.plan.tf
     sel = t > tf + 1e-9
-    if not sel.any():
+    first_hold = math.ceil(tf / b.period - 1e-9) * b.period     # the hold's first command
+    if not (t > first_hold + 1e-9).any():
         return None
     ih, ig, iv = (names.index(n) for n in ("h", "gamma", "V"))
     h_final, v_final = float(b.plan.x[-1, ih]), float(b.plan.x[-1, iv])
@@ -367,19 +382,30 @@ def format_summary(s: dict) -> str:
              f"flown {s['flight_time_s']:.2f} s"
              + (f", on JSBSim ({s['aircraft']})" if s.get("vehicle") == "jsbsim" else "")
              + "; plan " + ("solved" if source == "solved" else f"loaded from {source}")]
+    if s.get("sim_failure"):              # first: every number below stops there
+        at = s.get("sim_failure_t")
+        lines.append("  SIMULATION FAILED: " + s["sim_failure"] + (
+            "" if at is None else f"; the state is frozen from then on: the numbers below "
+            f"are over [0, {at:.2f}] s"))
     for key in (k[:-len("_true")] for k in s if k.endswith("_true")):   # per parameter
         est = s.get(f"{key}_estimate")
         lines.append(f"  {key}: true {s[f'{key}_true']:.5g}, estimate "
                      + (f"{est:.5g} +- {s[f'{key}_estimate_sigma']:.2g}" if est is not None
                         else "none (no estimator)" if s.get("estimator_updates") is None
-                        else "none (not estimated: p0 used)"))
+                        else "none (not estimated: p0 used)")
+                     + (" (at the end of the estimator's clamp range: the true value may "
+                        "lie beyond)" if s.get(f"{key}_estimate_clamped") else ""))
     lines.append(f"  max |x - x_nom(t)| = {s['x_dev_max_m']:.3f} m")
     fe = s["final_error"]
-    parts = []
-    for k, v in fe.items():
-        parts.append(f"{k} {v * deg:+.3f} deg" if k in ("chi", "gamma") else
-                     f"{k} {v:+.3f}{' m' if k == 'h' else ' m/s' if k == 'V' else ''}")
-    lines.append("  final error (flown - target at tf): " + ", ".join(parts))
+    if fe is None:
+        lines.append("  final error (flown - target at tf): none (the simulation failed "
+                     "before tf)")
+    else:
+        parts = []
+        for k, v in fe.items():
+            parts.append(f"{k} {v * deg:+.3f} deg" if k in ("chi", "gamma") else
+                         f"{k} {v:+.3f}{' m' if k == 'h' else ' m/s' if k == 'V' else ''}")
+        lines.append("  final error (flown - target at tf): " + ", ".join(parts))
     lines.append(f"  controls within bounds: {s['controls_within_bounds']} (max rate excess "
                  f"{s['controls_max_rate_excess']:.2g})")
     hold = s.get("hold")
@@ -394,8 +420,6 @@ def format_summary(s: dict) -> str:
     lines.append("  controller modes:")
     for ev in s["watchdog_events"]:
         lines.append(f"    t = {ev['t']:+7.2f} s  {ev['mode']}")
-    if s.get("sim_failure"):
-        lines.append(f"  SIMULATION FAILED: {s['sim_failure']}")
     ph = s.get("wall_time_phases", {})
     if ph:
         lines.append("  wall time: " + ", ".join(

@@ -660,8 +660,9 @@ def _fly_estimate(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
             ep, es = d.est_p[:, i], np.sqrt(np.maximum(d.est_var[:, i], 0.0))
             ax.fill_between(d.est_t, ep - 2 * es, ep + 2 * es, color="C0", alpha=0.2, lw=0)
             ax.plot(d.est_t, ep, color="C0", lw=1.4)
-            lo = min(q.lower, float(np.min(ep))) - 0.2 * (q.upper - q.lower)
-            hi = max(q.upper, float(np.max(ep))) + 0.2 * (q.upper - q.lower)
+            # P, the estimate and the true value (outside P, maybe beyond the clamp)
+            lo = min(q.lower, float(np.min(ep)), d.p_true[i]) - 0.2 * (q.upper - q.lower)
+            hi = max(q.upper, float(np.max(ep)), d.p_true[i]) + 0.2 * (q.upper - q.lower)
             ax.set_ylim(lo, hi)
         else:
             ax.text(0.5, 0.5, "no estimator in the loop", transform=ax.transAxes,

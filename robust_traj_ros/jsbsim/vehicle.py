@@ -211,6 +211,7 @@ class JSBSimVehicle(VehicleBase):
         self._hold_start()
         self.steps = 0
         self.failure: Optional[str] = None
+        self.failure_t = self.failure_reason = None
         self.u_applied = np.full(self.model.nu, np.nan)
         self._rng = np.random.default_rng(self.seed)
         self.quantities = read(self.fdm)
@@ -291,7 +292,7 @@ class JSBSimVehicle(VehicleBase):
             if reason is None:
                 self.quantities, self.x = q, x
             else:
-                self.failure = f"t={self.t:.4f} s: {reason}"
+                self.fail(self.t, reason)
         return self.x.copy()
 
     def hold(self, u, duration: float) -> np.ndarray:
@@ -322,7 +323,7 @@ class JSBSimVehicle(VehicleBase):
             try:
                 self._launch(ua)
             except JSBSimError as e:
-                self.failure = f"t={self.t:.4f} s: the first command cannot be flown: {e}"
+                self.fail(self.t, f"the first command cannot be flown: {e}")
 
     def _launch(self, ua: np.ndarray) -> None:
         key = (tuple(np.round(self.x0, 12)), tuple(np.round(ua, 12)), self.cd0_scale)

@@ -92,9 +92,12 @@ class VehicleBase:
     JSBSim aircraft): simulated time, the failure flag, saturation to the model's bounds,
     hold durations in steps and the seeded measurement. A subclass sets ``model``,
     ``dt``, ``t0``, ``steps``, ``failure``, ``x``, ``noise_std``, ``_rng`` and its
-    ``error`` type."""
+    ``error`` type; a failure is recorded by :meth:`fail`."""
 
     error: type = VehicleError
+    #: the simulated time [s] and the reason of the failure (None while :attr:`ok`)
+    failure_t: Optional[float] = None
+    failure_reason: Optional[str] = None
 
     @property
     def t(self) -> float:
@@ -104,6 +107,12 @@ class VehicleBase:
     @property
     def ok(self) -> bool:
         return self.failure is None
+
+    def fail(self, t: float, reason: str) -> None:
+        """Stop at a state that cannot be flown: :attr:`failure` (``"t=... s: reason"``),
+        :attr:`failure_t` and :attr:`failure_reason`."""
+        self.failure_t, self.failure_reason = float(t), reason
+        self.failure = f"t={t:.4f} s: {reason}"
 
     def saturate(self, u) -> np.ndarray:
         """Clip a command to the model's control bounds (NaN entries raise)."""
@@ -192,6 +201,7 @@ class VehicleSim(VehicleBase):
         self.x = self.x0.copy()
         self.steps = 0
         self.failure: Optional[str] = None
+        self.failure_t = self.failure_reason = None
         self.u_applied = np.full(self.model.nu, np.nan)
         self._rng = np.random.default_rng(self.seed)
 
@@ -219,7 +229,7 @@ class VehicleSim(VehicleBase):
                 if reason is None:
                     self.x = xn
                 else:
-                    self.failure = f"t={self.t + self.dt:.4f} s: {reason}"
+                    self.fail(self.t + self.dt, reason)
             self.steps += 1
         return self.x.copy()
 
