@@ -45,10 +45,9 @@ def flight(problem, hold_time=5.0, commands=None, failure_t=None, cd0_estimate=N
         log.controls.append((START + tau, np.array(u)))
         log.estimates.append((START + tau, [cd0_estimate or m.p0[0]], [1e-8]))
     log.modes.append((START - PERIOD, 'waiting_for_reference: no reference received'))
-    vehicle = SimpleNamespace(failure=None, failure_t=None, failure_reason=None)
+    vehicle = SimpleNamespace(failure_t=None, failure_reason=None)
     if failure_t is not None:
         vehicle.failure_t, vehicle.failure_reason = START + failure_t, 'airspeed too low'
-        vehicle.failure = f't={START + failure_t:.4f} s: airspeed too low'
     return SimpleNamespace(
         model=m, plan=plan, planner_plan=None, log=log, start_time=START, period=PERIOD,
         case=3, mode='predicted', true_parameters={'CD0': 0.0195},

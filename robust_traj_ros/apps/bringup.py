@@ -475,9 +475,8 @@ def summarize(b: Bringup) -> dict[str, Any]:
     else:                 # the simulation failed before tf
         final_error = final_state = None
     v = b.sim.vehicle
-    failure = None if v.failure is None else (
-        f"t={v.failure_t - b.start_time:.4f} s: {v.failure_reason}"
-        if v.failure_t is not None else v.failure)
+    failure = None if v.failure_reason is None else (   # (in plan time)
+        f"t={v.failure_t - b.start_time:.4f} s: {v.failure_reason}")
     # the commands the controller sent (the simulator saturates what it applies, so the
     # applied controls are within the bounds whatever was sent): within bounds and rate
     # limits?

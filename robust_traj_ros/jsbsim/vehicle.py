@@ -210,7 +210,6 @@ class JSBSimVehicle(VehicleBase):
         self._ticks = 0
         self._hold_start()
         self.steps = 0
-        self.failure: Optional[str] = None
         self.failure_t = self.failure_reason = None
         self.u_applied = np.full(self.model.nu, np.nan)
         self._rng = np.random.default_rng(self.seed)

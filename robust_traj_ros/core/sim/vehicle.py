@@ -91,8 +91,9 @@ class VehicleBase:
     """What every vehicle of the flown loop shares (this module's RK4 point mass, the
     JSBSim aircraft): simulated time, the failure flag, saturation to the model's bounds,
     hold durations in steps and the seeded measurement. A subclass sets ``model``,
-    ``dt``, ``t0``, ``steps``, ``failure``, ``x``, ``noise_std``, ``_rng`` and its
-    ``error`` type; a failure is recorded by :meth:`fail`."""
+    ``dt``, ``t0``, ``steps``, ``x``, ``noise_std``, ``_rng`` and its ``error`` type; a
+    failure is recorded by :meth:`fail` (and cleared by setting :attr:`failure_t` and
+    :attr:`failure_reason` to None)."""
 
     error: type = VehicleError
     #: the simulated time [s] and the reason of the failure (None while :attr:`ok`)
@@ -105,14 +106,20 @@ class VehicleBase:
         return self.t0 + self.steps * self.dt
 
     @property
+    def failure(self) -> Optional[str]:
+        """``"t=... s: reason"`` of the failure, None while :attr:`ok`."""
+        if self.failure_reason is None:
+            return None
+        return f"t={self.failure_t:.4f} s: {self.failure_reason}"
+
+    @property
     def ok(self) -> bool:
-        return self.failure is None
+        return self.failure_reason is None
 
     def fail(self, t: float, reason: str) -> None:
-        """Stop at a state that cannot be flown: :attr:`failure` (``"t=... s: reason"``),
-        :attr:`failure_t` and :attr:`failure_reason`."""
+        """Stop at a state that cannot be flown (:attr:`failure_t`, :attr:`failure_reason`,
+        :attr:`failure`)."""
         self.failure_t, self.failure_reason = float(t), reason
-        self.failure = f"t={t:.4f} s: {reason}"
 
     def saturate(self, u) -> np.ndarray:
         """Clip a command to the model's control bounds (NaN entries raise)."""
@@ -200,7 +207,6 @@ class VehicleSim(VehicleBase):
             self.x0 = check_vector("x0", x0, self.model.nx)
         self.x = self.x0.copy()
         self.steps = 0
-        self.failure: Optional[str] = None
         self.failure_t = self.failure_reason = None
         self.u_applied = np.full(self.model.nu, np.nan)
         self._rng = np.random.default_rng(self.seed)
