@@ -542,25 +542,14 @@ class ControllerNode(LifecycleNode):
     def _publish_inactive_diagnostics(self) -> None:
         if self.active:
             return                          # (the ticks publish the status)
-        st = DiagnosticStatus(level=DiagnosticStatus.WARN, message=INACTIVE_MODE,
-                              name=f'{self.get_fully_qualified_name()}: tracking',
-                              hardware_id='robust_traj_ros')
-        st.values = [KeyValue(key='mode', value='inactive'),
-                     KeyValue(key='ticks', value=str(self.ticks)),
-                     KeyValue(key='references', value=str(self.references))]
-        msg = DiagnosticArray(status=[st])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(msg)
+        self._send_status(DiagnosticStatus.WARN, INACTIVE_MODE,
+                          {'mode': 'inactive', 'ticks': self.ticks,
+                           'references': self.references})
 
     def _publish_diagnostics(self, now: float, out) -> None:
         self._last_diag = now
-        st = DiagnosticStatus()
-        st.name = f'{self.get_fully_qualified_name()}: tracking'
-        st.hardware_id = 'robust_traj_ros'
         nominal = out.valid and out.mode in topics.LAW_MODES and len(out.reasons) == 1 and \
             out.reasons[0].startswith(('nominal', 'update', 'fixed parameter'))
-        st.level = DiagnosticStatus.OK if nominal else DiagnosticStatus.WARN
-        st.message = out.mode_string
         plan = self.core.plan
         values = {
             'mode': out.mode, 'requested_mode': self.core.mode, 'reasons': '; '.join(out.reasons),
@@ -580,10 +569,17 @@ class ControllerNode(LifecycleNode):
             values['rate_limited'] = str(out.rate_limited.tolist())
         if out.p_used is not None:
             values['p_used'] = str(out.p_used.tolist())
+        self._send_status(DiagnosticStatus.OK if nominal else DiagnosticStatus.WARN,
+                          out.mode_string, values)
+
+    def _send_status(self, level, message: str, values: dict) -> None:
+        """The node's one diagnostics status (``<node>: tracking``), stamped now."""
+        st = DiagnosticStatus(level=level, message=message,
+                              name=f'{self.get_fully_qualified_name()}: tracking',
+                              hardware_id='robust_traj_ros')
         st.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        msg = DiagnosticArray()
+        msg = DiagnosticArray(status=[st])
         msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [st]
         self.pub_diag.publish(msg)
 
 

@@ -399,7 +399,6 @@ class PlannerNode(Node):
         # the latest status again every second of the node's clock without a newer one, as
         # the other nodes publish theirs (a diagnostic aggregator marks a silent one stale)
         self._last_diag: Optional[DiagnosticArray] = None
-        self._last_diag_t: Optional[float] = None
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._repeat_diag)
         self._worker = threading.Thread(target=self._worker_loop, name="planner-solver",
                                         daemon=True)
@@ -733,7 +732,7 @@ class PlannerNode(Node):
         """Publish ``msg`` stamped ``now``; it is the status :meth:`_repeat_diag` repeats."""
         msg.header.stamp = now.to_msg()
         with self._lock:
-            self._last_diag, self._last_diag_t = msg, now.nanoseconds * 1e-9
+            self._last_diag = msg
         try:
             self._diag_pub.publish(msg)
         except Exception:  # noqa: BLE001 - during shutdown
@@ -742,9 +741,9 @@ class PlannerNode(Node):
     def _repeat_diag(self) -> None:
         now = self._now_available()
         with self._lock:
-            msg, last = self._last_diag, self._last_diag_t
-        if now is None or msg is None or (
-                now.nanoseconds * 1e-9 - last < DIAGNOSTICS_PERIOD_S * (1 - 1e-9)):
+            msg = self._last_diag
+        if now is None or msg is None or (now.nanoseconds * 1e-9 - conversions.from_time_msg(
+                msg.header.stamp) < DIAGNOSTICS_PERIOD_S * (1 - 1e-9)):
             return
         self._send_diag(msg, now)
 
