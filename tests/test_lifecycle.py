@@ -811,7 +811,10 @@ def test_a_planner_solve_that_raises_is_not_reported_as_an_ipopt_status():
     assert values['reference'] == 'last good plan kept' and 'iterations' not in values, r
 
 
-def body_planner_stamps_on_simulated_time():
+def _planner_on_sim_time():
+    """A case-0 planner (N = 10) on simulated time and an 'ears' node recording its
+    diagnostics ([stamp, message]) and references (stamps), with a /clock publisher, on one
+    executor: ``(node, ears, ex, diags, refs, clock)``."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -837,6 +840,16 @@ def body_planner_stamps_on_simulated_time():
     ex = SingleThreadedExecutor()
     for n in (node, ears):
         ex.add_node(n)
+    return node, ears, ex, diags, refs, clock
+
+
+def body_planner_stamps_on_simulated_time():
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+
+    from robust_traj_ros.ros import conversions
+
+    node, ears, ex, diags, refs, clock = _planner_on_sim_time()
     end = time.monotonic() + 60.0
     while (node.busy or node.plan is None) and time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
@@ -922,27 +935,11 @@ def test_a_plan_no_message_can_carry_is_a_failure_and_the_node_lives():
 
 def body_planner_repeats_its_status():
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
     from rosgraph_msgs.msg import Clock
 
-    from robust_traj_ros.nodes.planner import PlannerNode
-    from robust_traj_ros.ros import conversions, topics
+    from robust_traj_ros.ros import conversions
 
-    rclpy.init()
-    node = PlannerNode(parameter_overrides=[Parameter('use_sim_time', value=True),
-                                            Parameter('case', value=0),
-                                            Parameter('nodes', value=10)])
-    ears = rclpy.create_node('ears')
-    diags = []
-    ears.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, lambda m: diags.append(
-        [conversions.from_time_msg(m.header.stamp), m.status[0].message]),
-        topics.DIAGNOSTICS_QOS)
-    clock = ears.create_publisher(Clock, '/clock', 10)
-    ex = SingleThreadedExecutor()
-    for n in (node, ears):
-        ex.add_node(n)
+    node, ears, ex, diags, _, clock = _planner_on_sim_time()
     end = time.monotonic() + 60.0
     t, again = 1.0, 0.0
     # (the clock every 0.2 s, not in a busy loop: a loop that holds the interpreter lock
