@@ -96,6 +96,27 @@ def test_a_stall_inside_one_step_call_is_a_failure_however_the_flight_is_split(m
     assert np.array_equal(whole.x, split.x) and whole.t == pytest.approx(split.t)
 
 
+def test_ground_contact_stops_the_integration_and_x0_below_the_ground_is_refused(model):
+    """A dive from 2 m (gamma -20 deg at 17 m/s: 5.8 m/s down) reaches h = 0 after ~0.35 s;
+    before, the point mass flew on underground to h = -40 m without a failure. The same
+    failure whether the flight is one call or one call per step."""
+    x0 = [0.0, 0.0, 2.0, 0.0, math.radians(-20.0), 17.0]
+    u = trim_control(model, x0_of(model), model.p0)
+    whole = VehicleSim(model, model.p0, x0, 0.002)
+    whole.step(u, 8.0)
+    split = VehicleSim(model, model.p0, x0, 0.002)
+    for _ in range(4000):
+        split.step(u, 0.002)
+    assert whole.failure is not None and 'ground contact' in whole.failure, whole.failure
+    assert whole.failure == split.failure and np.array_equal(whole.x, split.x)
+    assert 0.0 < whole.x[2] < 0.02 and 0.3 < whole.failure_t < 0.4   # the last state above
+    with pytest.raises(VehicleError, match=r'x0: h=-1 m is below the ground'):
+        VehicleSim(model, model.p0, [0.0, 0.0, -1.0, 0.0, 0.0, 17.0], 0.002)
+    with pytest.raises(VehicleError, match=r'x0: h=-1 m'):
+        whole.reset([0.0, 0.0, -1.0, 0.0, 0.0, 17.0])
+    assert whole.x0[2] == 2.0                                       # the old x0 kept
+
+
 def test_rk4_matches_an_independent_fine_integration(model):
     """VehicleSim's RK4 at 2 ms against scipy's DOP853 at 1e-11 tolerance over 3 s of held
     controls (one beyond its bounds: both fly the saturated command)."""

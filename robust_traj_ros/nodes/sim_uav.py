@@ -83,8 +83,8 @@ that of the model constant, e.g. ``true_m`` and ``true_tmax`` in (0, 1e+09]):
 lies within the problem's state bounds, and when no trim command exists at it (e.g. V = 0,
 where the model is singular).
 
-If the integration fails (non-finite state, stall V <= 0.1 m/s) the node logs the reason
-once and stops publishing the state; ``/clock`` keeps running.
+If the integration fails (non-finite state, stall V <= 0.1 m/s, ground contact h <= 0) the
+node logs the reason once and stops publishing the state; ``/clock`` keeps running.
 """
 
 from __future__ import annotations

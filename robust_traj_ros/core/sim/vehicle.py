@@ -10,7 +10,8 @@ Measurements (:meth:`VehicleSim.measure`) are the true state plus optional, seed
 Gaussian noise (one standard deviation per state), so a run is reproducible bit for bit.
 
 The integrator stops at the first non-finite or out-of-domain state (for the UAV: ``V`` at
-or below ``v_min``, where eqs. (19), (20) divide by ``V``) and reports why in
+or below ``v_min``, where eqs. (19), (20) divide by ``V``, or the altitude ``h`` at or below
+the ground at h = 0, where the JSBSim vehicle also stops) and reports why in
 :attr:`VehicleSim.failure`; further steps keep the last good state. This module imports no
 ROS code; :mod:`robust_traj_ros.nodes.sim_uav` wraps it.
 """
@@ -27,11 +28,15 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.model.trim import trim_control  # noqa: F401  (re-exported: the sim holds trim before a command)
 
 __all__ = ["VehicleBase", "VehicleSim", "VehicleError", "check_noise_std", "check_vector",
-           "trim_control", "PHYSICS_RATE_HZ", "physics_steps", "whole_steps"]
+           "trim_control", "GROUND_H", "PHYSICS_RATE_HZ", "physics_steps", "whole_steps"]
 
 #: a flown loop's physics (RK4) rate is the smallest whole multiple of its control rate at
 #: or above this [Hz]: 500 Hz (10 steps of 2 ms) for the shipped 50 Hz
 PHYSICS_RATE_HZ = 500.0
+
+#: the ground [m]: a vehicle whose altitude ``h`` reaches it has crashed (as the JSBSim
+#: vehicle's, whose ground is its altitude 0); the OCP's own bound on h is a plan's business
+GROUND_H = 0.0
 
 
 def physics_steps(control_rate_hz: float) -> int:
@@ -162,15 +167,16 @@ class VehicleSim(VehicleBase):
         self.model = model
         self.dt = float(dt)
         self.p_true = check_vector("p_true", p_true, model.np)
-        self.x0 = check_vector("x0", x0, model.nx)
+        names = model.state_names
+        self._iv = names.index("V") if "V" in names else None
+        self._ih = names.index("h") if "h" in names else None
+        self.x0 = self._check_x0(x0)
         self.noise_std = check_noise_std(noise_std, model)
         self.seed = int(seed)
         self.v_min = float(v_min)
         self.t0 = float(t0)
         self._rk4 = self._build_step()
         self._multi_cache: dict[int, ca.Function] = {}
-        names = model.state_names
-        self._iv = names.index("V") if "V" in names else None
         self.reset()
 
     def _build_step(self) -> ca.Function:
@@ -204,12 +210,20 @@ class VehicleSim(VehicleBase):
     def reset(self, x0=None) -> None:
         """Back to the initial state (or ``x0``), time ``t0``, the noise generator re-seeded."""
         if x0 is not None:
-            self.x0 = check_vector("x0", x0, self.model.nx)
+            self.x0 = self._check_x0(x0)
         self.x = self.x0.copy()
         self.steps = 0
         self.failure_t = self.failure_reason = None
         self.u_applied = np.full(self.model.nu, np.nan)
         self._rng = np.random.default_rng(self.seed)
+
+    def _check_x0(self, x0) -> np.ndarray:
+        """``x0`` as n finite floats, not below the ground (:data:`GROUND_H`)."""
+        x0 = check_vector("x0", x0, self.model.nx)
+        if self._ih is not None and x0[self._ih] < GROUND_H:
+            raise VehicleError(f"x0: h={x0[self._ih]:.4g} m is below the ground "
+                               f"(h >= {GROUND_H:g} m)")
+        return x0
 
     def step(self, u, duration: float) -> np.ndarray:
         """Hold ``u`` (saturated to the bounds) for ``duration`` seconds; return the state.
@@ -250,7 +264,8 @@ class VehicleSim(VehicleBase):
     def _in_domain(self, xs: np.ndarray) -> bool:
         """Is every state (the columns of ``xs``) finite and within the model's domain?"""
         return bool(np.all(np.isfinite(xs))
-                    and (self._iv is None or np.all(xs[self._iv] > self.v_min)))
+                    and (self._iv is None or np.all(xs[self._iv] > self.v_min))
+                    and (self._ih is None or np.all(xs[self._ih] > GROUND_H)))
 
     def _check(self, xn: np.ndarray) -> Optional[str]:
         """Why the state ``xn`` is out of the domain (:meth:`_in_domain`), or None."""
@@ -261,5 +276,7 @@ class VehicleSim(VehicleBase):
         if self._iv is not None and xn[self._iv] <= self.v_min:
             return (f"airspeed V={xn[self._iv]:.4g} m/s <= v_min={self.v_min} m/s "
                     "(stall; the model is singular at V = 0)")
+        if self._ih is not None and xn[self._ih] <= GROUND_H:
+            return f"ground contact at altitude h={xn[self._ih]:.3g} m"
         return None
 
