@@ -290,7 +290,45 @@ def body_refusals_logged_per_kind():
     return out
 
 
+def body_converter_outlasting_its_stop():
+    """A conversion that outlasts ``stop()``'s join (a huge plan, cleanup meanwhile): its
+    result must never be handed over, since the node it was for is gone or configured anew.
+    Before, ``done`` ran whenever the conversion ended."""
+    import threading
+
+    from robust_traj_ros.nodes.controller import _PlanConverter
+    release, started, handed = threading.Event(), threading.Event(), []
+
+    def prepare(data):
+        started.set()
+        release.wait(10.0)
+        return data
+
+    conv = _PlanConverter(prepare, handed.append)
+    conv.submit(b'first')
+    started.wait(5.0)
+    conv.stop(timeout=0.2)                 # gives up while prepare still runs
+    release.set()
+    conv._thread.join(5.0)
+    done_after_stop = list(handed)
+    live = _PlanConverter(lambda d: d, handed.append)   # a converter that is not stopped
+    live.submit(b'second')
+    for _ in range(100):
+        if len(handed) > len(done_after_stop):
+            break
+        time.sleep(0.02)
+    live.stop()
+    return {'after_stop': [d.decode() for d in done_after_stop],
+            'live': [d.decode() for d in handed[len(done_after_stop):]],
+            'alive': conv._thread.is_alive()}
+
+
 # ================================================================ tests
+def test_a_conversion_outlasting_the_converters_stop_is_dropped():
+    r = run_ros('test_controller_node:body_converter_outlasting_its_stop', timeout=TIMEOUT)
+    assert r == {'after_stop': [], 'live': ['second'], 'alive': False}
+
+
 def test_no_reference_no_controls_and_mode_says_why():
     r = run_ros('test_controller_node:body_no_reference', timeout=TIMEOUT)
     assert r['ticks'] >= 50

@@ -184,7 +184,8 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
 class _PlanConverter:
     """Runs ``prepare(data)`` for serialized references on a thread of its own and hands
     each result to ``done(result)`` (on that thread); the newest pending message replaces
-    an older one."""
+    an older one. Once :meth:`stop` has returned, ``done`` is never called again, even by a
+    conversion that outlasts the join (a huge plan): its result is dropped."""
 
     def __init__(self, prepare, done):
         self._prepare, self._done = prepare, done
@@ -208,13 +209,17 @@ class _PlanConverter:
                 if self._stop:
                     return
                 data, self._pending = self._pending, None
-            self._done(self._prepare(data))
+            result = self._prepare(data)
+            with self._cv:              # stop() waits for a hand-over under way, none after
+                if self._stop:
+                    return
+                self._done(result)
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 2.0) -> None:
         with self._cv:
             self._stop = True
             self._cv.notify()
-        self._thread.join(timeout=2.0)
+        self._thread.join(timeout=timeout)
 
 
 def convert_reference(data: bytes):
@@ -371,6 +376,8 @@ class ControllerNode(LifecycleNode):
         if self._converter is not None:
             self._converter.stop()
             self._converter = None
+        with self._lock:                # a conversion handed over but not installed: dropped
+            self._converted = None
         if self._plan_gc is not None:
             self.destroy_guard_condition(self._plan_gc)
             self._plan_gc = None
