@@ -250,6 +250,24 @@ def test_a_file_that_is_not_text_is_a_config_error(tmp_path):
         load_problem(str(tmp_path / 'a\0b.yaml'))
 
 
+def test_a_bare_name_is_a_shipped_config_unless_a_file_of_that_name_is_here(tmp_path,
+                                                                              monkeypatch):
+    """``config_file:=uav_climb_np3.yaml`` (a ROS user's package file) is the shipped one;
+    before, it was read relative to the working directory and not found."""
+    monkeypatch.chdir(tmp_path)
+    np3 = load_problem('uav_climb_np3.yaml')
+    assert np3.model.np == 3 and np3.source.endswith('config/uav_climb_np3.yaml')
+    with pytest.raises(ConfigError, match=r"cannot read config file nope\.yaml: no such file "
+                                          r"here, and no shipped config of that name "
+                                          r"\(shipped: .*uav_climb\.yaml.*uav_climb_np3\.yaml"):
+        load_problem('nope.yaml')
+    with pytest.raises(ConfigError, match=r'cannot read config file sub/uav_climb_np3\.yaml'):
+        load_problem('sub/uav_climb_np3.yaml')          # a path is a path
+    (tmp_path / 'uav_climb_np3.yaml').write_text('format: [\n')
+    with pytest.raises(ConfigError, match=r'^uav_climb_np3\.yaml: invalid YAML'):
+        load_problem('uav_climb_np3.yaml')              # the file here comes first
+
+
 def test_dynamics_that_make_the_guess_non_finite_are_named_at_the_guess_before_it(raw):
     """chi free at tf and V(0) = 0: the guess integrates d chi/dt = nan into chi; the error
     is the dynamics at the guess before that integration (node 0, V = 0), not nan states."""

@@ -8,7 +8,8 @@
 # in a launch file. The key /**/<node> matches any namespace.
 /**/controller:
   ros__parameters:
-    # problem YAML file ('' = the shipped uav_climb.yaml) (string; read-only)
+    # problem YAML file, a path or a shipped config's name ('' = the shipped uav_climb.yaml)
+    #   (string; read-only)
     config_file: ''
     # configure and activate at start, without a lifecycle manager (ros2 lifecycle, a launch
     #   file or the bringup drive the transitions otherwise) (bool; read-only)

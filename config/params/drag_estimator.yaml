@@ -8,7 +8,8 @@
 # in a launch file. The key /**/<node> matches any namespace.
 /**/drag_estimator:
   ros__parameters:
-    # problem YAML file ('' = the shipped uav_climb.yaml) (string; read-only)
+    # problem YAML file, a path or a shipped config's name ('' = the shipped uav_climb.yaml)
+    #   (string; read-only)
     config_file: ''
     # prior mean of CD0 (double; read-only; [0, 1e+06]; default: p0)
     # cd0_initial: 0.015

@@ -8,7 +8,8 @@
 # in a launch file. The key /**/<node> matches any namespace.
 /**/planner:
   ros__parameters:
-    # problem YAML file ('' = the shipped uav_climb.yaml) (string; read-only)
+    # problem YAML file, a path or a shipped config's name ('' = the shipped uav_climb.yaml)
+    #   (string; read-only)
     config_file: ''
     # state i of the weight w_i0 set by sensitivity_weight (string; read-only; x | y | h | chi
     #   | gamma | V)

@@ -8,7 +8,8 @@
 # in a launch file. The key /**/<node> matches any namespace.
 /**/sim_uav:
   ros__parameters:
-    # problem YAML file ('' = the shipped uav_climb.yaml) (string; read-only)
+    # problem YAML file, a path or a shipped config's name ('' = the shipped uav_climb.yaml)
+    #   (string; read-only)
     config_file: ''
     # true CD0 of the simulated aircraft; may change in flight (double; physical range (0,
     #   0.2]; default: the nominal CD0)

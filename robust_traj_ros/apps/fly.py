@@ -468,7 +468,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="with --vehicle jsbsim: the aircraft (default rtr_uav, the package's "
                         "own)")
     p.add_argument("--config", default=None, metavar="FILE",
-                   help="problem file (default: the shipped uav_climb.yaml)")
+                   help="problem file, a path or a shipped config's name such as "
+                        "uav_climb_np3.yaml (default: the shipped uav_climb.yaml)")
     p.add_argument("--hold-time", type=float, default=HOLD_TIME_S, metavar="S",
                    help=f"fly this long after tf, holding the final altitude, course and "
                         f"speed (default {HOLD_TIME_S:g})")

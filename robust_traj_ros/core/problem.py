@@ -484,8 +484,20 @@ def problem_from_dict(raw: Mapping, source: Optional[str] = None) -> Problem:
 
 def load_problem(path: os.PathLike | str | None = None) -> Problem:
     """Load and validate a problem file (None or '': the shipped ``uav_climb.yaml``, as the
-    nodes' ``config_file`` and the launch files' ``config`` argument say)."""
-    path = Path(path) if path not in (None, "") else find_config("uav_climb.yaml")
+    nodes' ``config_file`` and the launch files' ``config`` argument say). A bare file name
+    that is no file here is a shipped config's (``uav_climb_np3.yaml``: the package's
+    ``config/``, as ``ros2 run ... -p config_file:=`` users expect of a package file)."""
+    if path in (None, ""):
+        return load_yaml_file(find_config("uav_climb.yaml"), problem_from_dict)
+    path = Path(path)
+    if not path.exists() and path.name == str(path) and path.name not in ("", ".", ".."):
+        shipped = [d / path.name for d in config_dirs() if (d / path.name).is_file()]
+        if not shipped:
+            names = sorted({f.name for d in config_dirs() if d.is_dir()
+                            for f in d.glob("*.yaml")})
+            raise ConfigError(f"cannot read config file {path}: no such file here, and no "
+                              f"shipped config of that name (shipped: {', '.join(names)})")
+        path = shipped[0]
     return load_yaml_file(path, problem_from_dict)
 
 

@@ -47,8 +47,8 @@ it ticks on ``/clock``), while active:
 Parameters (the table :func:`parameters`; ``ros2 param describe /controller <name>`` shows
 the ranges):
 
-* ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
-  uav_climb.yaml)
+* ``config_file`` (string, read-only; default ''): problem YAML file, a path or a shipped
+  config's name ('' = the shipped uav_climb.yaml)
 * ``autostart`` (bool, read-only; default false): configure and activate at start,
   without a lifecycle manager (ros2 lifecycle, a launch file or the bringup drive the
   transitions otherwise)

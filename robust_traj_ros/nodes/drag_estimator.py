@@ -38,8 +38,8 @@ defaults from the problem file). The prior's 1-sigma band covers P; the clamp ra
 reported as such rather than hidden by the clamp, narrow enough to keep a filter fed bad
 data bounded (the controller clamps what it uses to P anyway):
 
-* ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
-  uav_climb.yaml)
+* ``config_file`` (string, read-only; default ''): problem YAML file, a path or a shipped
+  config's name ('' = the shipped uav_climb.yaml)
 * ``cd0_initial`` (double, read-only; default p0; [0, 1e+06]): prior mean of CD0
 * ``cd0_sigma0`` (double, read-only; default half width of P; (0, 1e+06]): prior
   standard deviation of CD0

@@ -88,8 +88,8 @@ The node is the ROS shell of a :class:`~robust_traj_ros.mavlink.session.BridgeSe
 values stop the node at start, :class:`BridgeConfigError`, exit status 1; only
 ``allow_mode_change`` and ``allow_arming`` can be changed live):
 
-* ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
-  uav_climb.yaml)
+* ``config_file`` (string, read-only; default ''): problem YAML file, a path or a shipped
+  config's name ('' = the shipped uav_climb.yaml)
 * ``autostart`` (bool, read-only; default false): configure and activate at start,
   without a lifecycle manager (ros2 lifecycle, a launch file or the bringup drive the
   transitions otherwise)

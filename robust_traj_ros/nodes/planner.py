@@ -45,8 +45,8 @@ the plans meant to be flown by a sampled, rate-limited loop with the estimator i
 
 Parameters (the table :func:`parameters`):
 
-* ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
-  uav_climb.yaml)
+* ``config_file`` (string, read-only; default ''): problem YAML file, a path or a shipped
+  config's name ('' = the shipped uav_climb.yaml)
 * ``sensitivity_state`` (string, read-only; default 'x'; x | y | h | chi | gamma | V):
   state i of the weight w_i0 set by sensitivity_weight
 * ``formulation`` (string; default 'flight'; flight | article): flight: the config's ocp

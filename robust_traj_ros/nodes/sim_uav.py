@@ -50,8 +50,8 @@ Parameters (the table :func:`parameters`; one ``true_<name>`` per uncertain para
 of the model, lower case, with its physical range: :data:`TRUE_PARAMETER_RANGES`'s, else
 that of the model constant, e.g. ``true_m`` and ``true_tmax`` in (0, 1e+09]):
 
-* ``config_file`` (string, read-only; default ''): problem YAML file ('' = the shipped
-  uav_climb.yaml)
+* ``config_file`` (string, read-only; default ''): problem YAML file, a path or a shipped
+  config's name ('' = the shipped uav_climb.yaml)
 * ``true_cd0`` (double; default the nominal CD0; physical range (0, 0.2]): true CD0 of
   the simulated aircraft; may change in flight
 * ``rate_hz`` (double, read-only; default 500; [10, 100000]): physics (RK4) rate [Hz]

@@ -176,7 +176,8 @@ class Param:
 
 
 #: ``config_file``, the first parameter of every node that reads the problem file.
-CONFIG_FILE = Param("config_file", "", "problem YAML file ('' = the shipped uav_climb.yaml)",
+CONFIG_FILE = Param("config_file", "", "problem YAML file, a path or a shipped config's name "
+                    "('' = the shipped uav_climb.yaml)",
                     read_only=True)
 
 
