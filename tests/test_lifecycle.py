@@ -811,10 +811,10 @@ def test_a_planner_solve_that_raises_is_not_reported_as_an_ipopt_status():
     assert values['reference'] == 'last good plan kept' and 'iterations' not in values, r
 
 
-def _planner_on_sim_time():
-    """A case-0 planner (N = 10) on simulated time and an 'ears' node recording its
-    diagnostics ([stamp, message]) and references (stamps), with a /clock publisher, on one
-    executor: ``(node, ears, ex, diags, refs, clock)``."""
+def _planner_on_sim_time(**parameters):
+    """A case-0 planner (N = 10; ``parameters``: more of its parameters) on simulated time
+    and an 'ears' node recording its diagnostics ([stamp, message]) and references (stamps),
+    with a /clock publisher, on one executor: ``(node, ears, ex, diags, refs, clock)``."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -828,7 +828,8 @@ def _planner_on_sim_time():
     rclpy.init()
     node = PlannerNode(parameter_overrides=[Parameter('use_sim_time', value=True),
                                             Parameter('case', value=0),
-                                            Parameter('nodes', value=10)])
+                                            Parameter('nodes', value=10)] +
+                      [Parameter(k, value=v) for k, v in parameters.items()])
     ears = rclpy.create_node('ears')
     diags, refs = [], []
     ears.create_subscription(DiagnosticArray, topics.DIAGNOSTICS_TOPIC, lambda m: diags.append(
@@ -1010,3 +1011,116 @@ def test_a_solve_parameter_set_to_its_value_solves_nothing_anew():
     assert r['after_same'] == 1, r
     assert r['after_change'] == 2 and r['nodes_of_plan'] == 12, r
 
+
+def body_planner_waits_for_subscribers():
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+    from trajectory_msgs.msg import JointTrajectory
+
+    from robust_traj_ros.ros import conversions, topics
+
+    # 'ears' subscribes to the reference: 1 of the 2 subscribers the first publication waits for
+    node, ears, ex, diags, refs, clock = _planner_on_sim_time(min_subscribers=2)
+    end = time.monotonic() + 60.0
+    t, again = 1.0, 0.0
+
+    def spin(until, seconds=60.0):
+        """Spin, the clock published every 0.2 s of wall time (0.5 s of simulated time),
+        until ``until()`` or ``seconds``."""
+        nonlocal t, again
+        stop = min(end, time.monotonic() + seconds)
+        while not until() and time.monotonic() < stop:
+            if time.monotonic() >= again:
+                t = round(t + 0.5, 9)
+                clock.publish(Clock(clock=conversions.to_time_msg(t)))
+                again = time.monotonic() + 0.2
+            ex.spin_once(timeout_sec=0.05)
+
+    spin(lambda: node.plan is not None and not node.busy)
+    spin(lambda: False, 2.5)               # the waiting status, repeated every second
+    out = {'solved': node.plan is not None, 'refs_waiting': list(refs),
+           'waiting': [m for _, m in diags]}
+    extra = ears.create_subscription(JointTrajectory, topics.REFERENCE_TOPIC,
+                                     lambda m: None, topics.REFERENCE_QOS)
+    spin(lambda: refs and diags and diags[-1][1].startswith('plan published'), 10.0)
+    out.update(refs=refs, after=[m for _, m in diags[len(out['waiting']):]])
+    ears.destroy_subscription(extra)
+    node.destroy_node()
+    ears.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_plan_waiting_for_its_subscribers_says_so():
+    """A plan solved while the reference has fewer than ``min_subscribers`` subscribers:
+    the status (diagnostics, and its repetitions every second) says what it waits for, not
+    'solving' (which it said until the plan was published, the solve long finished); once
+    the subscribers are there the plan is published and the status says so."""
+    r = run_ros('test_lifecycle:body_planner_waits_for_subscribers', timeout=TIMEOUT)
+    assert r['solved'] and r['refs_waiting'] == [], r
+    waiting = 'plan ready; waiting for 2 subscriber(s) of robust_traj/reference (have 1)'
+    assert r['waiting'][0].startswith('solving case 0'), r
+    assert r['waiting'][-3:] == [waiting] * 3, r          # the repetitions say it too
+    assert len(r['refs']) == 1, r
+    assert r['after'][-1].startswith('plan published (case 0)'), r
+
+
+def body_planner_superseded_solve_fails():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.core.checks import ConfigError
+
+    node, ex = _case0_planner()
+    diags = []
+    real_diag = node._publish_diag
+
+    def publish_diag(level, message, req, values):
+        diags.append([int.from_bytes(level, 'little') if isinstance(level, bytes) else
+                      int(level), message])
+        return real_diag(level, message, req, values)
+
+    node._publish_diag = publish_diag
+    end = time.monotonic() + 60.0
+    while (node.busy or node.plan is None) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    assert node.plan is not None, 'the first solve never finished'
+    entered, release = threading.Event(), threading.Event()
+    real_ocp = node._ocp
+
+    def failing_once(req):
+        """The first call: waits until released, then fails on its own (a build error,
+        not the stop the newer request asked for); the later ones build as usual."""
+        node._ocp = real_ocp
+        entered.set()
+        release.wait(30.0)
+        raise ConfigError('ocp.gain_hold: 20 is outside the allowed range [1, 10]')
+
+    node._ocp = failing_once
+    assert node.request_solve('test')
+    assert entered.wait(30.0), 'the second solve never started'
+    res = node.set_parameters([Parameter('nodes', value=12)])   # supersedes it
+    assert res[0].successful, res[0].reason
+    release.set()
+    while (node.busy or node.plan.N != 12) and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    for _ in range(5):
+        ex.spin_once(timeout_sec=0.01)
+    out = {'N': node.plan.N, 'solves': node.solves, 'failures': node.failures,
+           'status': node.last_status, 'published': node.plans_published,
+           'errors': [m for level, m in diags if level == 2], 'busy': node.busy}
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_superseded_solve_that_fails_on_its_own_is_not_counted():
+    """A solve superseded by a newer request (a parameter change) that then fails by itself
+    (here: raises while building its NLP) solved for parameters that no longer hold: its
+    outcome is discarded like that of a superseded solve that stopped or succeeded, neither
+    counted as a failure nor reported (before, it was: failures 1, an ERROR status, 'last
+    good plan kept'). The newer request's plan is published."""
+    r = run_ros('test_lifecycle:body_planner_superseded_solve_fails', timeout=TIMEOUT)
+    assert r['N'] == 12 and not r['busy'], r
+    assert r['solves'] == 2 and r['failures'] == 0 and r['errors'] == [], r
+    assert r['published'] == 2 and r['status'] != 'exception', r

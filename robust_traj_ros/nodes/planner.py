@@ -6,8 +6,9 @@ and on every change of a solve parameter. Solves run on a worker thread, warm-st
 the last good plan, so the executor keeps spinning (the service answers at once: 'replan
 started' or 'busy'); each is logged when it starts (``solving case N (reason)``). A solve
 parameter changed during a solve stops that solve at its next IPOPT iteration (logged as
-superseded) and solves anew; destroying the node (a signal, a launch's shutdown) stops it
-too.
+superseded) and solves anew; the superseded solve's outcome (a plan, the stop, or a failure
+of its own before it could stop) is discarded: neither published nor counted. Destroying
+the node (a signal, a launch's shutdown) stops a solve too.
 
 Publications
 
@@ -25,12 +26,15 @@ Publications
   the same values when the certificate failed (the plan's sensitivities are not those of
   the flown system, core/ocp/certificate.py), ERROR with IPOPT's status and iteration
   count after a failed solve (after a solve that raised outside IPOPT, e.g. while
-  building the NLP: status ``exception`` and the error), and OK "solving" while a solve
-  runs. Stamped with the node's clock: with ``use_sim_time`` before the first /clock
-  nothing is stamped 0; the latest status is held and published, stamped, at the clock's
-  first reading (the reference waits for the clock the same way). The latest status is
-  published again every second of the node's clock without a newer one, as the other
-  nodes publish theirs (a diagnostic aggregator would mark a silent planner stale).
+  building the NLP: status ``exception`` and the error), OK "solving" while a solve
+  runs, and OK "plan ready; waiting for N subscriber(s) of robust_traj/reference (have K)"
+  (keys ``subscribers``, ``min_subscribers``) while a plan waits for ``min_subscribers``
+  (again when K changes). Stamped with the node's clock: with ``use_sim_time`` before
+  the first /clock nothing is stamped 0; the latest status is held and published, stamped,
+  at the clock's first reading (the reference waits for the clock the same way). The
+  latest status is published again every second of the node's clock without a newer one,
+  as the other nodes publish theirs (a diagnostic aggregator would mark a silent planner
+  stale).
 
 A change of a solve parameter (``case``, ``nodes``, ``method``, ``sensitivity_weight``,
 ``gain_lower``, ``gain_upper``, ``final_time_upper``, ``max_iter``, ``formulation``)
@@ -394,6 +398,7 @@ class PlannerNode(Node):
         self._deferred_timer = None
         self._deferred_why: Optional[str] = None       # what the plan waits for (logged once)
         self._held_diag: Optional[DiagnosticArray] = None
+        self._waiting_have: Optional[int] = None     # the subscribers the status last said
         if self._now_available() is None:
             self._defer(None)
         # the latest status again every second of the node's clock without a newer one, as
@@ -556,11 +561,17 @@ class PlannerNode(Node):
         # superseded by a request made while it ran, or after it finished but before this
         # result was handled: solved for parameters that no longer hold
         superseded = getattr(stop, "reason", None) if stop.is_set() else None
-        if superseded is not None and (not isinstance(outcome, SolveError) or
-                                       outcome.status == STOPPED):
-            # solved for parameters that no longer hold: the next solve's plan is the one
-            what = ("stopped" if isinstance(outcome, SolveError) else
-                    "finished before it could stop; not published")
+        if superseded is not None:
+            # solved for parameters that no longer hold: the next solve's plan is the one,
+            # and this one's outcome (a plan, a stop or a failure of its own) is discarded:
+            # neither published nor counted
+            if not isinstance(outcome, SolveError):
+                what = "finished before it could stop; not published"
+            elif outcome.status == STOPPED:
+                what = "stopped"
+            else:
+                what = (f"failed ({getattr(outcome, 'error', None) or outcome.status}); "
+                        "not counted")
             self.get_logger().info(f"case {req.case} solve ({req.reason}) {what} after "
                                    f"{wall:.2f} s: superseded ({superseded})")
             with self._lock:
@@ -616,8 +627,7 @@ class PlannerNode(Node):
             need = int(self.get_parameter("min_subscribers").value)
             have = self._ref_pub.get_subscription_count()
             if have < need:
-                self._defer(f"plan ready; waiting for {need} subscriber(s) of "
-                            f"{topics.REFERENCE_TOPIC} (have {have})", "subscribers")
+                self._wait_for_subscribers(need, have)
                 return
             st = float(self.get_parameter("start_time").value)
             if st >= 0:
@@ -659,6 +669,20 @@ class PlannerNode(Node):
             ("nodes", p.N), ("method", p.method),
             ("start_time", f"{self.start_time:.9f}")])
 
+    def _wait_for_subscribers(self, need: int, have: int, retry: bool = False) -> None:
+        """The plan waits for ``need`` subscribers of the reference (``have`` now): logged
+        once, and the status says so (on a retry, :meth:`_retry_publish`, only when
+        ``have`` changed: a re-plan's 'solving' stays the status while it runs)."""
+        message = (f"plan ready; waiting for {need} subscriber(s) of "
+                   f"{topics.REFERENCE_TOPIC} (have {have})")
+        self._defer(message, "subscribers")
+        if not retry or have != self._waiting_have:
+            self._waiting_have = have
+            p = self.plan
+            self._publish_diag(DiagnosticStatus.OK, message, None, [
+                ("status", p.stats.status), ("case", p.case), ("tf", f"{p.tf:.6f}"),
+                ("subscribers", have), ("min_subscribers", need)])
+
     def _defer(self, message: Optional[str], why: Optional[str] = None) -> None:
         """Retry the deferred publications (:meth:`_retry_publish`) on a steady timer; log
         ``message`` once per thing the plan waits for (``why``)."""
@@ -673,10 +697,14 @@ class PlannerNode(Node):
         now = self._now_available()
         if now is None:
             return
-        if self._deferred_why is not None and self._ref_pub.get_subscription_count() >= int(
-                self.get_parameter("min_subscribers").value):
-            self._deferred_why = None
-            self._publish_plan()            # (its diagnostics supersede those held)
+        if self._deferred_why is not None:
+            need = int(self.get_parameter("min_subscribers").value)
+            have = self._ref_pub.get_subscription_count()
+            if have >= need:
+                self._deferred_why = None
+                self._publish_plan()            # (its diagnostics supersede those held)
+            elif self._deferred_why == "subscribers":
+                self._wait_for_subscribers(need, have, retry=True)
         with self._lock:
             held, self._held_diag = self._held_diag, None
         if held is not None:                # stamped with the first reading of the clock
