@@ -276,6 +276,25 @@ def test_stress_names_the_runs_whose_simulation_failed(problem, monkeypatch):
                              progress=lambda m: None)['cases']['0']['failures'] == []
 
 
+def test_stress_tables_name_the_first_failed_runs_and_count_the_rest():
+    """A sweep of many seeds where most runs fail: the table row names the first
+    MAX_LISTED_FAILURES failed runs and counts the others (it listed every one, thousands on
+    one line); the summary (--json) keeps them all."""
+    failures = [f'CD0 = 0.0105, seed {k}: t=0.0020 s: airspeed 17 below v_min' for k in range(25)]
+    case = {'terminal_error': {'h': 0.1}, 'estimate_error_pct': float('nan'), 'law': 'open_loop',
+            'x_dev_max_m': 1.0, 'x_dev_final_m': 1.0, 'h_dev_max_m': 1.0, 'saturation_s': 0.0,
+            'diverged': True, 'failures': failures}
+    summary = {'problem': 'p', 'rate_hz': 50.0, 'seeds': list(range(25)), 'estimator': True,
+               'hold_compensation': True, 'replan': False, 'noise_std': {},
+               'cases': {'0': case}}
+    row = stress.format_stress(summary, ['CD0']).splitlines()[-1]
+    n = stress.MAX_LISTED_FAILURES
+    assert row.endswith(f"({'; '.join(failures[:n])}; ... and {25 - n} more)"), row
+    assert failures[n] not in row
+    few = {**summary, 'cases': {'0': {**case, 'failures': failures[:2]}}}
+    assert stress.format_stress(few, ['CD0']).endswith(f"  ({'; '.join(failures[:2])})")
+
+
 # ---------------------------------------------------------------------- deviation.png
 def test_deviation_figure_shows_the_validation_runs(problem, plans):
     """The curves of deviation.png are the validation's worst-case runs (spec section 6):

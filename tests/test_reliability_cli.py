@@ -78,6 +78,9 @@ BAD = [
     (['stress', '--rate', 'nan'], '--rate: NaN is not allowed'),
     (['stress', '--seeds', '-1'], '--seeds: -1 is outside the allowed range [0, 4294967295]'),
     (['stress', '--seeds', *map(str, range(1001))], '--seeds: 1001 seeds, allowed 1 to 1000'),
+    (['stress', '--seeds', '3', '0', '1', '0', '3', '2'],
+     '--seeds: 0, 3 given more than once (a seed flies the same runs again); give each seed '
+     'once'),
     (['fly', '--seed', '-1'], '--seed: -1 is outside the allowed range [0, 4294967295]'),
     (['fly', '--out-dir', '{file}'], "--out-dir: '{file}' is not a directory"),
     (['fly', '--true-cd0', '0'], '--true-cd0: 0 is outside the allowed range (0, 0.2]'),

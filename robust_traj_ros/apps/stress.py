@@ -8,7 +8,9 @@ Table 2 says, seeded measurement noise, the EKF in the loop, at both ends of P
 and several seeds. Per case the worst over runs is reported, with the plan's certificate
 (:mod:`~robust_traj_ros.core.ocp.certificate`: ``certificate`` ok, tolerance and the
 relative sensitivity error per state) and the runs whose simulation failed (``failures``:
-parameter, seed and the vehicle's reason, also after the case's row of the table).
+parameter, seed and the vehicle's reason, also after the case's row of the table: the
+first :data:`MAX_LISTED_FAILURES` and how many more). Each seed is given once (a repeated
+one would fly the same runs again: refused).
 
 ``--vehicle jsbsim [--aircraft NAME]`` flies the same loop on the 6-DOF JSBSim aircraft
 (:func:`robust_traj_ros.jsbsim.flight.stress_rows`) at CD0 = p0 x 0.7, 1.0, 1.3 and
@@ -21,6 +23,7 @@ seeds). See docs/jsbsim.md.
 from __future__ import annotations
 
 import argparse
+import collections
 import time
 from typing import Callable, Optional, Sequence
 
@@ -54,6 +57,9 @@ from robust_traj_ros.core.problem import Problem
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0
 #: the most seeds of one run (--seeds): each costs 2 flights per case
 MAX_SEEDS = 1000
+#: the failed runs a table row names (the rest are counted, ``... and K more``; the JSON
+#: summary lists them all)
+MAX_LISTED_FAILURES = 10
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -66,7 +72,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                               "measurements and the EKF; print the worst run per plan.")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="S",
                    help=f"seeds of the measurement noise, one run per seed and end of P, "
-                        f"each in [0, {MAX_SEED}], at most {MAX_SEEDS} (default 0 1 2 3 4)")
+                        f"each in [0, {MAX_SEED}] and given once, at most {MAX_SEEDS} "
+                        f"(default 0 1 2 3 4)")
     p.add_argument("--rate", type=float, default=None, help=f"controller rate [Hz], in "
                    f"[{MIN_RATE_HZ:g}, {MAX_RATE_HZ:g}] (default: flight.rate_hz of the config); "
                    f"the point mass integrates at its smallest multiple at or above 500 Hz")
@@ -128,13 +135,17 @@ def run(args) -> int:
 
 
 def check_arguments(args) -> None:
-    """``--seeds`` (each in [0, MAX_SEED], at most :data:`MAX_SEEDS`) and ``--rate`` (in
-    [:data:`MIN_RATE_HZ`, :data:`MAX_RATE_HZ`]): ConfigError naming the option and the
-    range."""
+    """``--seeds`` (each in [0, MAX_SEED] and given once, at most :data:`MAX_SEEDS`) and
+    ``--rate`` (in [:data:`MIN_RATE_HZ`, :data:`MAX_RATE_HZ`]): ConfigError naming the
+    option and the range."""
     if not 1 <= len(args.seeds) <= MAX_SEEDS:
         raise ConfigError(f"--seeds: {len(args.seeds)} seeds, allowed 1 to {MAX_SEEDS}")
     for s in args.seeds:
         check_seed("--seeds", s)
+    repeated = sorted(s for s, n in collections.Counter(args.seeds).items() if n > 1)
+    if repeated:
+        raise ConfigError(f"--seeds: {', '.join(map(str, repeated))} given more than once (a "
+                          f"seed flies the same runs again); give each seed once")
     if args.rate is not None:
         check_number("--rate", args.rate, MIN_RATE_HZ, MAX_RATE_HZ)
     if args.replan_margin is not None:
@@ -314,8 +325,18 @@ def format_stress_jsbsim(summary: dict) -> str:
                 f"{te.get('V', float('nan')):+6.3f} {gam:+7.3f} | "
                 f"{'-' if not np.isfinite(est) else f'{est:.2f}':>8}"
                 + ("  DIVERGED" if w["diverged"] else "")
-                + (f"  ({'; '.join(w['failures'])})" if w["failures"] else ""))
+                + _failures_note(w["failures"]))
     return "\n".join(lines)
+
+
+def _failures_note(failures: Sequence[str]) -> str:
+    """The failed runs after a table row: ``  (<run>; <run>; ...)``, the first
+    :data:`MAX_LISTED_FAILURES` of them and ``... and K more`` ('' without a failure)."""
+    if not failures:
+        return ""
+    shown = list(failures[:MAX_LISTED_FAILURES])
+    more = len(failures) - len(shown)
+    return f"  ({'; '.join(shown)}{f'; ... and {more} more' if more else ''})"
 def _certificate_brief(cert) -> dict | None:
     """The certificate's verdict: ok, tolerance, the relative error per state and the
     worst one."""
@@ -348,7 +369,7 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
                      f"{'-' if not np.isfinite(est) else f'{est:.2f}':>8} "
                      f"{'yes' if c['diverged'] else 'no':>8} "
                      f"{certificate.summary(c.get('certificate')):>11}"
-                     + (f"  ({'; '.join(c['failures'])})" if c.get("failures") else ""))
+                     + _failures_note(c.get("failures")))
     return "\n".join(lines)
 
 
