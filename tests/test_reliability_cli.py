@@ -4,7 +4,8 @@
   link (exit status 2, the message names the option and its allowed range, nothing is
   written, no progress line of a solve or a flight appears): out-of-range N, rate, seeds,
   duration, speed, ids, CD0, noise; output files in missing directories, directories
-  where files go and files where directories go; a recording directory in use; non-loopback
+  where files go and files where directories go, directories no file can be created in
+  (/proc, /sys: their permission bits let root pass); a recording directory in use; non-loopback
   MAVLink connections; a campaign --out that is a file, a malformed --scheduler.
 * IPOPT options in ``solver:`` are checked against IPOPT at load time: an unknown option,
   an unknown per-case option, a value out of IPOPT's range, a wrong type -> exit status 2
@@ -73,6 +74,14 @@ BAD = [
     (['compare', '--nodes', '20', '--out-dir', '{file}'],
      "--out-dir: '{file}' is not a directory"),
     (['compare', '--nodes', '20', '--out-dir', '{file}/sub'], 'is not a directory'),
+    # (directories whose permission bits let root pass, where no file can be created)
+    (['compare', '--nodes', '20', '--out-dir', '/proc/x'],
+     "--out-dir: '/proc/x' cannot be created: its ancestor '/proc' is not writable (a file "
+     "cannot be created there: "),
+    (['fly', '--out-dir', '/sys'], "--out-dir: '/sys' is not writable (a file cannot be "
+     "created there: "),
+    (['solve', '--case', '0', '--out', '/proc/p.npz'],
+     "--out: the directory '/proc' is not writable"),
     (['stress', '--rate', '0'], '--rate: 0.0 is outside the allowed range [1.0, 1000.0]'),
     (['stress', '--rate', '1e9'], '--rate: 1000000000.0 is outside the allowed range'),
     (['stress', '--rate', 'nan'], '--rate: NaN is not allowed'),
@@ -101,6 +110,8 @@ BAD = [
     (['sitl', '--sysid', '0'], '--sysid: 0 is outside the allowed range [1, 255]'),
     (['sitl', '--home', '91', '0', '0'], '--home LAT: 91.0 is outside the allowed range'),
     (['campaign', '{spec}', '--out', '{file}'], "--out: '{file}' is not a directory"),
+    (['campaign', '{spec}', '--out', '/proc/c'], "--out: '/proc' is not writable (a file cannot "
+     "be created there: "),
     (['campaign', '{spec}', '--out', '{tmp}/c', '--scheduler', 'notanaddress'],
      "--scheduler: 'notanaddress' is not a Dask scheduler address"),
     (['campaign', '{spec}', '--out', '{tmp}/c', '--scheduler', 'nosuch://h:1'],

@@ -6,7 +6,8 @@
   plans at all; random mutations are fuzzed in ``tests/test_fuzz.py``.
 * ``core.atomic``: a write that fails leaves the old file (or none) and no temporary file;
   an interrupt (:func:`discard`, in a subprocess: it keeps its lock until the process ends)
-  removes the temporary file of a write under way, runs the hooks and lets no write finish.
+  removes the temporary file of a write under way, runs the hooks and lets no write finish;
+  a directory counts as writable when a file can be created in it (``cannot_create_in``).
 """
 
 import errno
@@ -275,6 +276,18 @@ def test_a_command_whose_output_the_system_refuses_exits_6_without_a_traceback(
     err = capsys.readouterr().err
     assert f'cannot write {out}: No space left on device' in err and 'Traceback' not in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_directory_is_writable_if_a_file_can_be_created_in_it(tmp_path):
+    """``cannot_create_in`` creates and removes a file to tell: os.access, which the
+    output checks used, lets root pass on /proc and /sys (the command then failed with exit
+    6 after its work instead of exit 2 before it)."""
+    (tmp_path / 'keep.txt').write_text('x')
+    assert atomic.cannot_create_in(tmp_path) is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['keep.txt']     # nothing left
+    for d in ('/proc', '/sys'):
+        assert isinstance(atomic.cannot_create_in(d), OSError), d
+    assert isinstance(atomic.cannot_create_in(tmp_path / 'missing'), FileNotFoundError)
 
 
 DISCARD_CHILD = r'''

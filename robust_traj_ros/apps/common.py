@@ -175,8 +175,10 @@ def _writable_dir(option: str, d: Path, what: str) -> None:
     name = f"{what} {str(d)!r}" if what else repr(str(d))
     if not d.is_dir():
         raise ConfigError(f"{option}: {name} is not a directory")
-    if not os.access(d, os.W_OK | os.X_OK):
-        raise ConfigError(f"{option}: {name} is not writable")
+    why = atomic.cannot_create_in(d)       # (not os.access: root passes it on /proc)
+    if why is not None:
+        raise ConfigError(f"{option}: {name} is not writable (a file cannot be created "
+                          f"there: {why.strerror or why})")
 
 
 def check_output_file(option: str, path) -> Path:

@@ -129,8 +129,10 @@ def check_out_dir(out: Path) -> None:
                               f"directory")
     except OSError as e:            # e.g. ENAMETOOLONG from stat()
         raise _out_error(out, e) from e
-    if not os.access(anc, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out: {str(anc)!r} is not writable")
+    why = atomic.cannot_create_in(anc)     # (not os.access: root passes it on /proc)
+    if why is not None:
+        raise ConfigError(f"--out: {str(anc)!r} is not writable (a file cannot be created "
+                          f"there: {why.strerror or why})")
     try:
         name_max = os.pathconf(anc, "PC_NAME_MAX")
     except (OSError, ValueError):

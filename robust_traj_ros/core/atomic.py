@@ -38,7 +38,8 @@ from typing import Callable, Iterator, Optional
 
 __all__ = ["atomic_open", "write_text", "write_bytes", "save_figure", "emit", "discard",
            "on_discard", "discarded", "temp_files_of", "temp_files_in", "temp_path",
-           "replace_all", "make_dirs", "FileSet", "written_here", "FIGURE_MARK"]
+           "replace_all", "make_dirs", "cannot_create_in", "FileSet", "written_here",
+           "FIGURE_MARK"]
 
 _lock = threading.Lock()
 _discarded = False
@@ -110,6 +111,25 @@ def replace_all(moves, remove=()) -> None:
             os.replace(src, dst)
         for f in remove:
             Path(f).unlink(missing_ok=True)
+
+
+def cannot_create_in(directory) -> Optional[OSError]:
+    """Why no file can be created in ``directory`` (the system's error), or None if one
+    can: a temporary file (the pattern of :func:`temp_files_in`) is created and removed at
+    once, under the lock of :func:`discard` (an interrupt leaves none). The permission bits
+    (``os.access``) do not tell: for root they allow /proc and /sys, where nothing can be
+    created, and they ignore a read-only mount."""
+    tmp = _temp_name(Path(directory) / ".write-check")
+    with _lock:
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        except OSError as e:
+            return e
+        try:
+            tmp.unlink()
+        except OSError as e:           # created but not removable: not a usable directory
+            return e
+    return None
 
 
 def make_dirs(path) -> Path:
