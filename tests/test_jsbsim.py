@@ -416,6 +416,66 @@ def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, mo
         fit_module.write_problem(fit, tmp_path / 'missing' / 'f.yaml')
 
 
+def test_a_fit_that_fails_after_its_trims_exits_3(tmp_path, monkeypatch, capsys):
+    """A fit whose arguments passed but that fails itself (too few trims succeed; fitted
+    constants that make no valid problem) is exit 3, the code of a failed solve, not 2,
+    which says the arguments were wrong (it was 2); nothing is written. ``--template`` is
+    loaded before the fit (with --standard-atmosphere it was first read after it)."""
+    from robust_traj_ros.apps.cli import main
+    from robust_traj_ros.jsbsim import fit as fit_module
+    out = tmp_path / 'f.yaml'
+
+    def too_few_trims(aircraft, **kw):       # what fit_aircraft raises then
+        raise F.JSBSimError(f'fit of {aircraft}: only 2 of 30 trims succeeded: [...]')
+    monkeypatch.setattr(fit_module, 'fit_aircraft', too_few_trims)
+    assert main(['jsbsim', 'fit', '--out', str(out)]) == 3
+    err = capsys.readouterr().err
+    assert 'the fit failed: fit of rtr_uav: only 2 of 30 trims succeeded' in err, err
+    assert 'configuration error' not in err and not out.exists()
+
+    def no_fit(*a, **k):
+        raise AssertionError('the fit ran before --template was checked')
+    monkeypatch.setattr(fit_module, 'fit_aircraft', no_fit)
+    assert main(['jsbsim', 'fit', '--standard-atmosphere', '--template', 'nosuch.yaml',
+                 '--out', str(out)]) == 2
+    assert "configuration error: --template: config file 'nosuch.yaml' not found" in \
+        capsys.readouterr().err
+    monkeypatch.undo()
+    # fitted constants that do not validate as a problem (here: made so)
+    fit = fit_module.fit_aircraft('rtr_uav', speeds=(15.0, 19.0), gammas_deg=(0.0, 20.0))
+    monkeypatch.setattr(fit_module, 'fit_aircraft', lambda *a, **k: fit)
+    real = fit_module.problem_dict
+
+    def negative_cd0(f, template):
+        raw = real(f, template)
+        raw['constants']['CD0'] = -0.01
+        return raw
+    monkeypatch.setattr(fit_module, 'problem_dict', negative_cd0)
+    assert main(['jsbsim', 'fit', '--out', str(out), '--speeds', '15', '19', '--gammas',
+                 '0', '20']) == 3
+    err = capsys.readouterr().err
+    assert 'the fit failed: ' in err and 'not written' in err and 'CD0' in err, err
+    assert not out.exists()
+
+
+def test_a_latitude_that_is_not_one_is_refused_naming_it(model):
+    """``latitude_deg`` of the fit, the stall check and the vehicle: NaN, inf or beyond the
+    poles is refused naming the argument and the range (NaN went into JSBSim's initial
+    conditions: 'rtr_uav makes no lift' from the stall check, a scipy error from the fit;
+    95 deg was taken)."""
+    from robust_traj_ros.jsbsim import fit as fit_module
+    why = r'^latitude_deg: expected a finite latitude in \(-90, 90\) deg, got '
+    for bad in (float('nan'), float('inf'), 95.0, -90.0):
+        with pytest.raises(F.JSBSimError, match=why):
+            fit_module.fit_aircraft('rtr_uav', speeds=(15.0, 19.0), gammas_deg=(0.0, 20.0),
+                                    latitude_deg=bad)
+        with pytest.raises(F.JSBSimError, match=why):
+            fit_module.lowest_speed('rtr_uav', latitude_deg=bad)
+        with pytest.raises(JSBSimVehicleError, match=why):
+            JSBSimVehicle(model, [0.015], [0, 0, 100, 0, 0, 17], latitude_deg=bad)
+    assert fit_module.lowest_speed('rtr_uav', latitude_deg=-45)[0] > 0
+
+
 def test_fly_plan_refuses_a_rate_whose_period_is_not_whole_steps(model):
     """JSBSim steps at 2.5 ms by default: 300 Hz (3.33 ms) would be flown as 2.5 ms periods
     (the aircraft 25 % behind the controller's clock); refused, naming the rate. 200 Hz

@@ -7,10 +7,12 @@ file (:mod:`robust_traj_ros.jsbsim.fit`), atomically (complete or absent). ``--a
 :func:`~robust_traj_ros.jsbsim.fit.lowest_speed`) and ``--out`` are checked before the fit;
 ``--out``: a file name in an existing, writable directory (a directory, or a missing parent
 directory, is a configuration error); only the default ``out/jsbsim/<aircraft>.yaml`` has
-its directory created. :func:`register` adds the
-subcommand to the command line's subparsers; :func:`run` runs the chosen tool. Exit
-codes: 0 success, 2 an unknown aircraft, a failed trim or invalid arguments (``--out``
-included).
+its directory created; ``--template`` is loaded before the fit too. :func:`register` adds
+the subcommand to the command line's subparsers; :func:`run` runs the chosen tool. Exit
+codes: 0 success, 2 invalid arguments, found before the fit (an unknown aircraft or one
+without an engine, speeds below its stall, ``--out``, ``--template``), 3 the fit failed
+after its trims (fewer than 3 trims succeeded, or the fitted constants do not make a valid
+problem: nothing written), 6 the file could not be written.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import sys
 from pathlib import Path
 
 from robust_traj_ros.apps.common import (
+    EXIT_SOLVE,
     check_output_dir,
     check_output_file,
     exit_codes,
@@ -34,13 +37,16 @@ from robust_traj_ros.jsbsim.fdm import GAMMA_RANGE, V_RANGE
 GAMMA_MAX_DEG = round(math.degrees(GAMMA_RANGE[1]), 2)
 #: --speeds' default [m/s]: the package's UAV's (the fit of docs/jsbsim.md)
 DEFAULT_SPEEDS = [14.0, 15.5, 17.0, 18.5, 20.0]
+#: the exit code of a fit that failed after its trims, in the --help epilogue
+FIT_FAILED = (f"{EXIT_SOLVE} the fit failed (fewer than 3 trims succeeded, or the fitted "
+              "constants do not make a valid problem), ")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``jsbsim`` (with its tool ``fit``) to the ``robust-traj`` subcommands."""
     p = subparsers.add_parser("jsbsim",
                               description="Tools for the JSBSim aircraft (docs/jsbsim.md).",
-                              epilog=exit_codes(own=""))
+                              epilog=exit_codes(own=FIT_FAILED))
     p.set_defaults(func=run, exit_now=True)   # no teardown: see common.exit_now
     sub = p.add_subparsers(dest="jsbsim_command", required=True, metavar="TOOL",
                            help="fit: the point mass fitted to an aircraft")
@@ -52,8 +58,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                        epilog="example: robust-traj jsbsim fit --aircraft c172p --speeds "
                               "45 50 55 --gammas 0 2 4 --standard-atmosphere --out c172p.yaml "
                               "(the default speeds are the UAV's, below a C172's stall); "
-                              + exit_codes(own="") + " (an unknown aircraft "
-                              "or a failed trim is a configuration error)")
+                              + exit_codes(own=FIT_FAILED) + " (an unknown aircraft or "
+                              "speeds below its stall are configuration errors, found before "
+                              "the fit)")
     f.add_argument("--aircraft", default="rtr_uav",
                    help="aircraft name: the package's own (rtr_uav) or one of the jsbsim "
                         "wheel's (c172p, ...)")
@@ -125,29 +132,32 @@ def cmd_fit(args) -> int:
     except JSBSimError as e:                    # "aircraft: ..." -> "--aircraft: ..."
         raise ConfigError(f"--{e}") from e
     out = output_path(args)                     # before the fit (seconds), not after it
+    try:                                        # (written with the fit: checked before it)
+        template = load_problem(find_config(args.template))
+    except ConfigError as e:
+        raise ConfigError(f"--template: {e}") from e
+    rho = None if args.standard_atmosphere else template.model.constants["rho"]
     try:
-        rho = None if args.standard_atmosphere else \
-            load_problem(find_config(args.template)).model.constants["rho"]
-        try:
-            v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas,
-                                                 V=min(args.speeds), rho=rho)
-        except JSBSimError as e:                # "aircraft: ..." (no engine, no lift)
-            raise ConfigError(f"--{e}") from e
-        slow = sorted({v for v in args.speeds if v < v_min})
-        if slow:
-            raise ConfigError(
-                f"--speeds: {', '.join(f'{v:g}' for v in slow)} m/s below what "
-                f"{args.aircraft} can trim at: its stall speed is {v_stall:.3g} m/s (C_L max "
-                f"{clmax:.3g} of an alpha sweep), the fit needs speeds in [{v_min:.3g}, "
-                f"{V_RANGE[1]:g}] m/s" + (" (the default speeds are the package's UAV's)"
-                                          if args.speeds == DEFAULT_SPEEDS else ""))
+        v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas,
+                                             V=min(args.speeds), rho=rho)
+    except JSBSimError as e:                    # "aircraft: ..." (no engine, no lift)
+        raise ConfigError(f"--{e}") from e
+    slow = sorted({v for v in args.speeds if v < v_min})
+    if slow:
+        raise ConfigError(
+            f"--speeds: {', '.join(f'{v:g}' for v in slow)} m/s below what "
+            f"{args.aircraft} can trim at: its stall speed is {v_stall:.3g} m/s (C_L max "
+            f"{clmax:.3g} of an alpha sweep), the fit needs speeds in [{v_min:.3g}, "
+            f"{V_RANGE[1]:g}] m/s" + (" (the default speeds are the package's UAV's)"
+                                      if args.speeds == DEFAULT_SPEEDS else ""))
+    try:
         fit = fit_aircraft(args.aircraft, speeds=args.speeds, gammas_deg=args.gammas, rho=rho)
         if args.out is None:
             out.parent.mkdir(parents=True, exist_ok=True)     # the default directory only
         out = write_problem(fit, out, template=args.template)
-    except JSBSimError as e:
-        print(f"robust-traj jsbsim fit: {e}", file=sys.stderr)
-        return 2
+    except (JSBSimError, ConfigError) as e:     # the arguments passed: the fit itself failed
+        print(f"robust-traj jsbsim fit: the fit failed: {e}", file=sys.stderr)
+        return EXIT_SOLVE
     if args.json:
         print_json({**fit.to_dict(), "out": str(out)})
     else:

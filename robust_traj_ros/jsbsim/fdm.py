@@ -74,6 +74,23 @@ class JSBSimError(RuntimeError):
     """JSBSim is missing, an aircraft is unknown or does not load, or a trim fails."""
 
 
+#: the latitudes [deg] of a reference point, the poles excluded (east has no direction
+#: there: the local frame, :class:`Reference`, divides by cos(latitude))
+LATITUDE_RANGE_DEG = (-90.0, 90.0)
+
+
+def latitude_rad(latitude_deg, error: type[Exception] = JSBSimError) -> float:
+    """``latitude_deg`` [deg] in radians; ``error`` naming ``latitude_deg`` and the range
+    (-90, 90) if it is not a finite number strictly inside it (a NaN went on into JSBSim's
+    initial conditions and came out as an aircraft that 'makes no lift')."""
+    lo, hi = LATITUDE_RANGE_DEG
+    if isinstance(latitude_deg, bool) or not isinstance(latitude_deg, (int, float, np.number)) \
+            or not (math.isfinite(latitude_deg) and lo < latitude_deg < hi):
+        raise error(f"latitude_deg: expected a finite latitude in ({lo:g}, {hi:g}) deg, got "
+                    f"{latitude_deg!r}")
+    return math.radians(float(latitude_deg))
+
+
 def _jsbsim():
     os.environ.setdefault("JSBSIM_DEBUG", "0")      # no start-up banner
     try:

@@ -37,7 +37,14 @@ import yaml
 from robust_traj_ros.core import atomic
 from robust_traj_ros.core.checks import ConfigError, yaml_load
 from robust_traj_ros.core.problem import find_config, problem_from_dict
-from robust_traj_ros.jsbsim.fdm import OWN_AIRCRAFT, JSBSimError, open_fdm, read, set_frozen
+from robust_traj_ros.jsbsim.fdm import (
+    OWN_AIRCRAFT,
+    JSBSimError,
+    latitude_rad,
+    open_fdm,
+    read,
+    set_frozen,
+)
 from robust_traj_ros.jsbsim.trim import (
     LOWER,
     UPPER,
@@ -79,7 +86,9 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
                  latitude_deg: float = LATITUDE_DEG) -> FitResult:
     """Trim ``aircraft`` over ``speeds`` [m/s] x ``gammas_deg`` and fit CD0, k, Tmax and
     the C_L range (see the module docstring). ``rho``: the air density held constant
-    (None: the standard atmosphere at ``alt``)."""
+    (None: the standard atmosphere at ``alt``); ``latitude_deg`` in (-90, 90) (JSBSimError
+    naming it otherwise)."""
+    lat = latitude_rad(latitude_deg)
     speeds = sorted({float(v) for v in speeds})
     gammas = [math.radians(g) for g in sorted({float(g) for g in gammas_deg})]
     if len(speeds) < 1 or len(speeds) * len(gammas) < 3:
@@ -87,7 +96,7 @@ def fit_aircraft(aircraft: str = OWN_AIRCRAFT,
                           f"distinct gammas), got {len(speeds)} x {len(gammas)}")
     t0 = time.perf_counter()
     fdm = _open_powered(aircraft, rho)
-    lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
+    lon = math.radians(LONGITUDE_DEG)
     points, failures, level = [], [], {}
     guess = None
     for V in speeds:
@@ -185,9 +194,11 @@ def lowest_speed(aircraft: str = OWN_AIRCRAFT, gammas_deg: Sequence[float] = (0.
     largest lift coefficient of an alpha sweep over the trim's alpha range at ``V`` (controls
     neutral, engine off), and V_min = V_stall / sqrt(:data:`THRUST_LIFT_MARGIN`), below which
     no trim can succeed; a fit over such speeds would spend seconds per failed trim (the
-    wheel's aircraft: minutes) to find that out. ``rho``: as :func:`fit_aircraft`."""
+    wheel's aircraft: minutes) to find that out. ``rho``, ``latitude_deg``: as
+    :func:`fit_aircraft`."""
+    lat = latitude_rad(latitude_deg)
     fdm = _open_powered(aircraft, rho)
-    lat, lon = math.radians(latitude_deg), math.radians(LONGITUDE_DEG)
+    lon = math.radians(LONGITUDE_DEG)
     cls, q = [], None
     for a in np.linspace(LOWER[0], UPPER[0], 65):
         set_state(fdm, V, 0.0, float(a), 0.0, 0.0, alt, 0.0, lat=lat, lon=lon)

@@ -45,6 +45,7 @@ from robust_traj_ros.jsbsim.fdm import (
     Reference,
     chi_to_course,
     course_to_chi,
+    latitude_rad,
     map_to_ned,
     ned_to_map,
     open_fdm,
@@ -108,6 +109,7 @@ class JSBSimVehicle(VehicleBase):
                                      f"got {loop_hz!r}")
         if density not in ("model", "standard"):
             raise JSBSimVehicleError(f"density: expected 'model' or 'standard', got {density!r}")
+        lat = latitude_rad(latitude_deg, JSBSimVehicleError)
         self.model = model
         self.dt = float(dt)
         self.aircraft = aircraft
@@ -141,7 +143,6 @@ class JSBSimVehicle(VehicleBase):
         self.fdm = open_fdm(aircraft, rate_hz=1.0 / self.dt, rho=rho)
         self.cd0_scale: Optional[float] = None
         self._set_cd0(self._cd0_true())
-        lat = math.radians(latitude_deg)
         self.reference = Reference(lat, math.radians(LONGITUDE_DEG))
         self._trims: dict = {}
         self.trim_result: Optional[TrimResult] = None
