@@ -384,6 +384,14 @@ def test_fit_refuses_speeds_below_the_aircrafts_stall_before_the_fit(tmp_path, m
     assert "configuration error: --aircraft: 'SGS' has no engine" in capsys.readouterr().err
     v_min, v_stall, clmax = fit_module.lowest_speed('rtr_uav', (0.0, 25.0), V=14.0)
     assert v_min < v_stall < 14.0 and clmax > 1.0
+    from robust_traj_ros.jsbsim.fdm import JSBSimError
+
+    def not_installed(*a, **k):       # an error not about the aircraft keeps its words
+        raise JSBSimError('the jsbsim package is not installed (pip install jsbsim)')
+    monkeypatch.setattr(fit_module, 'lowest_speed', not_installed)
+    assert main(['jsbsim', 'fit', '--aircraft', 'c172p', '--out', str(out)]) == 2
+    assert ('configuration error: the jsbsim package is not installed'
+            in capsys.readouterr().err)          # (before: "--the jsbsim package ...")
 
 
 def test_fit_writes_the_problem_file_atomically_after_validating_it(tmp_path, monkeypatch):

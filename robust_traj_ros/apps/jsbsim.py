@@ -117,6 +117,13 @@ def check_grid(args) -> None:
                           "at least (distinct speeds x distinct angles)")
 
 
+def _option_error(e: Exception) -> ConfigError:
+    """A JSBSim error about the aircraft (``aircraft: ...``) as one about ``--aircraft``;
+    any other (the jsbsim package missing, ...) as it is."""
+    msg = str(e)
+    return ConfigError(f"--{msg}" if msg.startswith("aircraft:") else msg)
+
+
 def cmd_fit(args) -> int:
     from robust_traj_ros.core.problem import find_config, load_problem  # noqa: PLC0415
     from robust_traj_ros.jsbsim.fdm import JSBSimError, aircraft_dir  # noqa: PLC0415
@@ -130,7 +137,7 @@ def cmd_fit(args) -> int:
     try:
         aircraft_dir(args.aircraft)             # (its name is in the default --out)
     except JSBSimError as e:                    # "aircraft: ..." -> "--aircraft: ..."
-        raise ConfigError(f"--{e}") from e
+        raise _option_error(e) from e
     out = output_path(args)                     # before the fit (seconds), not after it
     try:                                        # (written with the fit: checked before it)
         template = load_problem(find_config(args.template))
@@ -141,7 +148,7 @@ def cmd_fit(args) -> int:
         v_min, v_stall, clmax = lowest_speed(args.aircraft, args.gammas,
                                              V=min(args.speeds), rho=rho)
     except JSBSimError as e:                    # "aircraft: ..." (no engine, no lift)
-        raise ConfigError(f"--{e}") from e
+        raise _option_error(e) from e
     slow = sorted({v for v in args.speeds if v < v_min})
     if slow:
         raise ConfigError(
