@@ -77,6 +77,8 @@ def test_a_flight_flown_as_planned_reads_as_such(problem):
     assert s['cd0_estimate_clamped'] is False
     text = fly.format_summary(s)
     assert 'FAILED' not in text and 'clamp' not in text
+    assert b.plan.tf + 5.0 <= s['flight_time_s'] < b.plan.tf + 5.0 + PERIOD
+    assert text.splitlines()[0].endswith(f", flown {s['flight_time_s']:.2f} s; plan solved")
 
 
 def test_the_bounds_are_those_of_the_commands_sent(problem):
@@ -104,7 +106,11 @@ def test_a_simulation_failure_ends_the_numbers_and_is_told_in_plan_time(problem)
     assert s['sim_failure_t'] == pytest.approx(4.0)
     assert s['x_dev_max_m'] < 1e-9          # the frozen state is not the aircraft's
     assert s['final_error'] is None and s['final_state'] is None and s['hold'] is None
+    assert s['flight_time_s'] >= b.plan.tf + 5.0              # simulated: tf + the hold
     lines = fly.format_summary(s).splitlines()
+    # the first line says how long was flown, not the time simulated
+    assert (f"flown 4.00 s before the simulation failed (of {s['flight_time_s']:.2f} s "
+            "simulated)") in lines[0], lines[0]
     assert lines[1].startswith('  SIMULATION FAILED: t=4.0000 s: airspeed too low') and \
         'over [0, 4.00] s' in lines[1]
     assert '  final error (flown - target at tf): none (the simulation failed before tf)' \

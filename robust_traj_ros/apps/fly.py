@@ -7,9 +7,12 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   ``max_abs_deviation`` (the same for every state), ``final_error`` (flown - target at
   t = tf for each state with a final target: h, chi, gamma, V), ``final_state`` (both
   None if the simulation failed before tf);
+* ``flight_time_s``: the simulated time, plan time of the last sample (the first control
+  instant at or after tf + ``hold_time``);
 * ``sim_failure`` (None, or why the simulated vehicle stopped, ``"t=... s: reason"``, t in
-  plan time) and ``sim_failure_t``: its state is frozen from then on, and the deviations,
-  final errors and hold are those of the flight before it;
+  plan time) and ``sim_failure_t``: its state is frozen from then on (the simulated time
+  goes on to ``flight_time_s``), and the deviations, final errors and hold are those of
+  the flight before it; the text's first line then says how long was flown;
 * per uncertain parameter p of the model (lower case: ``cd0`` for the shipped problem)
   ``<p>_true``, ``<p>_estimate`` and ``<p>_estimate_sigma``: the true value, the last
   estimate and its standard deviation (None without an estimator, and for a parameter
@@ -378,8 +381,11 @@ def format_summary(s: dict) -> str:
     """The summary as readable text."""
     deg = 180 / math.pi
     source = s.get("plan_source", "solved")
-    lines = [f"flight: case {s['case']}, law {s['mode']}, tf = {s['tf']:.4f} s, "
-             f"flown {s['flight_time_s']:.2f} s"
+    failed_at = s.get("sim_failure_t") if s.get("sim_failure") else None
+    flown = (f"flown {s['flight_time_s']:.2f} s" if failed_at is None else   # (plan time)
+             f"flown {max(failed_at, 0.0):.2f} s before the simulation failed (of "
+             f"{s['flight_time_s']:.2f} s simulated)")
+    lines = [f"flight: case {s['case']}, law {s['mode']}, tf = {s['tf']:.4f} s, {flown}"
              + (f", on JSBSim ({s['aircraft']})" if s.get("vehicle") == "jsbsim" else "")
              + "; plan " + ("solved" if source == "solved" else f"loaded from {source}")]
     if s.get("sim_failure"):              # first: every number below stops there
