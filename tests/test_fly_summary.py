@@ -3,6 +3,7 @@
 :func:`robust_traj_ros.apps.fly.format_summary`) of a flight log written here, whose every
 number is known, and the estimate figure of it."""
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -34,7 +35,7 @@ def flight(problem, hold_time=5.0, commands=None, failure_t=None, cd0_estimate=N
         # after tf on along the plan's final derivative (the state moves on)
         x = plan.state(min(tau, plan.tf)) + plan.xdot[-1] * max(tau - plan.tf, 0.0)
         if failure_t is not None and tau >= failure_t - 1e-9:
-            x = x_last                       # frozen at the last good state
+            x = x_last if x_last is not None else x   # frozen at the last good state
         x_last = x
         u = plan.control(min(tau, plan.tf))
         if commands is not None:
@@ -115,6 +116,25 @@ def test_a_simulation_failure_ends_the_numbers_and_is_told_in_plan_time(problem)
         'over [0, 4.00] s' in lines[1]
     assert '  final error (flown - target at tf): none (the simulation failed before tf)' \
         in lines
+
+
+def test_a_failure_at_the_start_reads_as_nothing_flown(problem):
+    """The vehicle fails at plan time 0 (a JSBSim aircraft that cannot take the first
+    command: jsbsim/vehicle.py): no sample was flown, so there are no deviations (they
+    were NaN, printed as 'nan m'), and the summary says that nothing was flown."""
+    b = flight(problem, failure_t=0.0)
+    s = full_summary(b)
+    assert s['sim_failure_t'] == 0.0
+    assert s['x_dev_max_m'] is None and s['max_abs_deviation'] is None
+    assert s['final_error'] is None and s['hold'] is None
+    json.dumps(s, allow_nan=False)                           # no NaN anywhere
+    text = fly.format_summary(s)
+    assert 'nan' not in text.lower(), text
+    lines = text.splitlines()
+    assert 'flown 0.00 s before the simulation failed' in lines[0], lines[0]
+    assert lines[1] == ('  SIMULATION FAILED: t=0.0000 s: airspeed too low; nothing was '
+                        'flown (the state is frozen at the start)'), lines[1]
+    assert '  max |x - x_nom(t)|: none (nothing was flown)' in lines
 
 
 def test_a_failure_in_the_hold_keeps_the_flight_before_it(problem):

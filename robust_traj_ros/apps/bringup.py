@@ -465,8 +465,10 @@ def summarize(b: Bringup) -> dict[str, Any]:
     Xn = plan.state(np.clip(tau, 0.0, plan.tf))
     dev = X - Xn
     names = m.state_names
-    max_dev = {n: float(np.max(np.abs(dev[inside, i]))) if inside.any() else math.nan
-               for i, n in enumerate(names)}
+    # None: nothing was flown (the vehicle failed at the start, e.g. a JSBSim aircraft
+    # that cannot take its first command)
+    max_dev = {n: float(np.max(np.abs(dev[inside, i]))) for i, n in enumerate(names)} \
+        if inside.any() else None
     if flown.any() and tau[flown][-1] >= plan.tf - 1e-9:
         xf = _interp(tau[flown], X[flown], plan.tf)
         final_error = {s.name: float(xf[i] - s.final) for i, s in enumerate(m.states)
@@ -515,7 +517,7 @@ def summarize(b: Bringup) -> dict[str, Any]:
         "case": b.case, "mode": b.mode, "tf": float(plan.tf),
         "plan_cost": None if b.planner_plan is None else float(b.planner_plan.cost["total"]),
         **truth,
-        "x_dev_max_m": max_dev["x"], "max_abs_deviation": max_dev,
+        "x_dev_max_m": None if max_dev is None else max_dev["x"], "max_abs_deviation": max_dev,
         "final_error": final_error, "final_state": final_state,
         "controls_max_bound_excess": float(over.max()) if over.size else 0.0,
         "controls_max_rate_excess": rate_excess,

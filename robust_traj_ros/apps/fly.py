@@ -4,9 +4,10 @@
 controller and simulated UAV in one process, on simulated time) and returns a summary:
 
 * ``tf``, ``x_dev_max_m`` (max |x(t) - x_nom(t)| over [0, tf], true state),
-  ``max_abs_deviation`` (the same for every state), ``final_error`` (flown - target at
-  t = tf for each state with a final target: h, chi, gamma, V), ``final_state`` (both
-  None if the simulation failed before tf);
+  ``max_abs_deviation`` (the same for every state; both None if nothing was flown: the
+  simulation failed at the start, e.g. a JSBSim aircraft that cannot take its first
+  command), ``final_error`` (flown - target at t = tf for each state with a final target:
+  h, chi, gamma, V), ``final_state`` (both None if the simulation failed before tf);
 * ``flight_time_s``: the simulated time, plan time of the last sample (the first control
   instant at or after tf + ``hold_time``);
 * ``sim_failure`` (None, or why the simulated vehicle stopped, ``"t=... s: reason"``, t in
@@ -388,9 +389,11 @@ def format_summary(s: dict) -> str:
     lines = [f"flight: case {s['case']}, law {s['mode']}, tf = {s['tf']:.4f} s, {flown}"
              + (f", on JSBSim ({s['aircraft']})" if s.get("vehicle") == "jsbsim" else "")
              + "; plan " + ("solved" if source == "solved" else f"loaded from {source}")]
+    nothing_flown = s["x_dev_max_m"] is None
     if s.get("sim_failure"):              # first: every number below stops there
         at = s.get("sim_failure_t")
         lines.append("  SIMULATION FAILED: " + s["sim_failure"] + (
+            "; nothing was flown (the state is frozen at the start)" if nothing_flown else
             "" if at is None else f"; the state is frozen from then on: the numbers below "
             f"are over [0, {at:.2f}] s"))
     for key in (k[:-len("_true")] for k in s if k.endswith("_true")):   # per parameter
@@ -401,7 +404,8 @@ def format_summary(s: dict) -> str:
                         else "none (not estimated: p0 used)")
                      + (" (at the end of the estimator's clamp range: the true value may "
                         "lie beyond)" if s.get(f"{key}_estimate_clamped") else ""))
-    lines.append(f"  max |x - x_nom(t)| = {s['x_dev_max_m']:.3f} m")
+    lines.append("  max |x - x_nom(t)|: none (nothing was flown)" if nothing_flown else
+                 f"  max |x - x_nom(t)| = {s['x_dev_max_m']:.3f} m")
     fe = s["final_error"]
     if fe is None:
         lines.append("  final error (flown - target at tf): none (the simulation failed "
