@@ -97,6 +97,32 @@ def test_the_bounds_are_those_of_the_commands_sent(problem):
     assert 'controls within bounds: False' in fly.format_summary(s)
 
 
+def test_the_rate_excess_is_per_control_as_a_fraction_of_its_limit(problem):
+    """A step of the commands at plan time 6 s (C_L + 0.004, mu + 0.02 rad, held after):
+    mu's rate exceeds its 0.52 rad/s limit by more (0.49 rad/s) than C_L's its 0.1/s limit
+    (0.11/s), but by less of its limit (0.93 against 1.1); the units of the two do not
+    compare (the summary's single number was mu's rad/s), the fractions do."""
+    m = problem.model
+    step = np.array([0.004, 0.02, 0.0])
+
+    def jump(tau, u):
+        return u + step if tau >= 6.0 - 1e-9 else u
+    s = summarize(flight(problem, commands=jump))
+    plan = get_plan(3)
+    rate = (plan.control(6.0) + step - plan.control(6.0 - PERIOD)) / PERIOD
+    ic, imu = m.control_names.index('C_L'), m.control_names.index('mu')
+    assert rate[imu] - m.rate_ub[imu] > 4 * (rate[ic] - m.rate_ub[ic]) > 0.4   # rad/s, 1/s
+    frac = (rate - m.rate_ub) / m.rate_ub
+    assert s['controls_rate_excess']['C_L'] == pytest.approx(frac[ic], rel=1e-6)
+    assert s['controls_rate_excess']['mu'] == pytest.approx(frac[imu], rel=1e-6)
+    assert frac[ic] > 1.0 > frac[imu] > 0.9
+    assert s['controls_rate_excess']['delta_T'] < 1e-6          # (the plan at its limits)
+    assert f"(max rate excess {frac[ic]:.2g} of C_L's limit)" in fly.format_summary(s)
+    s = summarize(flight(problem))                       # (round-off: set to 0)
+    s['controls_rate_excess'] = dict.fromkeys(m.control_names, 0.0)
+    assert 'controls within bounds: True (no rate limit exceeded)' in fly.format_summary(s)
+
+
 def test_a_simulation_failure_ends_the_numbers_and_is_told_in_plan_time(problem):
     """The vehicle stops at plan time 4 s (its state frozen from then on): the deviations
     are those before it, tf is never reached (no final error, no hold), the failure's time
@@ -185,3 +211,14 @@ def test_the_vehicle_records_the_time_and_reason_of_a_failure(problem):
     v.step(plan.u[0], 0.02)
     assert v.failure_t == pytest.approx(1.002) and 'v_min' in v.failure_reason
     assert v.failure == f't=1.0020 s: {v.failure_reason}'
+
+
+def test_the_rate_excess_of_limit_is_taken_against_the_limit_exceeded():
+    """Above the upper limit as a fraction of it, below the lower one of its magnitude;
+    within both 0 (also for a limit of 0, or none); a zero limit exceeded: inf."""
+    from robust_traj_ros.core.evaluation.metrics import rate_excess_of_limit
+    m = SimpleNamespace(rate_lb=np.array([-0.5, 0.0, -np.inf]),
+                        rate_ub=np.array([0.1, 0.0, np.inf]))
+    got = rate_excess_of_limit(m, [[0.15, 0.0, 1e9], [-1.0, -1e-3, -1e9], [0.1, 0.0, 0.0]])
+    assert got.tolist() == [[pytest.approx(0.5), 0.0, 0.0], [1.0, np.inf, 0.0],
+                            [0.0, 0.0, 0.0]]

@@ -479,7 +479,7 @@ def test_case3_predicted_with_estimator(case3_flights, cd0):
     # against 2.8-3.1 m)
     assert s['x_dev_max_m'] < 0.1 * ol, (s['x_dev_max_m'], ol)
     _check_terminal(s['final_error'])
-    assert s['controls_within_bounds'] and s['controls_max_rate_excess'] < 1e-9
+    assert s['controls_within_bounds'] and max(s['controls_rate_excess'].values()) < 1e-9
     modes = [e['mode'] for e in s['watchdog_events']]
     assert 'predicted: update (13) with the parameter estimate' in modes
     assert modes[-1].startswith('hold: plan finished')
@@ -591,7 +591,7 @@ def test_lockstep_loop_equals_core_simulation(case2_runs):
 
 
 def _check_commands(s):
-    assert s['controls_within_bounds'] and s['controls_max_rate_excess'] < 1e-9
+    assert s['controls_within_bounds'] and max(s['controls_rate_excess'].values()) < 1e-9
     assert all(lo >= b - 1e-12 for lo, b in zip(s['u_min'], (0.0, -math.pi / 6, 0.0)))
     assert all(hi <= b + 1e-12 for hi, b in zip(s['u_max'], (1.0, math.pi / 6, 1.0)))
 

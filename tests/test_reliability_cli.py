@@ -249,7 +249,7 @@ import sys
 from robust_traj_ros.apps import cli, fly
 def failed(**kw):
     return {"case": 3, "mode": "predicted", "tf": 9.0, "flight_time_s": 2.0, "x_dev_max_m": 1.0,
-            "final_error": {}, "controls_within_bounds": True, "controls_max_rate_excess": 0.0,
+            "final_error": {}, "controls_within_bounds": True, "controls_rate_excess": {},
             "watchdog_events": [], "sim_failure": "t=2.0 s: airspeed V=0.9 m/s <= v_min"}
 fly.fly = failed
 sys.exit(cli.main(["fly", "--out-dir", ""]))

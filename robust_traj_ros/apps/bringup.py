@@ -61,6 +61,7 @@ from rclpy.context import Context  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
+from robust_traj_ros.core.evaluation.metrics import rate_excess_of_limit  # noqa: E402
 from robust_traj_ros.core.ocp.case import Case  # noqa: E402
 from robust_traj_ros.core.problem import load_problem  # noqa: E402
 from robust_traj_ros.core.sim.vehicle import physics_steps, whole_steps  # noqa: E402
@@ -481,17 +482,16 @@ def summarize(b: Bringup) -> dict[str, Any]:
         f"t={v.failure_t - b.start_time:.4f} s: {v.failure_reason}")
     # the commands the controller sent (the simulator saturates what it applies, so the
     # applied controls are within the bounds whatever was sent): within bounds and rate
-    # limits?
+    # limits? (the rate excess per control as a fraction of its limit: unit-free)
     cu = np.array([u for _, u in log.controls]) if log.controls else np.zeros((0, m.nu))
     ct = np.array([tt for tt, _ in log.controls]) if log.controls else np.zeros(0)
     over = np.maximum(cu - m.u_ub, 0) + np.maximum(m.u_lb - cu, 0)
-    rate_excess = 0.0
+    rate_excess = np.zeros(m.nu)
     if len(cu) > 1:
         dt = np.diff(ct)
         keep = dt > 0     # a re-created controller may publish twice with one stamp
         r = np.diff(cu, axis=0)[keep] / dt[keep][:, None]
-        rate_excess = float(np.max(np.maximum(r - m.rate_ub, 0) + np.maximum(m.rate_lb - r, 0),
-                                   initial=0.0))
+        rate_excess = np.max(rate_excess_of_limit(m, r), axis=0, initial=0.0)
     # per uncertain parameter p: <p>_true, <p>_estimate, <p>_estimate_sigma (the last
     # estimate and its standard deviation; None without an estimator, or for a parameter
     # the estimator does not estimate) and <p>_estimate_clamped (the estimate is at an end
@@ -520,7 +520,7 @@ def summarize(b: Bringup) -> dict[str, Any]:
         "x_dev_max_m": None if max_dev is None else max_dev["x"], "max_abs_deviation": max_dev,
         "final_error": final_error, "final_state": final_state,
         "controls_max_bound_excess": float(over.max()) if over.size else 0.0,
-        "controls_max_rate_excess": rate_excess,
+        "controls_rate_excess": dict(zip(m.control_names, map(float, rate_excess))),
         "controls_within_bounds": bool((over.max() if over.size else 0.0) <= 1e-9),
         "watchdog_events": events,
         "estimator_updates": None if b.estimator is None else int(

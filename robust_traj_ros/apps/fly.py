@@ -27,9 +27,10 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   ``t`` in plan time);
 * ``vehicle`` (``point_mass`` or ``jsbsim``: the simulator node's ``vehicle``) and
   ``aircraft`` (the JSBSim aircraft; None for the point mass);
-* ``controls_within_bounds``, ``controls_max_bound_excess``, ``controls_max_rate_excess``
-  (the commands the controller sent vs Table 2's bounds and rate limits, per second in
-  model units; the simulator saturates what it applies);
+* ``controls_within_bounds``, ``controls_max_bound_excess`` and ``controls_rate_excess``
+  (the commands the controller sent vs Table 2's bounds and rate limits; the rate excess
+  per control, the largest excess of its rate over its limit as a fraction of the limit,
+  so that mu's rad/s and C_L's 1/s compare; the simulator saturates what it applies);
 * ``hold``: the terminal hold after tf (:func:`hold_summary`: ``duration_s``,
   ``h_final_m``, ``h_tf_m``, ``h_loss_max_m``, ``h_dev_max_m``, ``gamma_min_deg``,
   ``gamma_max_deg``, ``V_dev_max_mps``, ``within_targets``; None if no hold was flown);
@@ -416,8 +417,11 @@ def format_summary(s: dict) -> str:
             parts.append(f"{k} {v * deg:+.3f} deg" if k in ("chi", "gamma") else
                          f"{k} {v:+.3f}{' m' if k == 'h' else ' m/s' if k == 'V' else ''}")
         lines.append("  final error (flown - target at tf): " + ", ".join(parts))
-    lines.append(f"  controls within bounds: {s['controls_within_bounds']} (max rate excess "
-                 f"{s['controls_max_rate_excess']:.2g})")
+    rates = s["controls_rate_excess"]           # per control, a fraction of its limit
+    worst = max(rates, key=rates.get, default=None)
+    lines.append(f"  controls within bounds: {s['controls_within_bounds']} (" + (
+        "no rate limit exceeded" if worst is None or not rates[worst] > 0 else
+        f"max rate excess {rates[worst]:.2g} of {worst}'s limit") + ")")
     hold = s.get("hold")
     if hold:
         lines.append(f"  hold after tf ({hold['duration_s']:.2f} s): h within "

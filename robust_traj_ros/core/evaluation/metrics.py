@@ -18,6 +18,18 @@ def error_parameter(parameter_names) -> int:
     names = list(parameter_names)
     return estimated_index(names) if ESTIMATED in names else 0
 
+def rate_excess_of_limit(model, rate) -> np.ndarray:
+    """How far the control rates ``rate`` (..., nu), in the controls' units per second,
+    exceed the model's rate limits, as a fraction of the limit exceeded (unit-free, so the
+    controls compare: mu's rad/s with C_L's 1/s): 0 within the limits, 1 at twice the
+    limit; inf where a zero limit is exceeded."""
+    rate = np.asarray(rate, float)
+    lb, ub = model.rate_lb, model.rate_ub
+    up, down = np.maximum(rate - ub, 0.0), np.maximum(lb - rate, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):    # (the branches not taken)
+        return np.where(up > 0, up / np.abs(ub), np.where(down > 0, down / np.abs(lb), 0.0))
+
+
 def run_metrics(plan: Plan, problem: Problem, r: FlightResult) -> dict:
     m = problem.model
     ref = r.reference_state()          # the active plan (the original one unless re-planned)
