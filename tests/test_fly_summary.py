@@ -20,11 +20,14 @@ from robust_traj_ros.core.sim.vehicle import VehicleSim  # noqa: E402
 START, PERIOD = 1.02, 0.02
 
 
-def flight(problem, hold_time=5.0, commands=None, failure_t=None, cd0_estimate=None):
+def flight(problem, hold_time=5.0, commands=None, failure_t=None, cd0_estimate=None,
+           hold_at='first'):
     """A fake finished Bringup: the plan flown exactly (tau in plan time), every period
     until the first control instant at or after tf + ``hold_time``; ``commands(tau, u)``
     changes what the controller sent (the simulator applies it saturated); ``failure_t``
-    (plan time): the vehicle stopped then, its state frozen."""
+    (plan time): the vehicle stopped then, its state frozen; ``hold_at``: the plan time the
+    controller reports mode hold at (default: the first control instant after tf, as the
+    controller; None: never)."""
     m = problem.model
     plan = get_plan(3)
     n = int(np.ceil((plan.tf + hold_time) / PERIOD - 1e-9))
@@ -46,6 +49,11 @@ def flight(problem, hold_time=5.0, commands=None, failure_t=None, cd0_estimate=N
         log.controls.append((START + tau, np.array(u)))
         log.estimates.append((START + tau, [cd0_estimate or m.p0[0]], [1e-8]))
     log.modes.append((START - PERIOD, 'waiting_for_reference: no reference received'))
+    log.modes.append((START, 'predicted: update (13) with the parameter estimate'))
+    if hold_at == 'first':
+        hold_at = next(k * PERIOD for k in range(n + 1) if k * PERIOD > plan.tf)
+    if hold_at is not None:
+        log.modes.append((START + hold_at, 'hold: plan finished (test)'))
     vehicle = SimpleNamespace(failure_t=None, failure_reason=None)
     if failure_t is not None:
         vehicle.failure_t, vehicle.failure_reason = START + failure_t, 'airspeed too low'
@@ -74,7 +82,10 @@ def test_a_flight_flown_as_planned_reads_as_such(problem):
          if st.final is not None}, abs=1e-3)
     assert s['controls_within_bounds'] and s['controls_max_bound_excess'] == 0.0
     assert s['sim_failure'] is None and s['sim_failure_t'] is None
-    assert s['hold']['duration_s'] >= 4.97
+    # the hold from its first command (the first control instant after tf) to the end
+    first_hold = np.ceil(b.plan.tf / PERIOD) * PERIOD
+    assert s['hold']['duration_s'] == pytest.approx(5.0)       # (not from tf: 5.01 s)
+    assert s['hold']['start_s'] == pytest.approx(first_hold) and first_hold > b.plan.tf
     assert s['cd0_estimate_clamped'] is False
     text = fly.format_summary(s)
     assert 'FAILED' not in text and 'clamp' not in text
@@ -168,6 +179,18 @@ def test_a_failure_in_the_hold_keeps_the_flight_before_it(problem):
     s = full_summary(b)
     assert s['final_error'] is not None and s['x_dev_max_m'] < 1e-9
     assert s['hold']['duration_s'] < 2.0
+
+
+def test_the_hold_is_measured_from_the_controllers_first_hold_command(problem):
+    """The hold's window starts where the controller reports mode hold (here 1 s after
+    tf), and the text says from when; a controller that never held: no hold."""
+    tf = get_plan(3).tf
+    s = full_summary(flight(problem, hold_at=tf + 1.0))
+    assert s['hold']['start_s'] == pytest.approx(tf + 1.0)
+    assert s['hold']['duration_s'] == pytest.approx(s['flight_time_s'] - tf - 1.0)
+    assert (f"  hold after tf, from t = {tf + 1.0:.2f} s ({s['hold']['duration_s']:.2f} s): "
+            "h within ") in fly.format_summary(s)
+    assert full_summary(flight(problem, hold_at=None))['hold'] is None
 
 
 def test_no_hold_is_reported_when_none_was_flown(problem):

@@ -31,10 +31,11 @@ controller and simulated UAV in one process, on simulated time) and returns a su
   (the commands the controller sent vs Table 2's bounds and rate limits; the rate excess
   per control, the largest excess of its rate over its limit as a fraction of the limit,
   so that mu's rad/s and C_L's 1/s compare; the simulator saturates what it applies);
-* ``hold``: the terminal hold after tf (:func:`hold_summary`: ``duration_s``,
-  ``h_final_m``, ``h_tf_m``, ``h_loss_max_m``, ``h_dev_max_m``, ``gamma_min_deg``,
-  ``gamma_max_deg``, ``V_dev_max_mps``, ``within_targets``; None if no hold was flown);
-  the flight goes on ``hold_time`` (default 5 s) past tf;
+* ``hold``: the terminal hold after tf, from its first command (the first control instant
+  after tf) on (:func:`hold_summary`: ``start_s``, ``duration_s``, ``h_final_m``,
+  ``h_tf_m``, ``h_loss_max_m``, ``h_dev_max_m``, ``gamma_min_deg``, ``gamma_max_deg``,
+  ``V_dev_max_mps``, ``within_targets``; None if no hold was flown); the flight goes on
+  ``hold_time`` (default 5 s) past tf;
 * ``plan_source``: ``solved`` or the plan file flown (``--plan``: no solve);
 * ``figures`` (PNG files, with ``out_dir``: ``deviation.png``, ``states.png``,
   ``controls.png``, ``track.png``, ``estimate.png``, :mod:`robust_traj_ros.apps.plots`)
@@ -310,35 +311,50 @@ def _truth(b) -> str:
     return ", ".join(f"{n} = {v:g}" for n, v in b.true_parameters.items())
 
 
+def hold_start(b) -> Optional[float]:
+    """Plan time of the terminal hold's first command: the controller's first report of
+    mode ``hold`` at or after tf (its mode log; the first control instant after tf), or
+    None if it reported none."""
+    from robust_traj_ros.core.control.tracking import MODE_HOLD  # noqa: PLC0415
+
+    tf = b.plan.tf
+    for tt, mode in b.log.modes:
+        tau = tt - b.start_time
+        if tau >= tf - 1e-9 and mode.split(":", 1)[0] == MODE_HOLD:
+            return float(tau)
+    return None
+
+
 def hold_summary(b) -> Optional[dict]:
-    """The stretch after tf (the terminal hold), from the true state: ``duration_s``,
-    ``h_final_m`` (the plan's final altitude, the one held), ``h_tf_m`` (the flown h at
-    tf), ``h_loss_max_m`` (the largest drop below h(tf)), ``h_dev_max_m`` (max |h -
-    h_final|), ``gamma_min_deg``, ``gamma_max_deg``, ``V_dev_max_mps`` (max |V - V_final|)
-    and ``within_targets`` (h within 0.5 m of its final value and |gamma| < 3 deg
-    throughout). None if the model has no h, gamma, V or no hold was flown: the flight
-    ended at the first control instant at or after tf (whose command is the hold's first:
-    ``hold_time`` 0), or the simulation failed before (the samples after a failure are
-    left out: :func:`~robust_traj_ros.apps.bringup.flown_samples`)."""
+    """The terminal hold, from its first command (:func:`hold_start`) on, from the true
+    state: ``start_s`` (plan time of that command), ``duration_s`` (from then to the last
+    sample flown), ``h_final_m`` (the plan's final altitude, the one held), ``h_tf_m`` (the
+    flown h at tf), ``h_loss_max_m`` (the largest drop below h(tf)), ``h_dev_max_m`` (max
+    |h - h_final|), ``gamma_min_deg``, ``gamma_max_deg``, ``V_dev_max_mps`` (max |V -
+    V_final|) and ``within_targets`` (h within 0.5 m of its final value and |gamma| < 3
+    deg throughout). None if the model has no h, gamma, V or no hold was flown: the
+    controller never held, the flight ended at the hold's first command (``hold_time``
+    0), or the simulation failed before (the samples after a failure are left out:
+    :func:`~robust_traj_ros.apps.bringup.flown_samples`)."""
     from robust_traj_ros.apps.bringup import flown_samples  # noqa: PLC0415 (rclpy)
 
     names = b.model.state_names
     if not {"h", "gamma", "V"} <= set(names):
         return None
+    start = hold_start(b)
     flown = flown_samples(b)
     t = np.asarray(b.log.t)[flown] - b.start_time
     X = np.asarray(b.log.x_true)[flown]
-    tf = b.plan.tf
-    sel = t > tf + 1e-9
-    first_hold = math.ceil(tf / b.period - 1e-9) * b.period     # the hold's first command
-    if not (t > first_hold + 1e-9).any():
+    if start is None or not (t > start + 1e-9).any():
         return None
+    sel = t >= start - 1e-9         # from the state the hold's first command was given at
+    tf = b.plan.tf
     ih, ig, iv = (names.index(n) for n in ("h", "gamma", "V"))
     h_final, v_final = float(b.plan.x[-1, ih]), float(b.plan.x[-1, iv])
     h_tf = float(np.interp(tf, t, X[:, ih]))
     h, g, v = X[sel, ih], np.degrees(X[sel, ig]), X[sel, iv]
-    out = {"duration_s": float(t[sel][-1] - tf), "h_final_m": h_final, "h_tf_m": h_tf,
-           "h_loss_max_m": float(max(0.0, np.max(h_tf - h))),
+    out = {"start_s": start, "duration_s": float(t[sel][-1] - start), "h_final_m": h_final,
+           "h_tf_m": h_tf, "h_loss_max_m": float(max(0.0, np.max(h_tf - h))),
            "h_dev_max_m": float(np.max(np.abs(h - h_final))),
            "gamma_min_deg": float(np.min(g)), "gamma_max_deg": float(np.max(g)),
            "V_dev_max_mps": float(np.max(np.abs(v - v_final)))}
@@ -424,7 +440,8 @@ def format_summary(s: dict) -> str:
         f"max rate excess {rates[worst]:.2g} of {worst}'s limit") + ")")
     hold = s.get("hold")
     if hold:
-        lines.append(f"  hold after tf ({hold['duration_s']:.2f} s): h within "
+        lines.append(f"  hold after tf, from t = {hold['start_s']:.2f} s "
+                     f"({hold['duration_s']:.2f} s): h within "
                      f"{hold['h_dev_max_m']:.3f} m of {hold['h_final_m']:.4g} m (at most "
                      f"{hold['h_loss_max_m']:.3f} m below h(tf) = {hold['h_tf_m']:.2f} m), "
                      f"gamma in [{hold['gamma_min_deg']:+.2f}, {hold['gamma_max_deg']:+.2f}] "
