@@ -18,6 +18,7 @@ def error_parameter(parameter_names) -> int:
     names = list(parameter_names)
     return estimated_index(names) if ESTIMATED in names else 0
 
+
 def rate_excess_of_limit(model, rate) -> np.ndarray:
     """How far the control rates ``rate`` (..., nu), in the controls' units per second,
     exceed the model's rate limits, as a fraction of the limit exceeded (unit-free, so the
