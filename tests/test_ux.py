@@ -431,6 +431,16 @@ def test_fly_plan_flies_a_saved_plan_without_solving(tmp_path):
                         str(plan_path), '--case', '2', '--out-dir', ''],
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 2 and 'holds case 3' in r.stderr
+    # a drag ten times the plan's P flies the aircraft into the ground: a simulation
+    # failure (exit 4), told in plan time (before, the point mass flew on underground)
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'fly', '--plan',
+                        str(plan_path), '--true-cd0', '0.2', '--json', '--out-dir', ''],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 4, r.stderr[-2000:]
+    crash = json.loads(r.stdout)
+    assert 'ground contact at altitude' in crash['sim_failure'], crash['sim_failure']
+    assert crash['sim_failure'].startswith(f"t={crash['sim_failure_t']:.4f} s")
+    assert 0.0 < crash['sim_failure_t'] < crash['tf'] + 5.0
     # the figures cannot be written (a full disk): the flight's summary is printed all the
     # same, says why, and the exit status is 6 (it was a traceback, and no summary)
     figs = tmp_path / 'figs'
