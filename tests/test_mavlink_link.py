@@ -96,6 +96,14 @@ def test_bad_traffic_is_dropped_and_counted(pair):
     assert c['non_finite'] == 2
     assert c['unknown_message'] == 1
     assert c['datagrams'] == 9
+    # the reason of each kind of refusal is kept, naming the message and the field, and
+    # the sources the filter dropped
+    r = rx.last_reasons
+    assert r['non_finite'] == "LOCAL_POSITION_NED: non-finite ['y']"
+    assert r['truncated'] == 'incomplete packet at the end of a datagram'
+    assert r['bad_data'].startswith('invalid MAVLink CRC in msgID 30')
+    assert r['unexpected_source'] == 'HEARTBEAT from system/component 1/200'
+    assert rx.unexpected_sources == {(7, 1): 1, (1, 200): 1}
 
 
 def test_flood_is_bounded_and_survived(pair):

@@ -618,3 +618,51 @@ def test_the_order_of_controls_starts_afresh_when_the_clock_goes_back():
     assert r.s.counters['controls'] == 15 and r.s.counters['controls_stamp_resets'] == 1
     r.s.controls(old + 0.1, BAD)
     assert r.s.counters['controls_future'] == 1 and 0.9 not in _thrusts(r)
+
+
+def test_refused_link_input_is_logged_throttled_naming_the_field():
+    r = Rig()
+    link = r.link
+    link.counters = {'non_finite': 0, 'unexpected_source': 0}
+    link.last_reasons, link.unexpected_sources = {}, {}
+
+    def refused(n, t):
+        r.t = t
+        link.counters['non_finite'] += n
+        link.last_reasons['non_finite'] = "VFR_HUD: non-finite ['airspeed']"
+        r.s.receive()
+
+    def warnings():
+        return [text for level, text, _, _ in r.out.logs
+                if level == 'warning' and 'MAVLink input refused' in text]
+
+    refused(3, 0.0)
+    assert warnings() == ["MAVLink input refused (non_finite, 3 since the last report): "
+                          "VFR_HUD: non-finite ['airspeed']"]
+    refused(5, 1.0)                              # within 2 s: counted, not logged
+    refused(0, 1.9)
+    assert len(warnings()) == 1
+    refused(1, 2.1)                              # the next report has every one since
+    assert warnings()[1].startswith('MAVLink input refused (non_finite, 6 since')
+    refused(0, 5.0)                              # nothing new: nothing logged
+    assert len(warnings()) == 2
+    # a source the filter drops (a wrong target_system, a GCS on the link) is named once
+    link.unexpected_sources[(2, 1)] = 4
+    r.s.receive()
+    r.s.receive()
+    infos = [text for level, text, _, _ in r.out.logs if 'ignoring messages' in text]
+    assert infos == ['ignoring messages from system/component 2/1: not the vehicle '
+                     '(target_system/target_component 1/1)']
+
+
+def test_a_refused_position_is_logged_naming_the_time():
+    r = Rig()
+    r.position(1000)
+    r.position(1000)                             # repeated: not newer
+    (text,) = [t for level, t, _, _ in r.out.logs if 'not newer' in t]
+    assert 'time_boot_ms 1000 ms' in text
+    r2 = Rig(altitude_source='relative')
+    r2.position(1000)                            # no GLOBAL_POSITION_INT: no altitude
+    assert r2.out.states == []
+    assert any('GLOBAL_POSITION_INT' in t for _, t, _, _ in r2.out.logs)
+

@@ -28,7 +28,10 @@ or companion). Incoming traffic goes through, in order:
    are kept (:attr:`MavlinkLink.conflicting_senders`, at most 16, and the time of the
    last);
 
-what survives is counted as ``accepted`` and returned by :meth:`MavlinkLink.poll`.
+what survives is counted as ``accepted`` and returned by :meth:`MavlinkLink.poll`. The
+reason of each kind's last refusal (the message and the field) is kept in
+:attr:`MavlinkLink.last_reasons`, and the (sysid, compid) of what the source filter dropped
+in :attr:`MavlinkLink.unexpected_sources` (at most 16), for the bridge's logs.
 
 Stream links (``tcp:``, ``tcpin:``, ``uds:``) are read from their socket directly, not
 through pymavlink's ``recv`` (which prints a line on every read after the peer has gone).
@@ -336,6 +339,11 @@ class MavlinkLink:
         self.max_datagrams = int(max_datagrams)
         self.counters = collections.Counter({k: 0 for k in COUNTER_KEYS})
         self.last_bad_reason: Optional[str] = None
+        #: counter -> the reason of its last refusal (names the message and the field)
+        self.last_reasons: dict = {}
+        #: (sysid, compid) -> count of the messages dropped by the source filter (the first
+        #: _MAX_CONFLICTING sources)
+        self.unexpected_sources: dict = {}
         self.signing = signing_key is not None
         if signing_key is not None:
             if not isinstance(signing_key, (bytes, bytearray)) or len(signing_key) != 32:
@@ -387,14 +395,16 @@ class MavlinkLink:
                 data, addr = self.conn.port.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return b'', None
-            except OSError:
-                self.counters['read_errors'] += 1   # e.g. ICMP port unreachable
+            except OSError as e:
+                self._refuse('read_errors', f'read error: {e.strerror or type(e).__name__}',
+                             record=False)       # e.g. ICMP port unreachable
                 return None, None
             return data, addr
         try:
             data = self.conn.recv(4096)
-        except Exception:  # noqa: BLE001 - serial/tcp read errors
-            self.counters['read_errors'] += 1
+        except Exception as e:  # noqa: BLE001 - serial/tcp read errors
+            self._refuse('read_errors', f'read error: {type(e).__name__}: {e}'[:120],
+                         record=False)
             return b'', None
         if isinstance(data, str):
             data = data.encode('latin-1')
@@ -412,8 +422,9 @@ class MavlinkLink:
                 sock, _ = self._listen.accept()
             except (BlockingIOError, InterruptedError):
                 return b''                           # nobody connecting
-            except OSError:
-                self.counters['read_errors'] += 1
+            except OSError as e:
+                self._refuse('read_errors', f'accept error: {e.strerror or type(e).__name__}',
+                             record=False)
                 return b''
             sock.setblocking(False)
             try:
@@ -474,12 +485,10 @@ class MavlinkLink:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception as e:  # noqa: BLE001 - pymavlink must never take us down
                 msgs = []
-                self.counters['bad_data'] += 1
-                self.last_bad_reason = f'parser error: {type(e).__name__}'
+                self._refuse('bad_data', f'parser error: {type(e).__name__}')
                 self._reset_parser()
             if self._udp and self.mav.buf_len() > 0:
-                self.counters['truncated'] += 1
-                self.last_bad_reason = 'incomplete packet at the end of a datagram'
+                self._refuse('truncated', 'incomplete packet at the end of a datagram')
                 self._reset_parser()
             accepted_from_peer = False
             for m in msgs:
@@ -487,22 +496,18 @@ class MavlinkLink:
                 t = m.get_type()
                 if t == 'BAD_DATA':
                     reason = str(getattr(m, 'reason', ''))
-                    if 'signature' in reason.lower():
-                        self.counters['bad_signature'] += 1
-                    else:
-                        self.counters['bad_data'] += 1
-                    self.last_bad_reason = reason[:120]
+                    self._refuse('bad_signature' if 'signature' in reason.lower() else
+                                 'bad_data', reason[:120])
                     continue
                 if t.startswith('UNKNOWN'):
                     self.counters['unknown_message'] += 1
                     continue
                 if not self._source_ok(m):
-                    self.counters['unexpected_source'] += 1
+                    self._unexpected_source(m)
                     continue
                 bad = non_finite_fields(m)
                 if bad:
-                    self.counters['non_finite'] += 1
-                    self.last_bad_reason = f'{t}: non-finite {bad}'
+                    self._refuse('non_finite', f'{t}: non-finite {bad}')
                     continue
                 if self._bind and addr is not None and self.peer is not None and \
                         addr != self.peer:
@@ -526,6 +531,21 @@ class MavlinkLink:
                 streams.clear()
                 streams.update(list(keep.items())[-_MAX_SIGNING_STREAMS:])
         return out
+
+    def _refuse(self, counter: str, reason: str, record: bool = True) -> None:
+        """Count a refusal and keep its reason (``record``: also as ``last_bad_reason``)."""
+        self.counters[counter] += 1
+        self.last_reasons[counter] = reason
+        if record:
+            self.last_bad_reason = reason
+
+    def _unexpected_source(self, msg) -> None:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.counters['unexpected_source'] += 1
+        self.last_reasons['unexpected_source'] = (f'{msg.get_type()} from system/component '
+                                                  f'{src[0]}/{src[1]}')
+        if src in self.unexpected_sources or len(self.unexpected_sources) < _MAX_CONFLICTING:
+            self.unexpected_sources[src] = self.unexpected_sources.get(src, 0) + 1
 
     def _bind_to(self, addr) -> None:
         self.peer = addr

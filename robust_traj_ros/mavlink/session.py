@@ -7,7 +7,10 @@
   chi, gamma from position and velocity, V from VFR_HUD if fresh else |v|, bank mu =
   -roll of the last ATTITUDE if fresh, else none), heartbeats, acknowledgements and status
   texts for the :class:`~.offboard.OffboardSupervisor`; ATTITUDE and VFR_HUD with
-  impossible values (:func:`telemetry_problem`) are refused and counted;
+  impossible values (:func:`telemetry_problem`) are refused and counted; what the link
+  refused (:data:`LINK_REFUSALS`: a warning per kind at most every 2 s, with the count and
+  the reason naming the message and the field) and each source its filter dropped (once)
+  is logged;
 * maps the vehicle's ``time_boot_ms`` to ROS time (``+ clock_offset_s``) and extrapolates
   the vehicle clock between messages (:meth:`BridgeSession.vehicle_time`: every sample is
   a lower bound, the tightest of the last 64 counts; the vehicle's time rate is measured,
@@ -108,7 +111,8 @@ from robust_traj_ros.mavlink.offboard import (
 
 __all__ = ["SessionConfig", "SessionOutputs", "BridgeSession", "control_problem",
            "telemetry_problem", "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES",
-           "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED", "FUTURE_TOLERANCE_S"]
+           "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED", "FUTURE_TOLERANCE_S",
+           "LINK_REFUSALS"]
 
 #: The controls a setpoint encodes, by model name.
 BRIDGE_CONTROLS = ("C_L", "mu", "delta_T")
@@ -122,6 +126,8 @@ MAX_AIRSPEED = 1000.0
 MAX_LOCAL_POSITION = 1.0e6
 MAX_LOCAL_SPEED = MAX_AIRSPEED
 _ANGLE_TOL = 1e-6                             # float32 rounding of +-pi, +-pi/2
+#: the link's counters of refused input reported in a throttled warning with the reason
+LINK_REFUSALS = ('bad_data', 'bad_signature', 'truncated', 'non_finite', 'read_errors')
 
 
 #: s: a ``time_boot_ms`` this far behind the last one (a reboot) or ahead of the vehicle
@@ -337,6 +343,9 @@ class BridgeSession:
         self._conflict_t: Optional[float] = None      # (wall) when the last was seen
         self._link_text: Optional[str] = None         # the link state as published
         self._closed_reason: Optional[str] = None     # why the (stream) link closed, if it did
+        #: link refusal counter -> (its count when last reported, wall time of the report)
+        self._refusals_reported: dict = {}
+        self._sources_reported: set = set()           # foreign (sysid, compid) logged
         self._active = bool(active)
 
     # ------------------------------------------------------------ settings
@@ -374,7 +383,31 @@ class BridgeSession:
             for msg in msgs:
                 self._handle(msg, now)
             self._check_closed(now)
+            self._report_link_refusals(now)
         return len(msgs)
+
+    def _report_link_refusals(self, now: float) -> None:
+        """Log what the link refused since the last report: a warning per kind of
+        :data:`LINK_REFUSALS` (at most every 2 s, with the count and the last reason, which
+        names the message and the field), and each new source the source filter dropped
+        (once, with the ids the bridge listens to)."""
+        counters = getattr(self.link, 'counters', {})
+        reasons = getattr(self.link, 'last_reasons', {})
+        for kind in LINK_REFUSALS:
+            n = counters.get(kind, 0)
+            seen, t = self._refusals_reported.get(kind, (0, None))
+            if n <= seen or (t is not None and now - t < _LOG_THROTTLE_S):
+                continue
+            self._refusals_reported[kind] = (n, now)
+            self._log('warning', f'MAVLink input refused ({kind}, {n - seen} since the last '
+                      f'report): {reasons.get(kind) or "no reason recorded"}')
+        target = tuple(self.config.target)
+        for src in list(getattr(self.link, 'unexpected_sources', {})):
+            if src not in self._sources_reported:
+                self._sources_reported.add(src)
+                self._log('info', f'ignoring messages from system/component {src[0]}/{src[1]}: '
+                          f'not the vehicle (target_system/target_component '
+                          f'{target[0]}/{target[1]})')
 
     def _check_closed(self, now: float) -> None:
         """Report a stream link whose peer closed the connection (:attr:`.link.MavlinkLink.
@@ -533,6 +566,9 @@ class BridgeSession:
         if cfg.altitude_source == 'relative':
             if self._gpi is None or now - self._gpi[1] > timeout:
                 self.counters['state_without_altitude'] += 1
+                self._log('warning', 'LOCAL_POSITION_NED not used: altitude_source relative '
+                          'and no GLOBAL_POSITION_INT within telemetry_timeout_s',
+                          'state_without_altitude', _LOG_THROTTLE_S)
                 return
             h = self._gpi[0]
         try:
@@ -550,6 +586,9 @@ class BridgeSession:
             # not newer than the last position (out of order, or repeated): not a state,
             # and no sign of live telemetry for the watchdog
             self.counters['position_not_newer'] += 1
+            self._log('warning', f'LOCAL_POSITION_NED refused: time_boot_ms '
+                      f'{msg.time_boot_ms} ms is not newer than the last position\'s',
+                      'position_not_newer', _LOG_THROTTLE_S)
             return
         rate = 0.0
         if self._gamma is not None:
