@@ -666,3 +666,28 @@ def test_a_refused_position_is_logged_naming_the_time():
     assert r2.out.states == []
     assert any('GLOBAL_POSITION_INT' in t for _, t, _, _ in r2.out.logs)
 
+
+def test_a_rebooted_vehicle_is_asked_for_its_telemetry_intervals_again():
+    r = Rig(publish_clock=True)
+
+    def fly(t0, t1, boot0):
+        for k in range(int(round((t1 - t0) / 0.02))):
+            r.t = t0 + 0.02 * k
+            if k % 50 == 0:
+                r.heartbeat()
+                r.s.heartbeat()                  # (the bridge's own 1 Hz heartbeat)
+            r.position(boot0 + 20 * k)
+
+    def interval_requests():
+        return [m for m in r.link.sent if m.get_type() == 'COMMAND_LONG' and
+                m.command == ML.MAV_CMD_SET_MESSAGE_INTERVAL]
+
+    fly(0.0, 2.0, 600_000)
+    assert len(interval_requests()) == 4         # LPN, ATTITUDE, VFR_HUD, GPI
+    # back within 1 s (the heartbeat never timed out) with time_boot_ms from 0.3 s: it
+    # rebooted and forgot the intervals
+    fly(3.0, 5.0, 300)
+    assert r.s.counters['vehicle_time_jumps'] == 1
+    assert len(interval_requests()) == 8
+    assert [m.param1 for m in interval_requests()[4:]] == \
+        [m.param1 for m in interval_requests()[:4]]

@@ -468,6 +468,9 @@ class BridgeSession:
                     # times and stay valid
                     anchor = self.vehicle_time(held[1])
                     self._boot_base = anchor - held[0] / 1000.0
+                    # a rebooted autopilot has forgotten the message intervals asked for:
+                    # ask again at its next HEARTBEAT
+                    self._intervals_requested = False
                     self._log('warning', f'vehicle time_boot_ms jumped back to {held[0]} ms: '
                               f'vehicle clock re-anchored at {anchor:.3f} s')
                 else:

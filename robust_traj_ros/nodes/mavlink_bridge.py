@@ -76,7 +76,8 @@ to a pilot's mode change (the node deactivates itself; ``activate`` engages agai
 Also: own HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, 1 Hz); MAV_CMD_SET_MESSAGE_INTERVAL
 for LOCAL_POSITION_NED, ATTITUDE, VFR_HUD (with ``airspeed_source: vfr_hud``) at
 ``telemetry_rate_hz`` and GLOBAL_POSITION_INT (10 Hz; ``telemetry_rate_hz`` with
-``altitude_source: relative``) when the vehicle appears; ``diagnostics`` (1 Hz: link state, vehicle
+``altitude_source: relative``) when the vehicle appears (again after a heartbeat loss
+or a reboot); ``diagnostics`` (1 Hz: link state, vehicle
 mode, armed, all counters); ``~/link_state`` (String, latched, on every change:
 ``state: reason``). A stream connection (``tcp:``) that the vehicle closes is reported at
 once: ``~/link_state`` ends in ``; connection closed by the peer (end of stream)``,
