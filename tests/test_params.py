@@ -364,6 +364,15 @@ def test_the_sim_seed_range_is_the_command_lines(problem):
     assert seed.range == (0, common.MAX_SEED) == (0, 2**32 - 1)
 
 
+def test_the_bridge_clock_offset_is_above_zero(problem):
+    """ROS time 0 means 'no clock': an offset of 0 would stamp the vehicle's boot 0 (it was
+    allowed, against the description's '> 0')."""
+    from robust_traj_ros.nodes import mavlink_bridge
+    off = {q.name: q for q in mavlink_bridge.parameters(problem)}['clock_offset_s']
+    assert off.problem(0.0) == 'clock_offset_s: 0.0 is outside the allowed range (0, 1e+09]'
+    assert off.problem(1e-3) is None and off.problem(1.0) is None
+
+
 def body_planner_refusals():
     import time
 

@@ -116,7 +116,7 @@
     #   read-only)
     publish_clock: false
     # ROS time = time_boot_ms / 1000 + this (> 0: ROS time 0 means 'no clock') (double;
-    #   read-only; [0, 1e+09])
+    #   read-only; (0, 1e+09])
     clock_offset_s: 1.0
     # QoS profile of the published state: reliable (the simulated loop) or sensor_data (best
     #   effort, depth 5: a radio link); the same value for every node of a loop (string;

@@ -84,7 +84,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                    metavar=('LAT', 'LON', 'ALT'),
                    help='home position [deg, deg, m] (default: %(default)s)')
     p.add_argument('--course-origin-deg', type=float, default=0.0,
-                   help='heading of the manoeuvre x axis [deg from north]')
+                   help='heading of the manoeuvre x axis [deg from north]; the bridge\'s '
+                        'course_origin_deg must be the same')
     p.add_argument('--signing-key', default=None, metavar='FILE',
                    help='MAVLink2 signing key file (32 bytes or 64 hex digits)')
     p.add_argument('--attitude-hold', choices=('alpha', 'pitch'), default='alpha',

@@ -177,7 +177,7 @@ values stop the node at start, :class:`BridgeConfigError`, exit status 1; only
   hold setpoint streams until then
 * ``publish_clock`` (bool, read-only; default false): publish /clock from the vehicle
   time_boot_ms (other nodes: use_sim_time true)
-* ``clock_offset_s`` (double, read-only; default 1; [0, 1e+09]): ROS time = time_boot_ms
+* ``clock_offset_s`` (double, read-only; default 1; (0, 1e+09]): ROS time = time_boot_ms
   / 1000 + this (> 0: ROS time 0 means 'no clock')
 * ``state_qos`` (string, read-only; default 'reliable'; reliable | sensor_data): QoS
   profile of the published state: reliable (the simulated loop) or sensor_data (best
@@ -349,7 +349,7 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
         P('publish_clock', False, 'publish /clock from the vehicle time_boot_ms (other nodes: '
           'use_sim_time true)', read_only=_RO),
         P('clock_offset_s', 1.0, "ROS time = time_boot_ms / 1000 + this (> 0: ROS time 0 "
-          "means 'no clock')", range=(0.0, 1e9), read_only=_RO),
+          "means 'no clock')", range=(0.0, 1e9), open_low=True, read_only=_RO),
         state_qos_param('published'),
     )
 
