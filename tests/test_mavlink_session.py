@@ -240,6 +240,27 @@ def test_gamma_is_predicted_to_the_send_time():
     assert list(sp.q) == pytest.approx(quaternion(0.0, pitch, yaw), abs=1e-6)
 
 
+def test_the_gamma_rate_is_not_taken_over_a_burst_of_positions():
+    """Two positions 1 ms apart whose gamma differs by velocity noise (0.005 rad) read as a
+    rate of 5 rad/s: the prediction added 0.25 rad (14 deg) of pitch over a 50 ms sample
+    age. The rate is taken over at least 15 ms: the burst's keeps the last one (20 ms)."""
+    r = Rig()
+    r.heartbeat()
+    r.position(1000, vn=17.0, vd=0.0)
+    r.t = 0.02
+    r.position(1020, vn=17.0, vd=-17.0 * math.tan(0.01))       # gamma 0 -> 0.01 in 20 ms
+    r.t = 0.021
+    r.position(1021, vn=17.0, vd=-17.0 * math.tan(0.015))      # +0.005 noise in 1 ms
+    r.t = 0.071                                  # 50 ms after the last sample
+    r.s.controls(100.0, [0.3, 0.0, 0.5])         # C_L = C_L0: alpha = 0
+    (sp,) = r.link.setpoints()
+    pitch = 0.015 + (0.01 / 0.02) * 0.05         # the last gamma + the 20 ms rate x age
+    assert list(sp.q) == pytest.approx(quaternion(0.0, pitch, 0.0), abs=1e-6)
+    r.t = 0.036                                  # 16 ms after the base at 1020 ms: taken
+    r.position(1036, vn=17.0, vd=-17.0 * math.tan(0.018))
+    assert r.s._gamma[4] == pytest.approx((0.018 - 0.01) / 0.016)
+
+
 def test_out_of_bounds_and_extreme_setpoints_are_not_sent():
     r = Rig()
     _streaming(r, [1.5, 0.0, 0.4])               # C_L above its bound of 1

@@ -112,7 +112,7 @@ from robust_traj_ros.mavlink.offboard import (
 __all__ = ["SessionConfig", "SessionOutputs", "BridgeSession", "control_problem",
            "telemetry_problem", "BRIDGE_CONTROLS", "ALTITUDE_SOURCES", "AIRSPEED_SOURCES",
            "MAX_AIRSPEED", "MAX_LOCAL_POSITION", "MAX_LOCAL_SPEED", "FUTURE_TOLERANCE_S",
-           "LINK_REFUSALS"]
+           "LINK_REFUSALS", "GAMMA_RATE_BASELINE_S"]
 
 #: The controls a setpoint encodes, by model name.
 BRIDGE_CONTROLS = ("C_L", "mu", "delta_T")
@@ -126,6 +126,9 @@ MAX_AIRSPEED = 1000.0
 MAX_LOCAL_POSITION = 1.0e6
 MAX_LOCAL_SPEED = MAX_AIRSPEED
 _ANGLE_TOL = 1e-6                             # float32 rounding of +-pi, +-pi/2
+#: s of vehicle time: the shortest baseline of gamma's finite-difference rate (the gamma
+#: prediction); under a 50 Hz stream's 20 ms, over a burst's spacing
+GAMMA_RATE_BASELINE_S = 0.015
 #: the link's counters of refused input reported in a throttled warning with the reason
 LINK_REFUSALS = ('bad_data', 'bad_signature', 'truncated', 'non_finite', 'read_errors')
 
@@ -312,6 +315,7 @@ class BridgeSession:
         self._vfr = None                               # (airspeed, wall t)
         self._gpi = None                               # (relative alt m, wall t)
         self._gamma = None               # (gamma, yaw, wall t, vehicle t, gamma rate)
+        self._gamma_base = None          # (gamma, vehicle t): the rate's older sample
         #: (wall, vehicle t) samples; vehicle t is continuous across reboots (_boot_base)
         self._vt_hist: collections.deque = collections.deque(maxlen=64)
         self._clock_t = -math.inf
@@ -593,12 +597,19 @@ class BridgeSession:
                       f'{msg.time_boot_ms} ms is not newer than the last position\'s',
                       'position_not_newer', _LOG_THROTTLE_S)
             return
-        rate = 0.0
-        if self._gamma is not None:
-            dtv = tv - self._gamma[3]
-            if 0.0 < dtv <= 0.2:
-                rate = (float(x[4]) - self._gamma[0]) / dtv
-        self._gamma = (float(x[4]), float(yaw), now, tv, rate)
+        # the rate of gamma as a finite difference over at least GAMMA_RATE_BASELINE_S of
+        # vehicle time: positions closer than that (a burst, an uneven stream) keep the
+        # last rate, since the velocity noise over 1 ms would read as rad/s of pitch
+        rate, gamma = 0.0, float(x[4])
+        base = self._gamma_base
+        dtv = tv - base[1] if base is not None else math.inf
+        if dtv < GAMMA_RATE_BASELINE_S:
+            rate = self._gamma[4]
+        else:
+            if dtv <= 0.2:
+                rate = (gamma - base[0]) / dtv
+            self._gamma_base = (gamma, tv)
+        self._gamma = (gamma, float(yaw), now, tv, rate)
         self._vt_hist.append((now, tv))
         if self._plan_start is not None and not self._released and self._u is None and \
                 self._vehicle_now(now) >= self._plan_start - 0.0005:
