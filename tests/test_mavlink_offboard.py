@@ -229,6 +229,27 @@ def test_pilot_mode_change_yields_until_engage():
     assert r.run(0.1).state is State.ACTIVE
 
 
+def test_a_mode_change_while_offboard_is_requested_is_the_pilots_and_yields():
+    """OFFBOARD refused from ALTCTL, then the pilot switches to POSCTL before the retry: the
+    bridge asked again 1 s later, overriding the pilot's choice. Now it yields, as after
+    leaving OFFBOARD, until engage."""
+    r = Rig(allow_mode_change=True, offboard_lead=0.2, retry_interval=1.0, max_mode_attempts=3)
+    r.run(0.3)
+    assert len(r.actions('set_mode')) == 1
+    r.sup.command_ack(r.t, MAV_CMD_DO_SET_MODE, 1)         # TEMPORARILY_REJECTED
+    assert r.run(0.02).state is State.MODE_DENIED
+    r.mode = POSCTL                                        # the pilot's choice
+    d = r.run(3.0)
+    assert d.state is State.YIELDED and not d.stream
+    assert 'from ALTCTL to POSCTL while OFFBOARD was requested' in d.reason, d.reason
+    assert len(r.actions('set_mode')) == 1                 # no retry over the pilot
+    r.sup.engage(r.t)                                      # the operator asks again
+    r.run(0.5)
+    assert len(r.actions('set_mode')) == 2
+    r.mode = OFFBOARD                                      # granted: commanding
+    assert r.run(1.1).state is State.ACTIVE
+
+
 def test_link_and_input_watchdogs_stop_commanding():
     r = Rig(heartbeat_timeout=3.0, telemetry_timeout=0.5, control_timeout=0.5)
     r.mode = OFFBOARD

@@ -13,7 +13,9 @@ a monotonic wall clock). States (:class:`State`), in priority order:
                          setpoint is gamma + alpha: without a fresh gamma it must not
                          be sent.)
 ``yielded``              the vehicle was in OFFBOARD/GUIDED and left it (a pilot, a GCS
-                         or the autopilot's failsafe changed the mode): stop commanding
+                         or the autopilot's failsafe changed the mode), or its mode changed
+                         to another one while OFFBOARD/GUIDED was being requested (the
+                         pilot's choice: a retry would override it): stop commanding
                          and stay out until :meth:`engage` is called. Never re-requests
                          the mode by itself.
 ``no_input``             no controller input yet, or it is older than ``control_timeout``:
@@ -238,6 +240,7 @@ class OffboardSupervisor:
         self._attempts = 0
         self._last_request_t = -math.inf
         self._denied_reason: Optional[str] = None
+        self._request_mode: Optional[str] = None    # the vehicle's mode at the first request
         self._arm_pending: Optional[float] = None
         self._arm_attempts = 0
         self._last_arm_t = -math.inf
@@ -294,6 +297,7 @@ class OffboardSupervisor:
         self._pending = None
         self._attempts = 0
         self._last_request_t = -math.inf
+        self._request_mode = None
         self._armed_this_engagement = False
         self._arm_pending = None
         self._arm_attempts = 0
@@ -369,6 +373,12 @@ class OffboardSupervisor:
             self._yield_reason = (f'vehicle left {self._mode_label()} (now {mode}): yielded, not '
                                   'commanding until engage')
             self._pending = None
+        if (self._request_mode is not None and not in_ob and mode != self._request_mode
+                and self._yield_reason is None):
+            self._yield_reason = (f'vehicle mode changed from {self._request_mode} to {mode} '
+                                  f'while {self._mode_label()} was requested: yielded, not '
+                                  'requesting again until engage')
+            self._pending = None
         if self._yield_reason is not None:
             return Decision(State.YIELDED, self._yield_reason, False)
         if self._control_t is None:
@@ -382,6 +392,7 @@ class OffboardSupervisor:
             self._was_active = True
             self._pending = None
             self._denied_reason = None
+            self._request_mode = None
             actions = ()
             reason = f'vehicle in {mode}: commanding'
             if not v.armed:
@@ -432,6 +443,8 @@ class OffboardSupervisor:
             return Decision(State.MODE_DENIED, self._denied_reason or 'waiting to retry', True)
         self._pending = {'t': t}
         self._last_request_t = t
+        if self._request_mode is None:
+            self._request_mode = mode
         p1, p2, p3 = offboard_mode_request(c.autopilot)
         return Decision(State.MODE_REQUESTED, f'requesting {self._mode_label()} (vehicle in '
                                               f'{mode})', True,
