@@ -209,9 +209,12 @@ def test_pareto_sweep_trades_time_for_robustness(cluster, tmp_path):
     spec = spec_dict(name='pareto', cases=[1], dispersions={'CD0': {'dist': 'uniform'}},
                      samples=4, execution={'batch_size': 4}, report={'figures': True},
                      sweep={'points': {'ocp.sensitivity_weights.x.CD0': weights}})
+    logs = []
     summary = run_campaign(spec_from_dict(spec), tmp_path, scheduler=cluster, progress=False,
-                           log=lambda m: None)
+                           log=logs.append)
     assert summary['status'] == 'complete' and summary['runs']['ok'] == 12
+    # the log line names the directory the figures are in (not the sweep points drawn)
+    assert f"figures: 3 PNG file(s) in {tmp_path / 'figures'}" in logs, logs
     front = summary['pareto'][0]['points']
     assert [p['sweep']['ocp.sensitivity_weights.x.CD0'] for p in front] == weights
     tf = [p['tf'] for p in front]

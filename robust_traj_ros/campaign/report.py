@@ -239,7 +239,7 @@ def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print,
     point, case = np.array(cols["point"]), np.array(cols["case"])
     a, b = spec.ellipse
     units = {st.name: st.unit for st in problem_of(spec.points[0].raw_json).model.states}
-    shown = _shown_points(spec)
+    points = _shown_points(spec)
     paths = []
     for c in spec.cases:
         # histograms
@@ -251,15 +251,15 @@ def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print,
                                     f"final deviation of {a} [{units[a]}]",
                                     f"final deviation of {b} [{units[b]}]")):
             v_all = _arr(cols, name)
-            for p in shown:
+            for p in points:
                 v = v_all[(point == p.index) & (case == c) & ok]
                 v = v[np.isfinite(v)]
                 if v.size:
                     ax.hist(v, bins=max(5, min(40, int(np.sqrt(v.size)) * 2)),
-                            histtype="step", label=p.label if len(shown) > 1 else None)
+                            histtype="step", label=p.label if len(points) > 1 else None)
             ax.set_xlabel(label)
             ax.set_ylabel("runs")
-            if len(shown) > 1:
+            if len(points) > 1:
                 ax.legend(fontsize=7)
         fig.suptitle(f"{spec.name}: case {c}, {int(((case == c) & ok).sum())} runs")
         path = out_dir / f"histograms_case{c}.png"
@@ -269,12 +269,12 @@ def figures(spec, table: pa.Table, out_dir: Path, log: Callable = print,
         fig = _figure(7, 6)
         ax = fig.subplots()
         va, vb = _arr(cols, f"final_dev_{a}"), _arr(cols, f"final_dev_{b}")
-        for k, p in enumerate(shown):
+        for k, p in enumerate(points):
             sel = (point == p.index) & (case == c) & ok
             x, y = va[sel], vb[sel]
             color = f"C{k % 10}"
             ax.scatter(x, y, s=8, alpha=0.5, color=color,
-                       label=p.label if len(shown) > 1 else "runs")
+                       label=p.label if len(points) > 1 else "runs")
             e = ellipse(x, y)
             if e["mean"] is not None:
                 w, h = 2 * e["semi_axes"][0], 2 * e["semi_axes"][1]
