@@ -5,6 +5,7 @@ import argparse
 import json
 import os
 import pkgutil
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -212,7 +213,12 @@ def test_subcommand_help(name, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main([name, '--help'])
     assert e.value.code == 0
-    assert f'usage: robust-traj {name}' in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f'usage: robust-traj {name}' in out
+    # the epilogue lists each exit code once (fly listed 6 twice, with two meanings)
+    codes_text = ' '.join(out.split('exit codes:')[1].split())
+    codes = re.findall(r'(?:^|,)\s*(\d+)\b', re.sub(r'\([^()]*\)', '', codes_text))
+    assert codes[:2] == ['0', '2'] and len(codes) == len(set(codes)), codes_text
 
 
 @pytest.mark.parametrize('error, code', [(ConfigError('ocp.nodes: bad'), 2),

@@ -474,8 +474,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     the flight imports)."""
     p = subparsers.add_parser(
         "fly",
-        epilog=exit_codes("3 no plan, 4 simulation failure, 6 figures not written (the "
-                          "summary is printed), "),
+        epilog=exit_codes("3 no plan, 4 simulation failure, ")
+        + "; with figures that cannot be written (6) the summary is still printed",
         description="Plan, estimate, control and simulate one flight in one process on "
                     "simulated time, then hold the final altitude, course and speed for "
                     "--hold-time s; print a summary and write the figures.")
