@@ -56,6 +56,19 @@ def test_every_option_has_help_and_every_command_examples():
             assert markup not in text, (markup, text[:200])
 
 
+def test_every_config_option_takes_a_shipped_configs_name():
+    """--config of every command says what load_problem takes: a path or a shipped name
+    (sitl's said only 'problem file')."""
+    from robust_traj_ros.apps.common import CONFIG_HELP
+    _, subs = _subparsers()
+    having = {name: [a for a in p._actions if '--config' in a.option_strings]
+              for name, p in subs.items()}
+    having = {name: acts[0] for name, acts in having.items() if acts}
+    assert {'solve', 'compare', 'stress', 'fly', 'sitl'} <= set(having)
+    for name, act in having.items():
+        assert act.help == CONFIG_HELP and act.metavar == 'FILE', name
+
+
 def test_plots_leave_the_backend_to_the_user():
     """No matplotlib.use() in apps/plots.py; importing it keeps the user's MPLBACKEND, and
     its figures are written whatever the backend (their own Agg canvas)."""

@@ -127,11 +127,14 @@ _stdout_fd: Optional[int] = None      # the real stdout while fd 1 goes to stder
 
 
 # ------------------------------------------------------------------ options
+#: the --config help of every command (core.problem.load_problem resolves the name)
+CONFIG_HELP = ("problem file, a path or a shipped config's name such as uav_climb_np3.yaml "
+               "(default: the shipped uav_climb.yaml)")
+
+
 def add_problem_options(p: argparse.ArgumentParser) -> None:
     """``--config``, ``--nodes``, ``--method`` and ``--json`` (solve, compare, stress)."""
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="problem file, a path or a shipped config's name such as "
-                        "uav_climb_np3.yaml (default: the shipped config/uav_climb.yaml)")
+    p.add_argument("--config", default=None, metavar="FILE", help=CONFIG_HELP)
     p.add_argument("--nodes", type=int, default=None, metavar="N",
                    help=f"number of collocation intervals N, 2..{MAX_NODES} (default: "
                         "ocp.nodes of the problem file, 100 for the shipped one)")

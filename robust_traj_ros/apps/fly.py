@@ -88,6 +88,7 @@ import numpy as np
 from robust_traj_ros.apps.common import (
     CASE_HELP,
     CASE_NAMES,
+    CONFIG_HELP,
     EXIT_OUTPUT,
     MAX_SEED,
     OutDir,
@@ -498,9 +499,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--aircraft", default=None, metavar="NAME",
                    help="with --vehicle jsbsim: the aircraft (default rtr_uav, the package's "
                         "own)")
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="problem file, a path or a shipped config's name such as "
-                        "uav_climb_np3.yaml (default: the shipped uav_climb.yaml)")
+    p.add_argument("--config", default=None, metavar="FILE", help=CONFIG_HELP)
     p.add_argument("--hold-time", type=float, default=HOLD_TIME_S, metavar="S",
                    help=f"fly this long after tf, holding the final altitude, course and "
                         f"speed (default {HOLD_TIME_S:g})")

@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 from robust_traj_ros.apps.common import (
+    CONFIG_HELP,
     STOP,
     check_output_file,
     check_positive,
@@ -72,7 +73,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "own)")
     p.add_argument('--speed', type=float, default=1.0, metavar='FACTOR',
                    help='vehicle seconds per wall second, in [0.01, 100] (default 1)')
-    p.add_argument('--config', default=None, help='problem file (default: uav_climb.yaml)')
+    p.add_argument('--config', default=None, metavar='FILE', help=CONFIG_HELP)
     p.add_argument('--duration', type=float, default=None, metavar='S',
                    help=f'stop after S seconds of vehicle time, in (0, {MAX_DURATION_S:g}] '
                         '(default: run until Ctrl-C)')
