@@ -31,12 +31,18 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- the figures' PNG writer (core/atomic.py) imports PIL itself -->
+  <exec_depend>python3-pil</exec_depend>
   <exec_depend>casadi-pip</exec_depend>
   <exec_depend>python3-filterpy-pip</exec_depend>
   <exec_depend>python3-pymavlink-pip</exec_depend>
+  <!-- pymavlink opens a serial link (a companion computer's TELEM port) with pyserial,
+       which it does not require itself -->
+  <exec_depend>python3-serial</exec_depend>
   <exec_depend>mcap-ros2-support</exec_depend>
   <!-- jsbsim (the JSBSim vehicle: sim_uav vehicle:=jsbsim, robust-traj jsbsim) has no rosdep
-       key in rosdistro: pip install jsbsim (setup.py's install_requires has it) -->
+       key in rosdistro: pip install jsbsim (setup.py's install_requires has it); nor have
+       dask, distributed and pyarrow (robust-traj campaign): pip install '.[campaign]' -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

@@ -83,6 +83,75 @@ def test_every_dependency_resolves_with_rosdep_on_jazzy():
         assert lint in {e.text.strip() for e in package_xml().findall('test_depend')}
 
 
+#: The rosdep key of each module the package imports that is not its own or the standard
+#: library's (a ROS package's module is its own key).
+IMPORT_KEYS = {
+    'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
+    'matplotlib': 'python3-matplotlib', 'PIL': 'python3-pil', 'casadi': 'casadi-pip',
+    'filterpy': 'python3-filterpy-pip', 'pymavlink': 'python3-pymavlink-pip',
+    'mcap': 'mcap-ros2-support', 'mcap_ros2': 'mcap-ros2-support',
+}
+#: Imported, with no rosdep key in rosdistro (README.md, Install): pip installs them.
+NO_ROSDEP_KEY = {
+    'jsbsim': 'the JSBSim vehicle (setup.py install_requires)',
+    'dask': "robust-traj campaign (the 'campaign' extra)",
+    'distributed': "robust-traj campaign (the 'campaign' extra)",
+    'pyarrow': "robust-traj campaign (the 'campaign' extra)",
+    'tqdm': "robust-traj campaign (the 'campaign' extra, with dask)",
+}
+
+
+def _imported_modules():
+    """Top-level names of every module imported by the package and the launch files
+    (module level or inside a function), with one file importing each."""
+    found = {}
+    files = sorted((REPO / PKG).rglob('*.py')) + sorted((REPO / 'launch').glob('*.py'))
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for n in names:
+                found.setdefault(n.split('.')[0], f.relative_to(REPO))
+    return found
+
+
+def test_every_runtime_import_is_an_exec_depend():
+    """Each module the package imports is declared in package.xml by its rosdep key (a ROS
+    package by its name), or is one of the few that have no key."""
+    import yaml
+    kept = yaml.safe_load((REPO / 'tests' / 'data' / 'rosdep_keys.yaml').read_text())
+    ros_packages = set(kept['jazzy_packages'])
+    deps = {e.text.strip() for e in package_xml().findall('exec_depend')} | \
+        {e.text.strip() for e in package_xml().findall('depend')}
+    missing = []
+    for mod, where in sorted(_imported_modules().items()):
+        if mod in sys.stdlib_module_names or mod in (PKG, '__future__'):
+            continue
+        if mod in NO_ROSDEP_KEY:
+            continue
+        key = mod if mod in ros_packages else IMPORT_KEYS.get(mod)
+        assert key is not None, f'{where} imports {mod}: give it its rosdep key in IMPORT_KEYS'
+        if key not in deps:
+            missing.append(f'{key} ({mod}, imported by {where})')
+    assert not missing, f'package.xml has no <exec_depend> for {missing}'
+
+
+def test_a_serial_link_needs_pyserial_which_is_declared(monkeypatch):
+    """pymavlink opens a serial device (docs/mavlink.md: a companion computer's TELEM port)
+    with pyserial, which pymavlink does not require: package.xml and setup.py declare it."""
+    pytest.importorskip('pymavlink')
+    from robust_traj_ros.mavlink.link import LinkError, MavlinkLink
+    monkeypatch.setitem(sys.modules, 'serial', None)          # pyserial not installed
+    with pytest.raises(LinkError, match='serial'):
+        MavlinkLink('/dev/ttyACM0,921600', 255, 190)
+    assert 'python3-serial' in {e.text.strip() for e in package_xml().findall('exec_depend')}
+    assert "'pyserial" in (REPO / 'setup.py').read_text().split("'mavlink':")[1].split(']')[0]
+
+
 @pytest.mark.slow
 def test_colcon_build_install_tree(tmp_path):
     if importlib.util.find_spec('colcon_core') is None:

@@ -26,6 +26,14 @@ keys:
     file: rosdep/python.yaml
     debian: [python3-matplotlib]
     ubuntu: [python3-matplotlib]
+  python3-pil:
+    file: rosdep/python.yaml
+    debian: [python3-pil]
+    ubuntu: [python3-pil]
+  python3-serial:
+    file: rosdep/python.yaml
+    debian: [python3-serial]
+    ubuntu: [python3-serial]
   casadi-pip:
     file: rosdep/python.yaml
     debian: {pip: {packages: [casadi]}}
