@@ -10,6 +10,9 @@ node process on SIGINT / SIGTERM.
   relayed, no setpoint), active (setpoints), deactivated (none), a pilot's mode change
   (the bridge deactivates itself), activate engages again; a configure without its signing
   key fails;
+* a transition callback that raises (ERROR, on_error): either managed node is unconfigured
+  with nothing left of its configure (no subscription, publisher, timer, link), the reason
+  kept, and configures and activates again;
 * a 20 000-point reference arriving while the controller ticks at 50 Hz (wall clock): the
   worst gap between ticks stays far below the conversion time of that plan;
 * SIGINT and SIGTERM to every node executable: exit within 1 s with 130 / 143, no traceback;
@@ -313,6 +316,95 @@ def test_bridge_transitions_yield_and_a_failing_configure(tmp_path):
     assert r['cleanup'] and r['cleaned'] == 'unconfigured'
     assert r['configure_no_key'].endswith('FAILURE') and r['no_key_state'] == 'unconfigured'
     assert 'missing.key' in r['no_key_reason']
+
+
+# ============================================ a transition callback that raises
+def body_transition_raises(port):
+    import socket
+
+    import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn as R
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.controller import ControllerNode
+    from robust_traj_ros.nodes.mavlink_bridge import MavlinkBridgeNode
+
+    def entities(node):
+        return (len(list(node.subscriptions)), len(list(node.publishers)),
+                len(list(node.timers)))
+
+    def port_free():
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(('127.0.0.1', port))
+            return True
+        except OSError:
+            return False
+        finally:
+            s.close()
+
+    def fail(*args, **kwargs):
+        raise OSError('link down')
+
+    rclpy.init()
+    out = {}
+    ctl = ControllerNode()
+    out['c_unconfigured'] = entities(ctl)
+    out['c_configure'] = ctl.trigger_configure() == R.SUCCESS
+    out['c_configured'] = entities(ctl)
+    ctl.create_timer = fail                        # the activation's timer cannot be made
+    out['c_activate'] = str(ctl.trigger_activate())
+    del ctl.create_timer
+    out['c_after_error'] = _state(ctl)
+    out['c_after_error_entities'] = entities(ctl)
+    out['c_reason'] = ctl.configure_error
+    out['c_reconfigure'] = ctl.trigger_configure() == R.SUCCESS
+    out['c_reconfigured'] = entities(ctl)
+    out['c_reactivate'] = ctl.trigger_activate() == R.SUCCESS and _state(ctl) == 'active'
+    ctl.destroy_node()
+
+    br = MavlinkBridgeNode(parameter_overrides=[
+        Parameter('connection', value=f'udpin:127.0.0.1:{port}')])
+    out['b_unconfigured'] = entities(br)
+    out['b_configure'] = br.trigger_configure() == R.SUCCESS
+    out['b_configured'] = entities(br)
+    out['b_port_held'] = not port_free()
+    br.session.supervisor.engage = fail            # the activation's first command fails
+    out['b_activate'] = str(br.trigger_activate())
+    out['b_after_error'] = _state(br)
+    out['b_after_error_entities'] = entities(br)
+    out['b_session'] = br.session is not None
+    out['b_port_free'] = port_free()               # the link is closed
+    out['b_reason'] = br.configure_error
+    out['b_reconfigure'] = br.trigger_configure() == R.SUCCESS
+    out['b_reconfigured'] = entities(br)
+    out['b_reactivate'] = br.trigger_activate() == R.SUCCESS and _state(br) == 'active'
+    br.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_a_transition_that_raises_leaves_the_node_unconfigured_and_torn_down():
+    """rclpy turns an exception in a transition callback into ERROR and runs on_error, whose
+    default returns the node to unconfigured as it is: the controller kept its
+    subscriptions and publishers (a configure again doubled them) and the bridge its link,
+    its timers and an active session, commanding while unconfigured."""
+    pytest.importorskip('pymavlink')
+    r = run_ros('test_lifecycle:body_transition_raises', {'port': free_port()},
+                timeout=TIMEOUT)
+    assert r['c_configure'] and r['c_activate'].endswith('ERROR'), r
+    assert r['c_after_error'] == 'unconfigured'
+    assert r['c_after_error_entities'] == r['c_unconfigured'], r
+    assert r['c_reason'] == 'controller: activate raised OSError: link down'
+    assert r['c_reconfigure'] and r['c_reconfigured'] == r['c_configured'], r
+    assert r['c_reactivate']
+    assert r['b_configure'] and r['b_port_held'] and r['b_activate'].endswith('ERROR'), r
+    assert r['b_after_error'] == 'unconfigured'
+    assert r['b_after_error_entities'] == r['b_unconfigured'], r
+    assert not r['b_session'] and r['b_port_free'], r
+    assert r['b_reason'] == 'mavlink_bridge: activate raised OSError: link down'
+    assert r['b_reconfigure'] and r['b_reconfigured'] == r['b_configured'], r
+    assert r['b_reactivate']
 
 
 # ======================================================= a large reference

@@ -16,7 +16,10 @@ launch files and the bringup, which drive it):
   sent: the first command after the next activation is rate-limited against it for the
   time between the two (a vehicle that held it sees no step beyond the rate limits), and
   the mode is published again;
-* **cleanup** drops the controller and the subscriptions, **shutdown** ends it.
+* **cleanup** drops the controller and the subscriptions, **shutdown** ends it;
+* an exception in a transition callback is logged with its traceback (and kept as
+  ``configure_error``); **on_error** then does what cleanup does, and the node is
+  unconfigured (:func:`~robust_traj_ros.nodes.runner.on_error`).
 
 With ``autostart`` the node configures and activates itself at start (no lifecycle manager);
 a configure failure then stops the node (status 1).
@@ -106,7 +109,14 @@ from trajectory_msgs.msg import JointTrajectory
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.control.tracking import PlanMismatchError, TrackingController
 from robust_traj_ros.core.problem import Problem, load_problem
-from robust_traj_ros.nodes.runner import autostart, destroy_entities, finished, run_node
+from robust_traj_ros.nodes.runner import (
+    autostart,
+    destroy_entities,
+    finished,
+    logged_transition,
+    on_error,
+    run_node,
+)
 from robust_traj_ros.ros import topics
 from robust_traj_ros.ros.conversions import (
     MAX_REFERENCE_BYTES,
@@ -274,6 +284,7 @@ class ControllerNode(LifecycleNode):
         autostart(self, p['autostart'], ControllerConfigError)
 
     # ------------------------------------------------------------ lifecycle
+    @logged_transition
     def on_configure(self, state) -> TransitionCallbackReturn:
         try:
             self._configure()
@@ -340,6 +351,7 @@ class ControllerNode(LifecycleNode):
             f'controller configured: {self._rate} Hz, mode {p["mode"]}, model {m.name!r} from '
             f'{self.problem.source}; waiting for {topics.REFERENCE_TOPIC}')
 
+    @logged_transition
     def on_activate(self, state) -> TransitionCallbackReturn:
         self._timer = self.create_timer(1.0 / self._rate, self._tick)
         self.active = True
@@ -347,6 +359,7 @@ class ControllerNode(LifecycleNode):
         self.get_logger().info('controller active: commanding')
         return super().on_activate(state)
 
+    @logged_transition
     def on_deactivate(self, state) -> TransitionCallbackReturn:
         self._stop_timer()
         self.active = False
@@ -356,14 +369,20 @@ class ControllerNode(LifecycleNode):
         self.get_logger().info('controller inactive: not commanding')
         return super().on_deactivate(state)
 
+    @logged_transition
     def on_cleanup(self, state) -> TransitionCallbackReturn:
         self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
+    @logged_transition
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         self._teardown()
         finished(self)                 # the node's process ends (nodes/runner.py)
         return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        # a transition callback raised (logged by logged_transition): undo the configure
+        return on_error(self, self._teardown)
 
     def _stop_timer(self) -> None:
         if self._timer is not None:

@@ -7,7 +7,9 @@ relays the vehicle's telemetry (state, clock, link state, diagnostics, the stati
 handshake starts afresh (a yield or a mode denial of an earlier activation cleared: this is
 what the former ``~/engage`` service did), setpoints stream; **deactivate** stops
 commanding (no setpoint, mode or arming command: the autopilot's offboard-loss failsafe
-acts); **cleanup** closes the link. When the vehicle leaves OFFBOARD / GUIDED (a pilot, a
+acts); **cleanup** closes the link; an exception in a transition callback is logged with
+its traceback and **on_error** does what cleanup does (commanding stops, the link closes,
+the node is unconfigured). When the vehicle leaves OFFBOARD / GUIDED (a pilot, a
 GCS or a failsafe took over) the node deactivates itself; ``activate`` engages again. With
 ``autostart`` it configures and activates itself at start (a failed configure: status 1).
 
@@ -220,7 +222,14 @@ from robust_traj_ros.mavlink.session import (
     SessionConfig,
     SessionOutputs,
 )
-from robust_traj_ros.nodes.runner import autostart, destroy_entities, finished, run_node
+from robust_traj_ros.nodes.runner import (
+    autostart,
+    destroy_entities,
+    finished,
+    logged_transition,
+    on_error,
+    run_node,
+)
 from robust_traj_ros.ros import topics
 from robust_traj_ros.ros.conversions import (
     MessageError,
@@ -476,6 +485,7 @@ class MavlinkBridgeNode(LifecycleNode):
         autostart(self, p['autostart'], BridgeConfigError)
 
     # ------------------------------------------------------------ lifecycle
+    @logged_transition
     def on_configure(self, state) -> TransitionCallbackReturn:
         try:
             self._configure()
@@ -553,24 +563,32 @@ class MavlinkBridgeNode(LifecycleNode):
         pub.publish(TFMessage(transforms=[tf]))
         self._entities.append(pub)
 
+    @logged_transition
     def on_activate(self, state) -> TransitionCallbackReturn:
         d = self.session.activate()
         self.get_logger().info(f'activated: {d.text}')
         return super().on_activate(state)
 
+    @logged_transition
     def on_deactivate(self, state) -> TransitionCallbackReturn:
         self.session.deactivate()
         self.get_logger().info('deactivated: not commanding')
         return super().on_deactivate(state)
 
+    @logged_transition
     def on_cleanup(self, state) -> TransitionCallbackReturn:
         self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
+    @logged_transition
     def on_shutdown(self, state) -> TransitionCallbackReturn:
         self._teardown()
         finished(self)                 # the node's process ends (nodes/runner.py)
         return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        # a transition callback raised (logged by logged_transition): undo the configure
+        return on_error(self, self._teardown)
 
     def _teardown(self) -> None:
         self._shutdown_link()

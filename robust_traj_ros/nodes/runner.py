@@ -20,10 +20,12 @@ process exits (a caller of :func:`run_node` is ending the process after a signal
 from __future__ import annotations
 
 import faulthandler
+import functools
 import os
 import signal
 import sys
 import threading
+import traceback
 from typing import Callable, Optional
 
 import rclpy
@@ -34,8 +36,8 @@ from rclpy.node import Node
 
 from robust_traj_ros.core.checks import ConfigError
 
-__all__ = ["run_node", "autostart", "destroy_entities", "finished", "SIGNAL_EXIT_STATUS",
-           "TEARDOWN_S"]
+__all__ = ["run_node", "autostart", "destroy_entities", "finished", "logged_transition",
+           "on_error", "SIGNAL_EXIT_STATUS", "TEARDOWN_S"]
 
 #: The exit status after each handled signal.
 SIGNAL_EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -73,6 +75,42 @@ def autostart(node, enabled: bool, error: type = ConfigError) -> None:
             why = getattr(node, "configure_error", None) or f"{step} failed"
             node.destroy_node()
             raise error(f"autostart: {why}")
+
+
+def logged_transition(callback):
+    """Decorate a managed node's transition callback (``on_configure``, ``on_activate``,
+    ...): an exception it raises is logged with its traceback and kept as the node's
+    ``configure_error`` (the reason :func:`autostart` gives), then raised on. rclpy turns
+    it into the ERROR return without a word and runs ``on_error`` (:func:`on_error`)."""
+    step = callback.__name__.removeprefix("on_")
+
+    @functools.wraps(callback)
+    def run(node, state):
+        try:
+            return callback(node, state)
+        except Exception as e:
+            node.configure_error = f"{node.get_name()}: {step} raised {type(e).__name__}: {e}"
+            node.get_logger().error(f"{node.configure_error}\n{traceback.format_exc()}")
+            raise
+    return run
+
+
+def on_error(node, teardown: Callable[[], None]):
+    """A managed node's ``on_error`` (ErrorProcessing, after a transition callback raised):
+    undo its configure with ``teardown`` (nothing subscribed, published, commanded or open
+    stays behind) and return SUCCESS, so the node is unconfigured and may be configured
+    again. A teardown that raises too returns ERROR: rcl then finalizes the node."""
+    from rclpy.lifecycle import TransitionCallbackReturn  # noqa: PLC0415 (managed nodes only)
+
+    try:
+        teardown()
+    except Exception as e:  # noqa: BLE001 - reported; rcl finalizes the node
+        node.get_logger().fatal(f"{node.get_name()}: error processing: the teardown raised "
+                                f"{type(e).__name__}: {e}; the node is finalized")
+        return TransitionCallbackReturn.ERROR
+    node.get_logger().error(f"{node.get_name()}: error processing: torn down, unconfigured "
+                            "(configure again to resume)")
+    return TransitionCallbackReturn.SUCCESS
 
 
 def destroy_entities(node, entities) -> None:
