@@ -137,6 +137,7 @@ def test_converges_with_noise_after_8s(truth, guess, max_err, max_rms):
     """
     data = simulate(truth)
     cfg = EstimatorConfig(cd0_initial=guess)
+    ungated = EstimatorConfig(cd0_initial=guess, innovation_gate=1e6)
     errors, sds = [], []
     for seed in range(20):
         est, res = run(data, cfg, seed=seed)
@@ -145,6 +146,9 @@ def test_converges_with_noise_after_8s(truth, guess, max_err, max_rms):
         sds.append(math.sqrt(est.variance) / truth)
         assert est.stats["accepted"] == len(res)
         assert est.stats["updates"] == 7  # 1 s blocks, first one is the reference
+        # the innovation gate refuses none of them: the estimate is the ungated filter's
+        assert est.stats["gate_rejected"] == 0 and est.last_innovation < cfg.innovation_gate
+        assert [r.cd0 for r in res] == [r.cd0 for r in run(data, ungated, seed=seed)[1]]
     errors = np.array(errors)
     rms = float(np.sqrt(np.mean(errors ** 2)))
     assert np.max(np.abs(errors)) < max_err, errors
@@ -191,15 +195,18 @@ def test_variance_non_increasing_with_constant_inputs():
 def test_noise_stds_that_square_to_zero_do_not_raise(sigmas):
     """Accepted noise stds whose squares underflow give a measurement variance R = 0: the
     first update took P to 0 and the next one inverted H P H + R = 0 (numpy LinAlgError out
-    of update(), which never raises; in the node, out of its state callback)."""
+    of update(), which never raises; in the node, out of its state callback). The innovation
+    gate divides by H P H + R too; with P = 0 it refuses the data (an infinite ratio) until
+    its run of refusals widens P, and the next block is fused."""
     cfg = EstimatorConfig(process_noise_std=0.0, **sigmas)
     est = DragEstimator(cfg)
     V, CL, dT = 17.0, 0.3, 0.7
-    for i in range(400):
+    for i in range(800):
         r = est.update(i / FS, 100.0 + 0.3 * i, V, CL, dT)
         assert cfg.cd0_min <= r.cd0 <= cfg.cd0_max and math.isfinite(r.variance)
         assert r.variance >= 0.0
-    assert est.stats["updates"] >= 5
+    assert est.stats["updates"] >= 2 and est.stats["gate_widened"] >= 1
+    assert est.stats["updates"] + est.stats["gate_rejected"] >= 5
 
 
 def test_energy_rate_jacobians_match_finite_differences_and_the_model():
@@ -309,8 +316,9 @@ def test_unknown_thrust_and_gaps_not_learned():
 
 @pytest.mark.parametrize("wrong_dT, bound", [(0.0, "cd0_min"), (1.0, "cd0_max")])
 def test_clamped_when_thrust_model_badly_wrong(wrong_dT, bound):
-    """Sim flew with delta_T 0.6..0.8 but the estimator is told 0 (or 1)."""
-    cfg = EstimatorConfig()
+    """Sim flew with delta_T 0.6..0.8 but the estimator is told 0 (or 1); the innovation
+    gate off (it refuses most of these measurements: test_innovation_gate_*)."""
+    cfg = EstimatorConfig(innovation_gate=1e6)
     est, res = run(simulate(0.0105), cfg, seed=1, thrust_override=wrong_dT)
     lo, hi = cfg.cd0_min, cfg.cd0_max
     assert all(lo <= r.cd0 <= hi for r in res)
@@ -319,6 +327,73 @@ def test_clamped_when_thrust_model_badly_wrong(wrong_dT, bound):
     assert est.stats["clamped"] >= 1
     assert est.cd0 == getattr(cfg, bound)
     assert "clamped" in [r for r in res if r.clamped][-1].reason
+
+
+def _shipped_config(**over):
+    from robust_traj_ros.core.estimation.drag_estimator import estimator_config
+    from robust_traj_ros.core.problem import load_problem
+    return estimator_config(load_problem().model, **over)
+
+
+def test_innovation_gate_keeps_a_motionless_vehicle_off_the_clamp():
+    """A vehicle that does not move (constant h and V: a frozen state feed) fed flight
+    controls: no CD0 explains an energy that stays put under 0.8 of thrust. Without the
+    gate the filter's first update (after 1 s) put the estimate on cd0_max; with
+    it each one is refused (90 sigma, then 32 once the variance is widened), the estimate
+    stays the prior and the results say why."""
+    cfg = _shipped_config()
+    est = DragEstimator(cfg)
+    res = [est.update(i / FS, 60.0, 17.0, 0.5, 0.8) for i in range(500)]      # 10 s
+    assert not any(r.clamped or r.learned for r in res)
+    assert all(r.cd0 == cfg.cd0_initial for r in res)
+    gated = [r for r in res if "innovation" in r.reason]
+    assert len(gated) == 19 and est.stats["gate_rejected"] == 19
+    assert est.stats["updates"] == 0 and est.stats["clamped"] == 0
+    assert all(r.reason.startswith("rejected: innovation") for r in gated)
+    assert est.last_innovation > 30 and est.gate_rejections == 19
+    # the 5th refusal in a row widens the variance to the clamp range's, once
+    limit = cfg.gate_rejection_limit
+    assert est.stats["gate_widened"] == 1
+    assert all("widened" not in r.reason for r in gated[:limit - 1])
+    assert all("widened" in r.reason for r in gated[limit - 1:])
+    cap = ((cfg.cd0_max - cfg.cd0_min) / 2) ** 2
+    assert gated[limit - 2].variance < cap and gated[limit - 1].variance == pytest.approx(cap)
+    assert est.variance == pytest.approx(cap)
+
+
+def _steady_climb(est, cd0_of_t, n, V=17.0, CL=0.3, dT=0.7):
+    """Noise-free samples of a climb at constant V whose energy rate is that of
+    ``cd0_of_t(t)``."""
+    h, out = 100.0, []
+    for i in range(n):
+        t = i / FS
+        if i:
+            cd0 = cd0_of_t(t)
+            h += V * (dT * TMAX - 0.5 * RHO * V ** 2 * S * (cd0 + K * CL ** 2)) / M / FS / G
+        out.append(est.update(t, h, V, CL, dT))
+    return out
+
+
+@pytest.mark.parametrize("limit, learned", [(5, True), (10**6, False)])
+def test_innovation_gate_widens_and_relearns_a_cd0_that_changed(limit, learned):
+    """CD0 learned (0.0105, the variance small after 20 s) and then changed to 0.0195: the
+    first measurements after the change are refused (5.5 sigma); the 5th refusal in a row
+    widens the variance and the next block learns the new CD0. With no limit the filter
+    stays on the old value, refusing everything."""
+    cfg = _shipped_config(cd0_initial=0.0105, gate_rejection_limit=limit)
+    est = DragEstimator(cfg)
+    res = _steady_climb(est, lambda t: 0.0105 if t < 20.0 else 0.0195, 2000)   # 40 s
+    before = [r for r in res if r.t < 20.0]
+    assert before[-1].cd0 == pytest.approx(0.0105, rel=1e-6)
+    assert not any("innovation" in r.reason for r in before)
+    if learned:
+        assert est.stats["gate_rejected"] == 5 and est.stats["gate_widened"] == 1
+        assert est.cd0 == pytest.approx(0.0195, rel=2e-3) and est.gate_rejections == 0
+        first = next(r for r in res if r.learned and r.t > 20.0 and r.cd0 > 0.015)
+        assert first.t < 24.0
+    else:
+        assert est.stats["gate_rejected"] == 39 and est.stats["gate_widened"] == 0
+        assert est.cd0 < 0.011 and est.gate_rejections == 39
 
 
 def test_reset():
@@ -360,7 +435,9 @@ def test_time_alone_widens_the_variance_at_most_to_the_clamp_range():
     ("k", -0.01), ("cd0_sigma0", 0.0), ("process_noise_std", -1e-5), ("v_floor", 0.0),
     ("max_dt", -0.1), ("sigma_h", -0.05), ("sigma_V", math.nan), ("rate_model_sigma", -1.0),
     ("window", 0.0), ("cd0_min", -0.01), ("cd0_initial", 0.2), ("cd0_initial", math.nan),
-    ("m", "6"), ("window", True),
+    ("m", "6"), ("window", True), ("innovation_gate", 0.0), ("innovation_gate", math.inf),
+    ("gate_rejection_limit", 0), ("gate_rejection_limit", 2.5),
+    ("gate_rejection_limit", 10**7),
 ])
 def test_config_validation_names_field(field, value):
     with pytest.raises(ValueError, match=field):

@@ -764,6 +764,54 @@ def body_estimator_rejects_bad_inputs():
             'diag_message': None if st is None else st.message}
 
 
+def body_estimator_motionless_vehicle():
+    """A motionless vehicle (constant h and V) fed flight controls for 10 s, through the
+    node's input callbacks; then one diagnostics message."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from robust_traj_ros.nodes.drag_estimator import DragEstimatorNode
+    from robust_traj_ros.ros import conversions
+
+    rclpy.init()
+    est = DragEstimatorNode()
+    published = []
+    est._pub.publish = lambda m: published.append(m.position[0])
+    diags = []
+    est._diag_pub.publish = lambda m: diags.extend(m.status)
+    x = [0.0, 0.0, 60.0, 0.0, 0.0, 17.0]
+    u = [0.5, 0.0, 0.8]
+    for k in range(501):
+        t = 1.0 + 0.02 * k
+        est._on_controls(conversions.controls_to_joint_state(t, u, ['C_L', 'mu', 'delta_T']))
+        est._on_state(conversions.state_to_odometry(t, x))
+    est._publish_diagnostics()
+    st = diags[-1]
+    out = {'published': published, 'cd0_initial': est.config.cd0_initial,
+           'cd0_max': est.config.cd0_max, 'counters': dict(est.counters),
+           'stats': dict(est.estimator.stats), 'warn': st.level == DiagnosticStatus.WARN,
+           'message': st.message, 'values': {kv.key: kv.value for kv in st.values}}
+    est.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_estimator_node_gate_keeps_a_motionless_vehicle_off_the_clamp():
+    """The node's filter refuses the energy data of a vehicle that does not move (without
+    the innovation gate it published cd0_max from its first update on); the refusals are counted,
+    logged and reported in the diagnostics (WARN, with the run of refusals)."""
+    r = run_ros('test_nodes_loop:body_estimator_motionless_vehicle', timeout=TIMEOUT)
+    assert len(r['published']) == 500
+    assert set(r['published']) == {r['cd0_initial']} and r['cd0_initial'] < r['cd0_max']
+    assert r['stats']['gate_rejected'] == 19 and r['stats']['updates'] == 0
+    assert r['counters']['rejected_by_filter'] == 19
+    assert r['warn'] and r['message'].startswith('innovation gate: the last 19 measurement')
+    assert 'variance widened' in r['message']
+    assert r['values']['gate_rejections'] == '19'
+    assert float(r['values']['innovation_sigma']) > 30
+    assert r['values']['filter_gate_widened'] == '1'
+
+
 def body_sim_invalid_params():
     import rclpy
     from rclpy.parameter import Parameter

@@ -35,6 +35,12 @@
     process_noise_std: 1.0e-05
     # white model error of dE/dt [m^2/s^3] (double; read-only; [0, 1e+06])
     rate_model_sigma: 0.05
+    # a block measurement whose innovation exceeds this many standard deviations is not fused
+    #   (double; read-only; (0, 1e+06])
+    innovation_gate: 5.0
+    # this many consecutive measurements refused by the innovation gate widen the variance to
+    #   the clamp range (integer; read-only; [1, 1000000])
+    gate_rejection_limit: 5
     # QoS profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
     #   effort, depth 5: a radio link); the same value for every node of a loop (string;
     #   read-only; reliable | sensor_data)

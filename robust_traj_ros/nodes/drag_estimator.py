@@ -27,9 +27,22 @@ those stamped more than ``future_tolerance`` (0.25 s) ahead of the node's clock,
 therefore never become the stamp later messages must follow (while the clock reads 0,
 before a simulated clock has started, the check waits for it: what is then found queued
 ahead of the clock is dropped and counted as ``dropped_future``); warnings are throttled.
-``diagnostics`` (1 Hz of the node's clock) reports the estimate, its standard deviation
-and every counter: WARN before the first EKF update and while the estimate lies outside
-the design interval P of the plan, OK otherwise.
+``diagnostics`` (1 Hz of the node's clock) reports the estimate, its standard deviation,
+the latest normalized innovation (``innovation_sigma``), the current run of gate refusals
+(``gate_rejections``) and every counter: WARN while the innovation gate refuses the
+measurements, before the first EKF update and while the estimate lies outside the design
+interval P of the plan, OK otherwise.
+
+Innovation gate. A block measurement whose innovation is more than ``innovation_gate``
+standard deviations of its predicted spread (5 by default: the shipped flights, with
+noise, at both ends of P and on the JSBSim aircraft, stay below 4.3) is not fused: the
+estimate is kept, the sample is logged and counted as ``rejected_by_filter``, and the
+filter's ``gate_rejected`` counts it. Energy data that no CD0 explains (a vehicle that does
+not move fed flight controls, a frozen state feed, a thrust model far off) therefore leave
+the estimate where it was instead of driving it to the clamp. After
+``gate_rejection_limit`` refusals in a row the variance is widened to the clamp range, so
+that a CD0 that really changed is learned again while data that fit no CD0 stay refused
+(:mod:`~robust_traj_ros.core.estimation.drag_estimator`, Innovation gate).
 
 Parameters (the table :func:`parameters`: the filter settings of
 :class:`~robust_traj_ros.core.estimation.drag_estimator.EstimatorConfig`, all read-only,
@@ -61,6 +74,11 @@ data bounded (the controller clamps what it uses to P anyway):
   of CD0 [1/sqrt(s)]
 * ``rate_model_sigma`` (double, read-only; default 0.05; [0, 1e+06]): white model error
   of dE/dt [m^2/s^3]
+* ``innovation_gate`` (double, read-only; default 5; (0, 1e+06]): a block measurement
+  whose innovation exceeds this many standard deviations is not fused
+* ``gate_rejection_limit`` (integer, read-only; default 5; [1, 1000000]): this many
+  consecutive measurements refused by the innovation gate widen the variance to the
+  clamp range
 * ``state_qos`` (string, read-only; default 'reliable'; reliable | sensor_data): QoS
   profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
   effort, depth 5: a radio link); the same value for every node of a loop
@@ -83,6 +101,7 @@ from std_srvs.srv import Trigger
 from robust_traj_ros.core.checks import ConfigError
 from robust_traj_ros.core.estimation.drag_estimator import (
     ESTIMATED,
+    GATE_REJECTION_LIMIT_MAX,
     DragEstimator,
     EstimatorConfig,
     estimator_config,
@@ -144,10 +163,14 @@ _FILTER_PARAMETERS = {
     "sigma_V": ("airspeed measurement noise std [m/s]", None),
     "process_noise_std": ("random-walk std of CD0 [1/sqrt(s)]", None),
     "rate_model_sigma": ("white model error of dE/dt [m^2/s^3]", None),
+    "innovation_gate": ("a block measurement whose innovation exceeds this many standard "
+                        "deviations is not fused", None),
 }
 
 
-_POSITIVE = frozenset({"cd0_sigma0", "v_floor", "max_dt", "window"})
+_POSITIVE = frozenset({"cd0_sigma0", "v_floor", "max_dt", "window", "innovation_gate"})
+#: the one integer setting of the filter
+_GATE_LIMIT = "gate_rejection_limit"
 
 
 def parameters(problem: Problem) -> tuple[Param, ...]:
@@ -158,6 +181,9 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
         Param(name, float(getattr(base, name)), text, range=(0.0, 1e6), read_only=True,
               open_low=name in _POSITIVE, doc_default=what)
         for name, (text, what) in _FILTER_PARAMETERS.items()) + (
+        Param(_GATE_LIMIT, int(getattr(base, _GATE_LIMIT)), "this many consecutive "
+              "measurements refused by the innovation gate widen the variance to the clamp "
+              "range", range=(1, GATE_REJECTION_LIMIT_MAX), read_only=True),
         state_qos_param("subscribed"),)
 
 
@@ -172,7 +198,7 @@ class DragEstimatorNode(Node):
             self.problem = problem if problem is not None else load_problem(cfg or None)
             p, _ = declare_parameters(self, parameters(self.problem))
             self.config = default_estimator_config(
-                self.problem, **{n: p[n] for n in _FILTER_PARAMETERS})
+                self.problem, **{n: p[n] for n in (*_FILTER_PARAMETERS, _GATE_LIMIT)})
         except ValueError as e:        # ConfigError, or the filter's own checks
             self.destroy_node()
             raise EstimatorConfigError(f"drag_estimator: invalid configuration: {e}") from e
@@ -347,7 +373,14 @@ class DragEstimatorNode(Node):
         est = self.estimator
         stats = dict(est.stats)
         lo, hi = self.p_interval
-        if stats.get("updates", 0) == 0:
+        if est.gate_rejections:
+            level, text = DiagnosticStatus.WARN, (
+                f"innovation gate: the last {est.gate_rejections} measurement(s) refused "
+                f"({est.last_innovation:.3g} sigma > {self.config.innovation_gate:g}): the "
+                "energy data fit no CD0 near the estimate; estimate kept"
+                + (", variance widened" if est.gate_rejections >= self.config.gate_rejection_limit
+                   else ""))
+        elif stats.get("updates", 0) == 0:
             level, text = DiagnosticStatus.WARN, "no EKF update yet (no informative data)"
         elif not (lo <= est.cd0 <= hi):
             level, text = DiagnosticStatus.WARN, (f"estimate {est.cd0:.5g} outside the design "
@@ -359,7 +392,10 @@ class DragEstimatorNode(Node):
                               message=text,
                               hardware_id="robust_traj_ros")
         values = {"cd0": f"{est.cd0:.9g}", "sigma": f"{math.sqrt(est.variance):.3g}",
-                  "last_reason": self.last_result.reason if self.last_result else "none"}
+                  "last_reason": self.last_result.reason if self.last_result else "none",
+                  "gate_rejections": str(est.gate_rejections),
+                  "innovation_sigma": ("none" if est.last_innovation is None
+                                       else f"{est.last_innovation:.3g}")}
         values.update({f"filter_{k}": v for k, v in stats.items()})
         values.update(dict(self.counters))
         st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]

@@ -72,7 +72,49 @@ Gating
   non-informative sample breaks the chain of contiguous blocks (the partial
   block and the reference block are dropped); after a long gap the new sample
   seeds a fresh chain.
+* A block measurement is fused only if it passes the innovation gate (below).
 * After each update the estimate is clamped to ``[cd0_min, cd0_max]``.
+
+Innovation gate
+---------------
+Before a block measurement is fused, its innovation ``y = z - h(CD0)`` is compared with
+its predicted spread ``S = H P H + R`` (the innovation consistency test of PX4's EKF2 and
+ArduPilot's navigation EKFs; ArduPilot's soaring filter, the model of this one, fuses every
+measurement): a measurement whose normalized innovation squared
+``y^2 / S`` exceeds ``innovation_gate^2`` is not fused. The estimate and its variance stay
+as they are, the result says ``rejected: innovation ... sigma > innovation_gate``, and
+``stats`` counts it (``gate_rejected``); :attr:`DragEstimator.last_innovation` is the latest
+normalized innovation and :attr:`DragEstimator.gate_rejections` the current run of
+refusals. Without the gate, energy data that no CD0 explains -- a vehicle that does not
+move (a frozen state feed, a vehicle on the ground) fed flight controls, a thrust model
+far off -- drag the estimate to the clamp ``cd0_max`` or ``cd0_min`` (a motionless
+vehicle: at the first update).
+
+Default 5 standard deviations (the usual gate of those filters). Measured without a gate
+(the largest normalized innovation): the shipped flights (``fly_loop``, case 3 flight
+plan, 5 s of hold, noise 0.05 m / 0.05 m/s, CD0 = 0.0105, 0.015, 0.0195, 200 seeds each,
+28 measurements per flight) 3.7 sigma; noise-free 1.0 sigma; the same on the JSBSim
+aircraft (30 seeds each) 4.3 sigma; the climbs of tests/test_estimator.py (300 seeds,
+1 / 0.5 / 0.25 s blocks, the prior 30-50 % off) 3.4 / 4.1 / 4.3 sigma. The Monte Carlo
+campaign (unmodelled mass and thrust errors) flies the same with and without the gate.
+A motionless vehicle gives 90 sigma.
+
+After ``gate_rejection_limit`` (default 5, 2.5 s of 0.5 s blocks) consecutive refusals the
+variance is widened to the largest one time alone gives (the clamp range's half width
+squared, or the prior's variance if larger; EKF2 likewise resets a state whose innovation
+test keeps failing), and stays
+there while the refusals go on (``gate_widened`` counts the runs). A run of refusals means
+either the data fit no CD0 at all (the cases above) or the estimate is wrong and
+overconfident (CD0 itself changed: icing, damage, a payload released). Keeping the estimate
+and its variance would lock the second case out for good; widening lets it back in,
+without letting the first one move the estimate: with the variance at the clamp range's
+half width squared, a CD0 anywhere in the clamp range explains a measurement within about
+2 sigma and is fused on the next block, while data that would need a CD0 more than
+``innovation_gate`` of those wide standard deviations away are still refused (a motionless
+vehicle: 32 sigma), the estimate kept. The widened variance is
+what the estimate is then worth, and what is published (a controller that weights the
+estimate by its confidence falls back towards p0). A gate below about 2 sigma would refuse
+the widened filter's good data too.
 
 Caveat: drag is a small part of the force balance of this aircraft (with
 ``delta_T >= 0.6``, ``T`` is ~40-70 N against ~1-3 N of drag), so any bias of
@@ -102,6 +144,12 @@ ESTIMATED = "CD0"
 #: the smallest measurement variance R of an update (the smallest normal double): the
 #: innovation variance H P H + R stays invertible when P has reached 0
 _MIN_VARIANCE = float(np.finfo(float).tiny)
+#: the innovation gate's default [standard deviations] (module docstring, Innovation gate)
+INNOVATION_GATE = 5.0
+#: consecutive gate rejections after which the variance is widened to the clamp range
+GATE_REJECTION_LIMIT = 5
+#: the largest ``gate_rejection_limit`` accepted
+GATE_REJECTION_LIMIT_MAX = 1_000_000
 
 
 def estimated_index(parameter_names) -> int:
@@ -124,8 +172,11 @@ class EstimatorConfig:
     ``max_dt`` (s, longer gaps restart the energy differencing), ``sigma_h``
     (m) and ``sigma_V`` (m/s) measurement noise stds of the state samples,
     ``rate_model_sigma`` (m^2/s^3, white model error of ``dE/dt``),
-    ``window`` (s, averaging block length) and ``future_tolerance`` (s: a sample stamped
-    further ahead of the caller's clock ``now`` is refused, see :meth:`DragEstimator.update`).
+    ``window`` (s, averaging block length), ``future_tolerance`` (s: a sample stamped
+    further ahead of the caller's clock ``now`` is refused, see :meth:`DragEstimator.update`),
+    ``innovation_gate`` (standard deviations: a block measurement whose innovation is
+    larger is not fused) and ``gate_rejection_limit`` (that many consecutive gate rejections
+    widen the variance to the clamp range; see the module docstring, Innovation gate).
     """
 
     m: float = 6.0
@@ -146,6 +197,8 @@ class EstimatorConfig:
     rate_model_sigma: float = 0.05
     window: float = 1.0
     future_tolerance: float = FUTURE_TOLERANCE_S
+    innovation_gate: float = INNOVATION_GATE
+    gate_rejection_limit: int = GATE_REJECTION_LIMIT
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -157,7 +210,7 @@ class EstimatorConfig:
                 raise ValueError(f"{f.name} must be finite, got {value!r}")
 
         positive = ("m", "g", "rho", "S", "Tmax", "cd0_sigma0", "v_floor", "max_dt", "window",
-                    "future_tolerance")
+                    "future_tolerance", "innovation_gate")
         for name in positive:
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"{name} must be > 0 (allowed range (0, inf)), got "
@@ -168,6 +221,10 @@ class EstimatorConfig:
             if getattr(self, name) < 0.0:
                 raise ValueError(f"{name} must be >= 0 (allowed range [0, inf)), got "
                                  f"{getattr(self, name)!r}")
+        limit = self.gate_rejection_limit
+        if not (isinstance(limit, (int, np.integer)) and 1 <= limit <= GATE_REJECTION_LIMIT_MAX):
+            raise ValueError(f"gate_rejection_limit must be an integer in [1, "
+                             f"{GATE_REJECTION_LIMIT_MAX}], got {limit!r}")
         if not self.cd0_min < self.cd0_max:
             raise ValueError(
                 f"cd0_min must be < cd0_max (allowed cd0_min in [0, cd0_max)), "
@@ -190,9 +247,10 @@ class EstimateResult:
     """Outcome of one :meth:`DragEstimator.update` call.
 
     ``learned`` is True only when an EKF measurement update happened in this
-    call; ``reason`` explains what happened ("updated", "rejected: ...",
-    "skipped: ...", "accumulating"); ``clamped`` is True when the updated
-    estimate had to be clamped to ``[cd0_min, cd0_max]``.
+    call; ``reason`` explains what happened ("updated", "rejected: ..." -- a bad sample, or
+    a block measurement refused by the innovation gate --, "skipped: ...", "accumulating");
+    ``clamped`` is True when the updated estimate had to be clamped to
+    ``[cd0_min, cd0_max]``.
     """
 
     t: float
@@ -258,8 +316,9 @@ class DragEstimator:
     ``rejected_nan`` (non-finite or implausible input), ``rejected_out_of_order``,
     ``rejected_future`` (stamped ahead of ``now``), ``skipped_uninformative``
     (low ``V``, unknown thrust, or a gap > ``max_dt`` -- that sample seeds a
-    new chain), plus ``time_base_resets``, ``updates`` (EKF measurement updates) and
-    ``clamped``.
+    new chain), plus ``time_base_resets``, ``updates`` (EKF measurement updates),
+    ``clamped``, ``gate_rejected`` (block measurements refused by the innovation gate) and
+    ``gate_widened`` (runs of ``gate_rejection_limit`` refusals that widened the variance).
     """
 
     def __init__(self, config: Optional[EstimatorConfig] = None) -> None:
@@ -312,6 +371,18 @@ class DragEstimator:
         """Current (conservative) variance of the ``CD0`` estimate."""
         return float(self._ekf.P[0, 0])
 
+    @property
+    def gate_rejections(self) -> int:
+        """How many block measurements in a row the innovation gate has refused (0 after
+        a fused one)."""
+        return self._gate_run
+
+    @property
+    def last_innovation(self) -> Optional[float]:
+        """The normalized innovation |y| / sqrt(H P H + R) of the latest block measurement
+        [standard deviations] (None before the first): what the gate compares."""
+        return self._last_innovation
+
     def reset(self, cd0: Optional[float] = None, sigma: Optional[float] = None) -> None:
         """Re-initialize the estimate (default: config prior), the time base
         and the energy chain.  ``stats`` are reset too."""
@@ -343,7 +414,11 @@ class DragEstimator:
             "skipped_uninformative": 0,
             "updates": 0,
             "clamped": 0,
+            "gate_rejected": 0,
+            "gate_widened": 0,
         }
+        self._gate_run = 0
+        self._last_innovation: Optional[float] = None
 
     def update(self, t: float, h: float, V: float, C_L: float, delta_T: float,
                gamma: Optional[float] = None, now: Optional[float] = None) -> EstimateResult:
@@ -498,6 +573,16 @@ class DragEstimator:
         def h_jac(x):
             return np.array([[float(meas(x[0, 0], d_c0, d_cs)[1])]])
 
+        # innovation test before fusing (EKF2's style): y = z - h(x), S = H P H + R
+        h0, H = (float(v) for v in meas(self.cd0, d_c0, d_cs))
+        y = z - h0
+        nis = y * y / (H * H * self.variance + R)
+        self._last_innovation = math.sqrt(nis)
+        gate = c.innovation_gate
+        if not nis <= gate * gate:                   # (a NaN ratio is not fused either)
+            return self._gate_rejection(t, self._last_innovation)
+        self._gate_run = 0
+
         self._ekf.update(np.array([[z]]), h_jac, hx, R=np.array([[R]]))
         self.stats["updates"] += 1
 
@@ -509,6 +594,25 @@ class DragEstimator:
             self.stats["clamped"] += 1
         reason = "updated" + (f" (clamped from {x:.5g})" if clamped else "")
         return self._result(t, True, reason, clamped)
+
+
+    def _gate_rejection(self, t: float, sigmas: float) -> EstimateResult:
+        """A block measurement refused by the innovation gate: the estimate is kept; the
+        ``gate_rejection_limit``-th consecutive one (and every one after it) widens the
+        variance to the clamp range (module docstring, Innovation gate)."""
+        c = self.config
+        self._gate_run += 1
+        self.stats["gate_rejected"] += 1
+        reason = (f"rejected: innovation {sigmas:.3g} sigma > innovation_gate = "
+                  f"{c.innovation_gate:g} sigma, not fused ({self._gate_run} in a row)")
+        if self._gate_run >= c.gate_rejection_limit:
+            if self._gate_run == c.gate_rejection_limit:
+                self.stats["gate_widened"] += 1
+            self._ekf.P = np.array([[max(self.variance, self._variance_cap)]])
+            reason += ": estimate kept, variance widened to the clamp range"
+        else:
+            reason += ": estimate kept"
+        return self._result(t, False, reason, False)
 
 
 def estimator_config(model: Model, **overrides) -> EstimatorConfig:
