@@ -349,6 +349,37 @@ def test_hold_after_tf_and_before_start(model, plan3):
     assert np.allclose(after[-1].u, trim, atol=1e-6)
 
 
+def test_hold_reports_the_estimate_reasons_as_the_flight_does(model, plan3):
+    """The hold's trim uses the estimate, so its mode says what became of it as the
+    predicted law's does before tf: an estimate above P clamped, then a stale one kept
+    (the hold dropped both, so the flight mode history showed neither after tf)."""
+    c = make(model, plan3, MODE_PREDICTED)
+    x = plan3.x[-1]
+    t = T0 + plan3.tf - 0.5
+    flight = c.step(t, x, t, [0.025], t)
+    assert flight.mode == MODE_PREDICTED
+    clamped = 'parameter outside P (CD0 in [0.0105, 0.0195]): clamped to P'
+    assert flight.reasons[-1] == clamped
+    t = T0 + plan3.tf + 0.5
+    hold = c.step(t, x, t, [0.025], t)
+    assert hold.mode == MODE_HOLD and np.array_equal(hold.p_used, [0.0195])
+    assert hold.reasons == (c._hold_text, clamped)
+    assert hold.mode_string == f'hold: {c._hold_text}; {clamped}'
+    # the estimate back inside P: the reason goes, the mode string changes
+    back = c.step(t + DT, x, t + DT, [0.019], t + DT)
+    assert back.reasons == (c._hold_text,) and back.mode_changed
+    # no new estimate for longer than the timeout: the last valid one kept, and said so
+    t_late = t + DT + c.estimate_timeout + 0.5
+    stale = c.step(t_late, x, t_late)
+    kept = f'estimate stale (older than {c.estimate_timeout:g} s): keeping the last valid one'
+    assert stale.reasons == (c._hold_text, kept) and np.array_equal(stale.p_used, [0.019])
+    # (the same text as the flight's own, before tf)
+    c2 = make(model, plan3, MODE_PREDICTED)
+    c2.step(T0 + 1.0, x, T0 + 1.0, [0.019], T0 + 1.0)
+    t_late = T0 + 1.0 + c2.estimate_timeout + 0.5
+    assert c2.step(t_late, x, t_late).reasons == (kept,)
+
+
 def test_plan_without_gains_runs_open_loop(model):
     plan1 = get_plan(1)
     c = make(model, plan1, MODE_FEEDBACK)

@@ -29,7 +29,8 @@ the situation does):
   (:class:`~robust_traj_ros.core.control.hold.HoldLaw`): the states with a final
   target (for the UAV altitude, course, flight-path angle and speed) held at their
   final values by LQR feedback on the measured state about the trim of the final
-  state, the trim corrected for the parameter estimate; without a valid state, or
+  state, the trim corrected for the parameter estimate (with the estimate's reasons,
+  clamped to P, stale, ..., as under ``predicted``); without a valid state, or
   when the feedback's command is not finite, the trim alone. Before the plan's start:
   ``hold`` on the initial nominal control (both saturated and rate-limited like every
   command);
@@ -436,7 +437,8 @@ class TrackingController:
             if problem:
                 reasons.append(f'{problem}: holding the trim without feedback')
                 x = None
-            p_used = self._parameter(t, estimate, estimate_stamp, [], estimate_variance)
+            # the trim uses the parameter: its reasons (clamped, stale, ...) as in (13)
+            p_used = self._parameter(t, estimate, estimate_stamp, reasons, estimate_variance)
             cmd = self._hold.command(x, p_used)
             if x is not None and not np.isfinite(cmd).all():
                 reasons.append('hold produced a non-finite command: holding the trim without '
