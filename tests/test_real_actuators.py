@@ -247,6 +247,18 @@ def test_the_final_state_is_the_last_sample_of_the_plan(problem, flown):
     assert met['x_dev_max_m'] >= met['x_dev_final_m']
 
 
+def test_the_loop_default_is_the_problem_files(problem):
+    """One default: ``LoopSettings()`` flies what a problem file's ``flight`` section flies
+    when it sets nothing, and the campaign's loop the same (LoopSettings() shrank the
+    estimate by its confidence while flight.estimate_weighting defaults to none)."""
+    from robust_traj_ros.campaign.spec import LoopSpec
+    from robust_traj_ros.core.problem import FlightSettings
+    assert LoopSettings() == LoopSettings.from_flight(FlightSettings())
+    assert LoopSettings().estimate_weighting == FlightSettings().estimate_weighting == 'none'
+    assert LoopSettings() == LoopSettings.from_flight(problem.flight)    # the shipped file
+    assert LoopSpec().loop_settings() == LoopSettings(physics_dt=LoopSpec().physics_dt)
+
+
 def test_every_control_period_is_whole_physics_steps(problem, flown):
     """The flown loop's RK4 step divides the control period: 2 ms at 50 Hz, 1/600 s at
     200 Hz, 1 ms at 1 kHz; an explicit step that does not divide it is refused. (With a

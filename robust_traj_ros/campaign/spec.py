@@ -49,7 +49,7 @@ from robust_traj_ros.core.checks import (
 from robust_traj_ros.core.evaluation.flight import LoopSettings
 from robust_traj_ros.core.model.uav import CONSTANT_NAMES
 from robust_traj_ros.core.ocp.options import is_start_key, per_case
-from robust_traj_ros.core.problem import Problem, find_config, problem_from_dict
+from robust_traj_ros.core.problem import FlightSettings, Problem, find_config, problem_from_dict
 from robust_traj_ros.core.sim.simulate import Actuators
 from robust_traj_ros.core.sim.vehicles import vehicle_factory, vehicle_options
 from robust_traj_ros.version import __version__
@@ -359,12 +359,13 @@ class LoopSpec:
     """
 
     simulator: str = "flown"
-    rate_hz: Optional[float] = 50.0          # None (ideal only): continuous-time law
+    #: None (ideal only): continuous-time law; the parsed spec's default is the problem's
+    rate_hz: Optional[float] = FlightSettings.rate_hz
     saturation: bool = True
     rate_limits: bool = True
     estimator: bool = True
-    hold_compensation: bool = True
-    estimate_weighting: str = "none"
+    hold_compensation: bool = FlightSettings.hold_compensation
+    estimate_weighting: str = FlightSettings.estimate_weighting
     noise_std: dict = field(default_factory=lambda: {"h": 0.05, "V": 0.05})
     physics_dt: float = 0.002
     sim_dt: float = 0.001

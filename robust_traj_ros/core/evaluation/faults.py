@@ -267,7 +267,7 @@ class _Injector(LoopHooks):
 
 
 def fly_faulted(plan: Plan, model: Model, p_true, faults: Sequence[Fault] = (),
-                settings: LoopSettings = LoopSettings(estimate_weighting='none'),
+                settings: LoopSettings = LoopSettings(),
                 seed: int = 0, state_timeout: float = 0.25, estimate_timeout: float = 2.0,
                 extra_time: float = 0.5) -> FaultResult:
     """Fly ``plan`` (t0 = 0) at ``p_true`` with ``faults`` injected; check every tick.

@@ -41,6 +41,7 @@ from robust_traj_ros.core.model.model import Model
 from robust_traj_ros.core.ocp.plan import Plan
 from robust_traj_ros.core.ocp.replan import METHODS as REPLAN_METHODS, replan_remaining
 from robust_traj_ros.core.ocp.solve import SolveError
+from robust_traj_ros.core.problem import FlightSettings
 from robust_traj_ros.core.sim.vehicle import VehicleSim, physics_steps, whole_steps
 from robust_traj_ros.core.sim.vehicles import (  # noqa: F401 (the registry's names, here too)
     VehicleFactory,
@@ -55,13 +56,19 @@ from robust_traj_ros.core.sim.vehicles import (  # noqa: F401 (the registry's na
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """How the loop is flown (defaults: the flown system of docs/method.md, real actuators)."""
+    """How the loop is flown (defaults: the flown system of docs/method.md, real actuators).
 
-    rate_hz: float = 50.0
+    ``rate_hz``, ``hold_compensation`` and ``estimate_weighting`` default to those of a
+    problem file's ``flight`` section that does not set them (:class:`FlightSettings`):
+    ``LoopSettings()`` is ``LoopSettings.from_flight(FlightSettings())``."""
+
+    rate_hz: float = FlightSettings.rate_hz
     law: Optional[str] = None              # default: the plan's own law
-    hold_compensation: bool = True         # evaluate the reference mid-hold (lead = T/2)
+    #: evaluate the reference mid-hold (lead = T/2)
+    hold_compensation: bool = FlightSettings.hold_compensation
     estimator: bool = True                 # EKF in the loop (else: the true parameter)
-    estimate_weighting: str = "shrink"     # "shrink" | "none" (see TrackingController)
+    #: "none" | "shrink" (see TrackingController)
+    estimate_weighting: str = FlightSettings.estimate_weighting
     noise_std: dict = field(default_factory=lambda: {"h": 0.05, "V": 0.05})
     #: the vehicle's RK4 step [s]; None: 1 / (rate_hz physics_steps(rate_hz)), 2 ms at
     #: 50 Hz (:attr:`physics_step`). A control period must be a whole number of steps
@@ -97,7 +104,7 @@ class LoopSettings:
 
     @classmethod
     def from_flight(cls, flight, **changes) -> "LoopSettings":
-        """The loop of a problem's ``flight`` section (:class:`~.config.FlightSettings`)."""
+        """The loop of a problem's ``flight`` section (:class:`FlightSettings`)."""
         values = dict(rate_hz=flight.rate_hz, hold_compensation=flight.hold_compensation,
                       estimate_weighting=flight.estimate_weighting)
         values.update(changes)
