@@ -199,8 +199,15 @@ def body_estimator(poison: str):
            'stats': dict(node.estimator.stats), 'controls_kept': kept}
     from std_srvs.srv import Trigger
     reason = node.last_result.reason if node.last_result else None
+    n, variance = len(got), node.history[-1][2]
     node._on_reset(Trigger.Request(), Trigger.Response())       # ~/reset
     out['last_reason'] = (reason, node.last_result.reason if node.last_result else None)
+    for _ in range(20):
+        ex.spin_once(timeout_sec=0.01)
+    cfg = node.estimator.config
+    out['after_reset'] = {'received': len(got) - n, 'published': list(node.history[-1][1:]),
+                          'prior': [cfg.cd0_initial, cfg.cd0_sigma0 ** 2],
+                          'variance_before': variance}
     node.destroy_node()
     drv.destroy_node()
     rclpy.try_shutdown()
@@ -334,6 +341,10 @@ def test_estimator_node_reset_forgets_the_last_sample_reason(estimator_clean):
     ('none' until one comes), not the reason of a sample the reset discarded."""
     before, after = estimator_clean['last_reason']
     assert before is not None and after is None
+    # and the latched estimate is the prior at once, not the one the reset discarded
+    r = estimator_clean['after_reset']
+    assert r['received'] == 1 and r['published'] == pytest.approx(r['prior'], rel=1e-12)
+    assert r['variance_before'] < 0.5 * r['prior'][1]
 
 
 @pytest.mark.ros

@@ -83,7 +83,9 @@ data bounded (the controller clamps what it uses to P anyway):
   profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
   effort, depth 5: a radio link); the same value for every node of a loop
 
-A ``~/reset`` service (``std_srvs/Trigger``) restarts the filter from the prior.
+A ``~/reset`` service (``std_srvs/Trigger``) restarts the filter from the prior and
+publishes the prior's estimate at once (stamped now: the topic is latched, so no subscriber
+keeps the estimate the reset discarded).
 """
 
 from __future__ import annotations
@@ -363,6 +365,9 @@ class DragEstimatorNode(Node):
         self._controls.clear()
         self._last_state_t = self._last_control_t = None
         self.last_result = None               # diagnostics: no sample since the reset
+        # the prior at once: the estimate topic is latched, and a late joiner (or the
+        # controller until the next sample) would take the estimate the reset discarded
+        self._publish(self._now())
         response.success = True
         response.message = f"estimator reset to CD0 = {self.estimator.cd0:.6g}"
         self.get_logger().info(response.message)
