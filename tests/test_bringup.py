@@ -293,10 +293,13 @@ def body_two_namespaced_loops():
                 if x.sim.vehicle.t < e - 1e-9:
                     x.step()
         together = {0.0105: _comparable(a.summary()), 0.0195: _comparable(b.summary())}
+        # /diagnostics is global; each loop's monitor keeps its own namespace's statuses
+        diag = {ns: sorted({d[1].split(':')[0] for d in x.log.diagnostics})
+                for ns, x in (('/uav1', a), ('/uav2', b))}
     finally:
         b.close()
         a.close()
-    return {'names': names, 'topics': topics,
+    return {'names': names, 'topics': topics, 'diag': diag,
             'same': {str(k): together[k] == solo[k] for k in solo},
             'solo_cd0': {str(k): v['cd0_estimate'] for k, v in solo.items()},
             'together_cd0': {str(k): v['cd0_estimate'] for k, v in together.items()},
@@ -310,6 +313,10 @@ def test_two_loops_in_two_namespaces_fly_as_each_alone():
     assert '/uav1/uav/state' in r['topics'] and '/uav2/uav/state' in r['topics']
     assert '/uav1/clock' in r['topics'] and '/uav2/clock' in r['topics']
     assert '/uav/state' not in r['topics'] and '/clock' not in r['topics']
+    assert '/diagnostics' in r['topics'] and '/uav1/diagnostics' not in r['topics']
+    for ns, nodes in r['diag'].items():
+        assert nodes and all(n.startswith(ns + '/') for n in nodes), r['diag']
+        assert f'{ns}/controller' in nodes and f'{ns}/planner' in nodes
     assert r['same'] == {'0.0105': True, '0.0195': True}, r['diff']      # bit for bit
     assert r['solo_cd0']['0.0105'] != r['solo_cd0']['0.0195']
 

@@ -5,6 +5,9 @@ diagnostics (names and QoS from :mod:`robust_traj_ros.ros.topics`) and appends w
 reads, with the time stamps of the messages, to the log. It only watches: a message it
 cannot read is counted in :attr:`FlightMonitor.ignored` and logged (throttled), never
 raised, so a malformed message cannot end a flight (the nodes validate what they use).
+``/diagnostics`` is global: of its statuses the monitor keeps those of its own loop, the
+ones whose name (``<fully qualified node name>: <what>``) names a node of its namespace
+(:func:`in_namespace`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,16 @@ from std_msgs.msg import String
 from robust_traj_ros.ros import conversions, topics
 from robust_traj_ros.ros.throttle import KeyedThrottle
 
-__all__ = ["FlightLog", "FlightMonitor"]
+__all__ = ["FlightLog", "FlightMonitor", "in_namespace"]
+
+
+def in_namespace(status_name: str, namespace: str) -> bool:
+    """Is the diagnostic status ``status_name`` (``/uav1/controller: watchdog``) of a node in
+    ``namespace`` (``/uav1``; ``/`` the root)? A name that is no node's (another package's
+    ``battery: voltage``) counts as the root namespace's."""
+    node = status_name.split(":", 1)[0].strip()
+    ns = (node.rsplit("/", 1)[0] or "/") if node.startswith("/") else "/"
+    return ns == (namespace.rstrip("/") or "/")
 
 _LOG_THROTTLE_S = 5.0
 
@@ -86,7 +98,8 @@ class FlightMonitor(Node):
     def _on_diag(self, msg):
         with self._guard("diagnostics"):
             t = conversions.from_time_msg(msg.header.stamp)
+            ns = self.get_namespace()
             self.log.diagnostics.extend(
                 (t, st.name, int.from_bytes(st.level, "little") if isinstance(st.level, bytes)
                  else int(st.level), st.message, {kv.key: kv.value for kv in st.values})
-                for st in msg.status)
+                for st in msg.status if in_namespace(st.name, ns))

@@ -5,8 +5,10 @@ names and QoS from here, so publisher and subscriber always agree.
 
 Names are relative (resolved in the node's namespace: ``--ros-args -r __ns:=/uav1`` moves a
 whole loop to ``/uav1/...``), except ``/clock`` (ROS's global clock; a namespaced simulated
-loop remaps it with ``-r /clock:=clock``). ``~/`` names are private to the node
-(``/mavlink_bridge/link_state`` without a namespace).
+loop remaps it with ``-r /clock:=clock``), ``/diagnostics`` (where ROS's diagnostic
+aggregator and tools listen, as diagnostic_updater publishes; the status names carry the
+fully qualified node name, so loops in several namespaces stay apart) and ``/tf_static``.
+``~/`` names are private to the node (``/mavlink_bridge/link_state`` without a namespace).
 
 ==========================  ==============================  ================================
 constant                    name                            QoS
@@ -19,7 +21,7 @@ constant                    name                            QoS
 ``CONTROLLER_MODE_TOPIC``   ``robust_traj/controller_mode`` ``CONTROLLER_MODE_QOS`` (latched)
 ``ESTIMATE_TOPIC``          ``robust_traj/parameter_estimate`` ``ESTIMATE_QOS`` (latched)
 ``CLOCK_TOPIC``             ``/clock``                      ``CLOCK_QOS``
-``DIAGNOSTICS_TOPIC``       ``diagnostics``                 ``DIAGNOSTICS_QOS``
+``DIAGNOSTICS_TOPIC``       ``/diagnostics``                ``DIAGNOSTICS_QOS``
 ``TF_STATIC_TOPIC``         ``/tf_static``                  ``TF_STATIC_QOS`` (latched)
 ``REPLAN_SERVICE``          ``~/replan`` (planner)          (service, ``std_srvs/Trigger``)
 ``RESET_SERVICE``           ``~/reset`` (drag_estimator)    (service, ``std_srvs/Trigger``)
@@ -55,7 +57,7 @@ CONTROLLER_MODE_TOPIC = 'robust_traj/controller_mode'
 ESTIMATE_TOPIC = 'robust_traj/parameter_estimate'
 PARAMETER_ESTIMATE_TOPIC = ESTIMATE_TOPIC          # alias, the contract's wording
 CLOCK_TOPIC = '/clock'
-DIAGNOSTICS_TOPIC = 'diagnostics'
+DIAGNOSTICS_TOPIC = '/diagnostics'
 TF_STATIC_TOPIC = '/tf_static'
 REPLAN_SERVICE = '~/replan'
 RESET_SERVICE = '~/reset'
