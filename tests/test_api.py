@@ -400,6 +400,26 @@ def test_settings_refuse_a_wrong_field_when_they_are_made(kw, message):
         OCPSettings().with_(**kw)
 
 
+def test_settings_keep_their_own_copies_of_the_checked_containers():
+    """A change of the caller's weights array or solver dict after the settings were made
+    (a sweep editing one array) neither reaches them nor bypasses their checks: a weight
+    of -5 solved to a cost of -4252 without an error."""
+    w, solver = np.array([[1.0], [0.0]]), {'max_iter': 50}
+    starts, by_case = {1: ['guess']}, {1: 'trapezoidal'}
+    st = OCPSettings(nodes=8, tf_upper=20, weights=w, terminal_weights=w, solver=solver,
+                     starts=starts, method_by_case=by_case)
+    w[0, 0], solver['max_iter'] = -5.0, 'x'
+    starts[1].append('guess')
+    by_case[1] = 'rk4'
+    assert st.weights[0, 0] == st.terminal_weights[0, 0] == 1.0
+    assert st.solver == {'max_iter': 50} and st.starts_of(1) == ('guess',)
+    assert st.method_of(1) == 'trapezoidal'
+    with pytest.raises(ValueError, match='read-only'):
+        st.weights[0, 0] = -5.0
+    plan = RobustOCP(double_integrator(), st, Case.OPEN_LOOP).solve()
+    assert plan.stats.success and plan.cost['sensitivity'] >= 0
+
+
 def test_the_solver_options_have_one_check_for_files_settings_and_solves(raw):
     """A problem file's ``solver`` section, ``OCPSettings.solver`` and ``RobustOCP``'s
     ``solver_options`` refuse the same values with the same words."""

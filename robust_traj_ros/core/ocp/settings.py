@@ -176,11 +176,28 @@ class OCPSettings:
             if getattr(self, name) is not None:
                 check_weights(f"ocp.{name}", getattr(self, name))
         check_solver_options(self.solver, "solver")
+        self._own_copies()
         if not isinstance(self.certificate, CertificateSettings):
             raise ConfigError(f"certificate: expected a CertificateSettings(tolerance, floor, "
                               f"substeps), got {type(self.certificate).__name__} "
                               f"{self.certificate!r}")
         self._check_own_terms()
+
+    def _own_copies(self) -> None:
+        """Keep copies of the checked containers, so that a later change of the caller's
+        array or dict (a weight sweep that edits one array between settings) neither
+        reaches these settings nor bypasses their checks: the weights as read-only float
+        arrays, the mappings as dicts of their own."""
+        for name in ("weights", "terminal_weights"):
+            w = getattr(self, name)
+            if w is not None:
+                w = np.array(w, dtype=float)
+                w.flags.writeable = False
+                object.__setattr__(self, name, w)
+        object.__setattr__(self, "solver", dict(self.solver))
+        object.__setattr__(self, "starts", {case: tuple(names)
+                                            for case, names in self.starts.items()})
+        object.__setattr__(self, "method_by_case", dict(self.method_by_case))
 
     def _check_own_terms(self) -> None:
         """The fields of the problem's own terms (the model-dependent checks, names and
