@@ -607,6 +607,53 @@ def test_the_start_check_is_the_problem_files_and_only_of_the_default_guess(raw)
     assert plan.stats.status == 'Solve_Succeeded' and np.all(plan.u > 0)
 
 
+def test_a_guess_of_another_shape_model_or_with_nan_is_a_config_error():
+    """A given guess is checked before IPOPT, naming the entry: a plan of other states was
+    taken by position (the states in another order: Infeasible_Problem_Detected; another
+    nx: a numpy broadcast error), a dict of another shape, an unknown or missing block, or
+    not a dict was a ValueError, KeyError or TypeError, and NaN Invalid_Number_Detected."""
+    model, st = double_integrator(final=(1.0, 0.0)), OCPSettings(nodes=8, tf_upper=20)
+    ocp = RobustOCP(model, st, Case.OPEN_LOOP)
+    plan = ocp.solve()
+    x, u, p = ca.SX.sym('x', 2), ca.SX.sym('u', 1), ca.SX.sym('p', 1)
+    swapped = Model.from_expressions(
+        'swapped', x, u, p, ca.vertcat(u[0] - p[0] * x[0], x[0]),
+        states=[State('v', 'm/s', -10, 10, 0.0, 0.0, 2), State('s', 'm', -20, 20, 0.0, 1.0, 5)],
+        controls=[Control('a', 'm/s^2', -1, 1)], parameters=[Parameter('c', 0.0, -0.1, 0.1)])
+    with pytest.raises(ConfigError, match=r"^guess: the plan's states \['s', 'v'\] are not "
+                                          r"the model's \['v', 's'\]"):
+        RobustOCP(swapped, st, Case.NOMINAL).solve(plan)
+    other_p = Model.from_expressions(
+        'other_p', x, u, p, ca.vertcat(x[1], u[0] - p[0] * x[1]), states=model.states,
+        controls=model.controls, parameters=[Parameter('k', 0.0, -0.1, 0.1)])
+    with pytest.raises(ConfigError, match=r"^guess: the plan's parameters \['c'\]"):
+        RobustOCP(other_p, st, Case.OPEN_LOOP).solve(plan)
+    assert RobustOCP(other_p, st, Case.NOMINAL).solve(plan).stats.success   # (no S used)
+    nan = copy.deepcopy(plan)
+    nan.x[3, 1] = math.nan
+    with pytest.raises(ConfigError, match=r"^guess \(the plan\)\['x'\]\[3, 1\] is nan; every "
+                                          r"value of a guess must be finite$"):
+        ocp.solve(nan)
+    good = ocp.default_guess()
+    for bad, message in (
+            ({**good, 'x': good['x'][:5]}, r"^guess\['x'\]: expected shape \(9, 2\) .*got "
+                                           r"\(5, 2\)$"),
+            ({**good, 'tf': math.inf}, r"^guess\['tf'\] is inf; every value"),
+            ({**good, 'K': np.zeros((9, 1, 2))}, None),        # (case 1 has no K: ignored)
+            ({**good, 'X': good['x']}, r"^guess: unknown entries \['X'\]"),
+            ({'tf': 5.0, 'x': good['x']}, r"^guess: lacks \['u'\]"),
+            ({**good, 'u': 'abc'}, r"^guess\['u'\]: expected numbers, got str$"),
+            ('abc', r'^guess: expected a Plan or a dict of node values .*got str$')):
+        if message is None:
+            assert ocp.solve(bad).stats.success
+            continue
+        with pytest.raises(ConfigError, match=message):
+            ocp.solve(bad)
+        with pytest.raises(ConfigError, match=message):
+            ocp.resolve(guess=bad)
+    assert ocp.solve({**good, 'tf': 5.0}).tf == pytest.approx(plan.tf, rel=1e-6)
+
+
 def test_the_start_is_checked_once_per_problem(monkeypatch):
     """A re-solve from the default guess takes the guess checked before (the check is ~2x
     the guess's own cost); a problem of another model (resolve with other parameters, no

@@ -158,10 +158,83 @@ def checked_default_guess(problem: RobustProblem,
     return guess
 
 
+#: the blocks a guess may give (:mod:`.variables`); those the NLP of a case or
+#: transcription lacks (S for case 0, x_mid for the trapezoidal one) are ignored
+GUESS_BLOCKS = ("tf", "x", "u", "x_mid", "S", "S_mid", "K")
+
+
+def check_guess(problem: RobustProblem, guess, what: str = "guess") -> dict[str, np.ndarray]:
+    """A guess of :meth:`~.robust_ocp.RobustOCP.solve` (a dict of physical node values) as
+    float arrays, after refusing with :class:`ConfigError` what would otherwise reach IPOPT
+    or numpy unexplained: not a dict, an unknown block or a missing ``tf``, ``x`` or ``u``,
+    a block of another shape than the problem's (tf a number or one value; ``x`` (N + 1,
+    nx), ``u`` (N + 1, nu), ``x_mid`` (N, nx), ``S`` (N + 1, nx, np), ``S_mid`` (N, nx,
+    np), ``K`` (N + 1, nu, nx) or one per gain block), a value that is not finite (IPOPT
+    stops at iteration 0 on it, ``Invalid_Number_Detected``). An entry None is left out.
+    Values outside their bounds are not refused: the solve moves the guess into them."""
+    m, N = problem.model, problem.N
+    if not isinstance(guess, dict):
+        raise ConfigError(f"{what}: expected a Plan or a dict of node values "
+                          f"{list(GUESS_BLOCKS)}, got {type(guess).__name__}")
+    unknown = [k for k in guess if k not in GUESS_BLOCKS]
+    if unknown:
+        raise ConfigError(f"{what}: unknown entries {unknown}; a guess holds "
+                          f"{list(GUESS_BLOCKS)} ('tf', 'x' and 'u' required)")
+    missing = [k for k in ("tf", "x", "u") if guess.get(k) is None]
+    if missing:
+        raise ConfigError(f"{what}: lacks {missing}; a guess holds 'tf', 'x' and 'u' (and "
+                          f"optionally {list(GUESS_BLOCKS[3:])})")
+    nx, nu, npar = m.nx, m.nu, m.np
+    shapes = {"tf": [(1,), ()], "x": [(N + 1, nx)], "u": [(N + 1, nu)],
+              "x_mid": [(N, nx)], "S": [(N + 1, nx, npar)], "S_mid": [(N, nx, npar)],
+              "K": [(N + 1, nu, nx), (problem.gain_blocks(), nu, nx)]}
+    what_shape = {"tf": "one number", "x": "(N + 1, nx)", "u": "(N + 1, nu)",
+                  "x_mid": "(N, nx)", "S": "(N + 1, nx, np)", "S_mid": "(N, nx, np)",
+                  "K": "(N + 1, nu, nx) or one per gain block"}
+    out = {}
+    for key, value in guess.items():
+        if value is None:
+            continue
+        try:
+            a = np.array(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{what}[{key!r}]: expected numbers, got "
+                              f"{type(value).__name__}") from None
+        if a.shape not in shapes[key]:
+            raise ConfigError(f"{what}[{key!r}]: expected shape {shapes[key][0]} "
+                              f"{what_shape[key]} (N = {N}, nx = {nx}, nu = {nu}, np = "
+                              f"{npar}), got {a.shape}")
+        bad = np.argwhere(~np.isfinite(a))
+        if len(bad):
+            at = tuple(int(i) for i in bad[0])
+            raise ConfigError(f"{what}[{key!r}]{list(at) if at else ''} is "
+                              f"{a[at] if at else float(a)}; every value of a guess must be "
+                              f"finite")
+        out[key] = a.reshape(1) if key == "tf" else a
+    return out
+
+
+def check_plan_names(model: Model, plan: Plan, sensitivities: bool) -> None:
+    """Refuse (:class:`ConfigError`) a plan of another model as a guess: its columns are
+    taken by position, so states or controls of other names or order would start IPOPT
+    from a wrong point; the parameters count where its S is used."""
+    pairs = [("state", plan.state_names, model.state_names),
+             ("control", plan.control_names, model.control_names)]
+    if sensitivities and plan.S is not None:
+        pairs.append(("parameter", plan.parameter_names, model.parameter_names))
+    for kind, have, want in pairs:
+        if list(have) != list(want):
+            raise ConfigError(f"guess: the plan's {kind}s {list(have)} are not the model's "
+                              f"{list(want)}; a plan is a guess for a model of the same "
+                              f"{kind}s in the same order")
+
+
 def guess_from_plan(problem: RobustProblem, transcription: Transcription,
                     plan: Plan) -> dict[str, np.ndarray]:
     """Re-grid a previous plan (any case, any N, any transcription) on the problem's
-    grid; its gains are clipped into the gain bounds (11)."""
+    grid; its gains are clipped into the gain bounds (11). A plan of other states,
+    controls (or, for its S, parameters) is refused (:func:`check_plan_names`)."""
+    check_plan_names(problem.model, plan, problem.case.has_sensitivity)
     tau = np.linspace(0.0, 1.0, problem.N + 1)
     t = tau * plan.tf
     guess = {"tf": np.array([plan.tf]), "x": plan.state(t), "u": plan.control(t)}

@@ -40,6 +40,7 @@ from robust_traj_ros.core.ocp.description import (
     RobustProblem,
 )
 from robust_traj_ros.core.ocp.guess import (
+    check_guess,
     checked_default_guess,
     complete_guess,
     default_guess,
@@ -397,9 +398,14 @@ class RobustOCP:
         return b.vars.pack(guess, b.zscale)
 
     def _start(self, guess: Plan | dict) -> np.ndarray:
+        return self._pack(self.complete_guess(self._guess_values(guess)))
+
+    def _guess_values(self, guess: Plan | dict) -> dict[str, np.ndarray]:
+        """A given guess as checked node values (:func:`.guess.check_guess`; a plan
+        re-gridded first, :func:`.guess.guess_from_plan`): ConfigError naming the entry."""
         if isinstance(guess, Plan):
-            guess = self.guess_from_plan(guess)
-        return self._pack(self.complete_guess(guess))
+            return check_guess(self.problem, self.guess_from_plan(guess), "guess (the plan)")
+        return check_guess(self.problem, guess)
 
     # ------------------------------------------------------------------- solve
     def solve(self, guess: Optional[Plan | dict] = None) -> Plan:
@@ -676,7 +682,7 @@ class RobustOCP:
         if not 0.0 <= margin <= 0.1:
             raise ValueError(f"margin: {margin} is outside [0, 0.1]")
         pb, b = self.problem, self._built
-        g = self.guess_from_plan(guess) if isinstance(guess, Plan) else dict(guess)
+        g = self._guess_values(guess)
         if g.get("K") is None:
             raise ValueError("solve_zero_order: the guess has no gains K to hold")
         K = np.asarray(g["K"], float)
