@@ -314,14 +314,14 @@ def _cases():
         ('bc of model symbols', {'boundary_conditions': lambda x0, xf, p: other},
          r'boundary_conditions.*depends on symbols'),
         ('transposed weights', {'settings': {'weights': [[1.0, 0.0]]}},
-         r'sensitivity_weights: expected shape \(nx, np\) = \(2, 1\).*got \(1, 2\); '
+         r'^ocp\.weights: expected shape \(nx, np\) = \(2, 1\).*got \(1, 2\); '
          r'transposed'),
         ('wrong weights shape', {'settings': {'weights': np.ones((3, 1))}},
-         r'sensitivity_weights: expected shape \(nx, np\) = \(2, 1\).*got \(3, 1\)'),
+         r'^ocp\.weights: expected shape \(nx, np\) = \(2, 1\).*got \(3, 1\)'),
         ('flat weights', {'settings': {'weights': [1.0, 0.0]}},
          r'ocp.weights: expected a 2-D array of shape \(nx, np\).*got shape \(2,\)'),
         ('transposed terminal weights', {'settings': {'terminal_weights': [[1.0, 0.0]]}},
-         r'terminal_weights: expected shape \(nx, np\) = \(2, 1\).*transposed'),
+         r'^ocp\.terminal_weights: expected shape \(nx, np\) = \(2, 1\).*transposed'),
         ('unknown feedback state', {'settings': {'feedback_states': ['s', 'w']}},
          r"ocp.feedback_states: unknown state 'w'; allowed \['s', 'v'\]"),
         ('feedback index', {'settings': {'feedback_states': [2]}},

@@ -248,10 +248,10 @@ class RobustProblem:
         self.N = settings.nodes
         w = settings.weights if settings.weights is not None else np.zeros((model.nx, model.np))
         #: w_ij of cost (1), state i, parameter j (per unit of S_ij^2)
-        self.weights = self._weights(w, "ocp.sensitivity_weights")
+        self.weights = self._weights(w, "ocp.weights")
         #: wf_ij of the terminal penalty, or None
         self.terminal_weights = None if settings.terminal_weights is None else \
-            self._weights(settings.terminal_weights, "terminal_weights")
+            self._weights(settings.terminal_weights, "ocp.terminal_weights")
         #: the states the gains may use (``feedback_states``), a boolean mask
         self.feedback = self._feedback_mask()
         lagrange = lagrange if lagrange is not None else given.get("lagrange")
