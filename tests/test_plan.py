@@ -108,6 +108,8 @@ def test_one_time_interpolants_equal_the_array_path_bit_for_bit(method):
         for i, t in enumerate(ts):
             assert np.array_equal(f(float(t)), vec[i]), (f.__name__, t)
             assert np.array_equal(f(np.float64(t)), vec[i]), (f.__name__, t)
+        # outside [0, tf] each interpolant holds its end value (docs/api.md, Plan)
+        assert np.array_equal(f(-0.5), f(0.0)) and np.array_equal(f(plan.tf + 0.5), f(plan.tf))
 
 
 @pytest.fixture(scope='module')
