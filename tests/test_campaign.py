@@ -359,6 +359,29 @@ BAD_SPECS = [
      '2, 3, but this campaign has cases [0]'),
     ({'cases': [0], 'sweep': {'points': {'ocp.sensitivity_weights.x.CD0': [1e-5, 1e-4]}}},
      'ocp.sensitivity_weights shapes only the plans of cases 1, 2, 3'),
+    # ocp options that flight replaces in the plans of cases 2, 3 (Problem.flight_ocp),
+    # and options that shape one robust case only
+    ({'sweep': {'points': {'ocp.update_delay': [0.0, 1.0]}}},
+     'sweep.points.ocp.update_delay: ocp.update_delay shapes only the plans of cases 2, 3; '
+     'with plan_options: flight they take flight.update_delay instead'),
+    ({'sweep': {'points': {'ocp.gain_rate_limit': [0.1, 1.0]}}},
+     'with plan_options: flight they take flight.gain_rate_limit instead'),
+    ({'cases': [2], 'sweep': {'points': {'ocp.bounded_updates': [True, False]}}},
+     'with plan_options: flight they take flight.bounded_updates instead'),
+    ({'sweep': {'points': {'ocp': [{'nodes': 30, 'update_delay': 0.0},
+                                   {'nodes': 30, 'update_delay': 1.0}]}}},
+     'sweep.points.ocp: ocp.update_delay shapes only the plans of cases 2, 3'),
+    ({'plan_options': 'article', 'sweep': {'points': {'ocp.bounded_updates': [True, False]}}},
+     'sweep.points.ocp.bounded_updates: ocp.bounded_updates shapes only the plans of case 2, '
+     'but this campaign has cases [0, 3] and plan_options: article'),
+    ({'sweep': {'points': {'flight.bounded_updates': [True, False]}}},
+     'sweep.points.flight.bounded_updates: flight.bounded_updates shapes only the plans of '
+     'case 2 (case 3 always bounds its updates), but this campaign has cases [0, 3]'),
+    ({'cases': [0, 2], 'sweep': {'points': {'flight.terminal_trim': [True, False]}}},
+     'flight.terminal_trim shapes only the plans of case 3 (case 2 never ends on a trim'),
+    ({'sweep': {'points': {'flight': [{'bounded_updates': True, 'gain_rate_limit': 0.5},
+                                      {'bounded_updates': False, 'gain_rate_limit': 0.5}]}}},
+     'sweep.points.flight: flight.bounded_updates shapes only the plans of case 2'),
     # one grid point is the nominal: bounds would be ignored
     ({'dispersions': {'m': {'dist': 'grid', 'points': 1, 'lower': 5.0, 'upper': 7.0}}},
      'dispersions.m.points: 1 grid point is the nominal value 6, so lower/upper would be '
@@ -390,6 +413,30 @@ def test_accepted_neighbours_of_the_refused_specs():
     spec = spec_from_dict(spec_dict(loop={'rate_hz': 100, 'hold_compensation': False}))
     assert spec.loop.rate_hz == 100 and not spec.loop.hold_compensation
     assert spec_from_dict(spec_dict(name='a' * 255)).name == 'a' * 255
+    for change in ({'plan_options': 'article',
+                    'sweep': {'points': {'ocp.update_delay': [0.0, 1.0]}}},
+                   {'plan_options': 'article', 'cases': [2],
+                    'sweep': {'points': {'ocp.bounded_updates': [True, False]}}},
+                   {'cases': [2], 'sweep': {'points': {'flight.bounded_updates': [True, False]}}},
+                   {'cases': [3], 'sweep': {'points': {'flight.terminal_trim': [True, False]}}},
+                   {'sweep': {'points': {'ocp': [{'nodes': 30, 'update_delay': 0.0},
+                                                 {'nodes': 40, 'update_delay': 1.0}]}}}):
+        assert len(spec_from_dict(spec_dict(**change)).points) == 2, change
+
+
+def test_the_refused_ocp_sweeps_are_replaced_by_the_flight_options():
+    """What the has-effect check relies on: with plan_options: flight the robust cases'
+    update_delay, gain_rate_limit and bounded_updates are flight's, whatever ocp says."""
+    from robust_traj_ros.campaign.spec import FLIGHT_REPLACED_OCP_FIELDS
+    from robust_traj_ros.campaign.worker import plan_settings, problem_of
+    spec = spec_from_dict(spec_dict(plan_options='article', cases=[2, 3], sweep={'points': {
+        'ocp.update_delay': [0.0, 1.0], 'ocp.gain_rate_limit': [0.1, 1.0],
+        'ocp.bounded_updates': [True, False]}}))
+    for f in FLIGHT_REPLACED_OCP_FIELDS:
+        for opts, distinct in (('flight', 1), ('article', 2)):
+            got = {getattr(plan_settings(problem_of(p.raw_json), c, opts), f)
+                   for p in spec.points for c in (2, 3)}
+            assert len(got) == distinct, (f, opts, got)
 
 
 def test_robust_jobs_share_the_start_and_case_0_jobs_ignore_robust_solver_options():

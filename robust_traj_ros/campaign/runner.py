@@ -30,7 +30,13 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from robust_traj_ros.campaign.report import figures, summarize
-from robust_traj_ros.campaign.spec import CampaignSpec, _canonical, load_spec, problem_json
+from robust_traj_ros.campaign.spec import (
+    ROBUST_OCP_FIELDS,
+    CampaignSpec,
+    _canonical,
+    load_spec,
+    problem_json,
+)
 from robust_traj_ros.campaign.store import Store, json_safe, sweep_column, sweep_value
 from robust_traj_ros.campaign.worker import (
     BatchJob,
@@ -48,8 +54,6 @@ from robust_traj_ros.version import __version__
 
 #: test hook (like fault_injection): raise KeyboardInterrupt after this many batches
 ABORT_ENV = "ROBUST_TRAJ_CAMPAIGN_ABORT_AFTER"
-_ROBUST_ONLY_OCP = ("sensitivity_weights", "gain_bounds", "bounded_updates", "gain_rate_limit",
-                    "update_delay", "gain_hold", "gain_regularization")
 
 
 class CampaignInterrupted(KeyboardInterrupt):
@@ -70,7 +74,7 @@ def _case0_key(raw: dict) -> str:
     (weights, gain bounds, update options, the flight section, validation, the solver
     options of cases 1-3 and of the robust cases' start)."""
     r = {k: v for k, v in raw.items() if k not in ("flight", "validation")}
-    r["ocp"] = {k: v for k, v in (raw.get("ocp") or {}).items() if k not in _ROBUST_ONLY_OCP}
+    r["ocp"] = {k: v for k, v in (raw.get("ocp") or {}).items() if k not in ROBUST_OCP_FIELDS}
     r["solver"] = {k: v for k, v in (raw.get("solver") or {}).items()
                    if not is_start_key(k) and (per_case(k) or (0,))[0] == 0}
     return _canonical(r)

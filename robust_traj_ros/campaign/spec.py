@@ -70,9 +70,22 @@ VOLATILE_COLUMNS = ("worker", "hostname", "pid", "sim_time_s", "sim_cpu_s", "sol
 #: ``flight`` fields that set how the loop is flown, not the plan: the loop takes them once
 #: for the whole campaign (``loop.<field>``, default the problem file's ``flight.<field>``)
 LOOP_FLIGHT_FIELDS = ("rate_hz", "hold_compensation", "estimate_weighting")
-#: ocp options that only the robust cases see -> the cases that do (case 0 has no S, K)
+#: ocp options that only the robust cases see -> the cases that do (case 0 has no S, K;
+#: only cases 2 and 3 have gains; case 3 always bounds its updates, case 2 only with
+#: ``bounded_updates``)
 ROBUST_OCP_FIELDS = {"sensitivity_weights": (1, 2, 3), "gain_bounds": (2, 3),
-                     "gain_hold": (2, 3), "gain_regularization": (2, 3)}
+                     "gain_hold": (2, 3), "gain_regularization": (2, 3),
+                     "bounded_updates": (2,), "gain_rate_limit": (2, 3), "update_delay": (2, 3)}
+#: ocp options whose ``flight`` namesakes replace them in the plans of cases 2 and 3 with
+#: ``plan_options: flight`` (:attr:`~robust_traj_ros.core.problem.Problem.flight_ocp`)
+FLIGHT_REPLACED_OCP_FIELDS = ("bounded_updates", "gain_rate_limit", "update_delay")
+#: ``flight`` plan options that shape fewer plans than those of cases 2 and 3 -> the cases
+#: that do (case 3 always bounds its updates; case 2 never ends on a trim). The others
+#: shape both.
+FLIGHT_FIELD_CASES = {"bounded_updates": (2,), "terminal_trim": (3,)}
+_FLIGHT_FIELD_WHY = {"bounded_updates": "case 3 always bounds its updates",
+                     "terminal_trim": "case 2 never ends on a trim; cases 0 and 1 are solved "
+                                      "with the ocp section"}
 #: the campaign name is the default output directory: at most this many bytes (NAME_MAX)
 MAX_NAME_BYTES = 255
 MAX_POINTS = 100_000
@@ -680,6 +693,18 @@ def _resolve_config(name: str, spec_dir: Optional[Path]) -> Path:
         raise ConfigError(f"problem.config: {e}") from e
 
 
+def _varying_keys(values: list) -> list[str]:
+    """The keys of a swept mapping (a whole section, one mapping per point) whose value is
+    not the same in every point (missing in some counts as varying)."""
+    keys = sorted({str(k) for v in values if isinstance(v, Mapping) for k in v})
+    return [k for k in keys if len({_canonical(_same_value(v.get(k))) if isinstance(v, Mapping)
+                                    else None for v in values}) > 1]
+
+
+def _cases_text(seen) -> str:
+    return f"case{'s' if len(seen) > 1 else ''} {', '.join(map(str, seen))}"
+
+
 def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options: str) -> None:
     """A sweep must change what is flown (``flight``, robust-only ``ocp`` and per-case or
     start ``solver`` options are checked).
@@ -687,10 +712,14 @@ def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options:
     ``flight.rate_hz``, ``hold_compensation`` and ``estimate_weighting`` are loop settings:
     the loop takes them once, from ``loop.*`` (default: the base problem's ``flight``), so a
     sweep of them would give points that differ in their label only. The other ``flight``
-    options shape the plans of cases 2 and 3 with ``plan_options: flight`` only. So do the
-    ``ocp`` options of :data:`ROBUST_OCP_FIELDS` for the cases listed there, a
-    ``solver.case<N>.<option>`` case N only and a ``solver.start.<option>`` the robust
-    cases' start only."""
+    options shape the plans of cases 2 and 3 with ``plan_options: flight`` only
+    (``bounded_updates`` case 2's, ``terminal_trim`` case 3's:
+    :data:`FLIGHT_FIELD_CASES`). The ``ocp`` options of :data:`ROBUST_OCP_FIELDS` shape the
+    cases listed there, except that with ``plan_options: flight`` cases 2 and 3 take those
+    of :data:`FLIGHT_REPLACED_OCP_FIELDS` from ``flight``. A ``solver.case<N>.<option>``
+    shapes case N only and a ``solver.start.<option>`` the robust cases' start only. A
+    whole ``ocp`` or ``flight`` mapping is judged by the keys that differ between its
+    values."""
     keys = path.split(".")
     if keys[0] == "solver" and len(keys) >= 3:
         option = ".".join(keys[1:])
@@ -706,13 +735,26 @@ def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options:
                 f"but this campaign has cases {list(cases)}, so every sweep point would fly "
                 f"the same plans")
         return
-    if keys[0] == "ocp" and len(keys) >= 2 and keys[1] in ROBUST_OCP_FIELDS:
-        seen = ROBUST_OCP_FIELDS[keys[1]]
-        if not set(cases) & set(seen):
+    if keys[0] == "ocp":
+        fields = [keys[1]] if len(keys) >= 2 else _varying_keys(values)
+        if not fields or any(f not in ROBUST_OCP_FIELDS for f in fields):
+            return                      # (an option every case sees)
+        seen = set()
+        for f in fields:
+            reach = set(ROBUST_OCP_FIELDS[f])
+            if plan_options == "flight" and f in FLIGHT_REPLACED_OCP_FIELDS:
+                reach -= {2, 3}         # (Problem.flight_ocp: flight.<f> instead)
+            seen |= reach
+        if not set(cases) & seen:
+            f = fields[0]
+            why = (f"; with plan_options: flight they take flight.{f} instead (sweep "
+                   f"flight.{f}, or set plan_options: article)"
+                   if plan_options == "flight" and f in FLIGHT_REPLACED_OCP_FIELDS else "")
             raise ConfigError(
-                f"sweep.points.{path}: ocp.{keys[1]} shapes only the plans of cases "
-                f"{', '.join(map(str, seen))}, but this campaign has cases {list(cases)}, so "
-                f"every sweep point would fly the same plans")
+                f"sweep.points.{path}: ocp.{f} shapes only the plans of "
+                f"{_cases_text(ROBUST_OCP_FIELDS[f])}{why}, but this campaign has cases "
+                f"{list(cases)} and plan_options: {plan_options}, so every sweep point would "
+                f"fly the same plans")
         return
     if keys[0] != "flight":
         return
@@ -733,6 +775,14 @@ def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options:
             f"sweep.points.{path}: the flight options shape only the plans of cases 2 and 3 "
             f"with plan_options: flight, but this campaign has cases {list(cases)} and "
             f"plan_options: {plan_options}, so every sweep point would fly the same plans")
+    fields = [keys[1]] if len(keys) >= 2 else _varying_keys(values)
+    reach = {c for f in fields for c in FLIGHT_FIELD_CASES.get(f, (2, 3))}
+    if fields and not set(cases) & reach:
+        f = fields[0]
+        raise ConfigError(
+            f"sweep.points.{path}: flight.{f} shapes only the plans of "
+            f"{_cases_text(FLIGHT_FIELD_CASES[f])} ({_FLIGHT_FIELD_WHY[f]}), but this "
+            f"campaign has cases {list(cases)}, so every sweep point would fly the same plans")
 
 
 def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
