@@ -382,6 +382,16 @@ BAD_SPECS = [
     ({'sweep': {'points': {'flight': [{'bounded_updates': True, 'gain_rate_limit': 0.5},
                                       {'bounded_updates': False, 'gain_rate_limit': 0.5}]}}},
      'sweep.points.flight: flight.bounded_updates shapes only the plans of case 2'),
+    # nothing random between the samples of a grid node: identical runs
+    ({'dispersions': {'m': {'dist': 'grid', 'values': [6.0, 6.6]}}, 'samples': 3,
+      'loop': {'simulator': 'ideal'}},
+     'samples: 3 samples per grid node would fly 3 identical runs: no dispersion is random '
+     'and loop.simulator: ideal has no measurement noise'),
+    ({'dispersions': {}, 'samples': 2, 'loop': {'noise_std': {'h': 0.0}}},
+     'samples: 2 samples per grid node would fly 2 identical runs: no dispersion is random '
+     'and loop.noise_std is zero'),
+    ({'loop': {'simulator': 'ideal', 'rate_hz': None, 'hold_compensation': True}},
+     'loop.hold_compensation: only applies with a hold period; with loop.rate_hz: null'),
     # one grid point is the nominal: bounds would be ignored
     ({'dispersions': {'m': {'dist': 'grid', 'points': 1, 'lower': 5.0, 'upper': 7.0}}},
      'dispersions.m.points: 1 grid point is the nominal value 6, so lower/upper would be '
@@ -413,6 +423,11 @@ def test_accepted_neighbours_of_the_refused_specs():
     spec = spec_from_dict(spec_dict(loop={'rate_hz': 100, 'hold_compensation': False}))
     assert spec.loop.rate_hz == 100 and not spec.loop.hold_compensation
     assert spec_from_dict(spec_dict(name='a' * 255)).name == 'a' * 255
+    for change in ({'dispersions': {}, 'samples': 3},            # measurement noise only
+                   {'dispersions': {'m': {'dist': 'grid', 'values': [6.0, 6.6]}},
+                    'samples': 1, 'loop': {'simulator': 'ideal'}}):
+        assert spec_from_dict(spec_dict(**change)).draws == change['samples'] * (
+            2 if change['dispersions'] else 1), change
     for change in ({'plan_options': 'article',
                     'sweep': {'points': {'ocp.update_delay': [0.0, 1.0]}}},
                    {'plan_options': 'article', 'cases': [2],

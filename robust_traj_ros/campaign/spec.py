@@ -449,6 +449,9 @@ def _parse_loop(d, base: Problem) -> LoopSpec:
                           f"problem's uncertain parameters must be exactly ['CD0'], got "
                           f"{base.model.parameter_names}; set loop.estimator: false")
     hold = _bool("loop.hold_compensation", d.get("hold_compensation", fl.hold_compensation))
+    if rate is None and "hold_compensation" in d:
+        raise ConfigError("loop.hold_compensation: only applies with a hold period; with "
+                          "loop.rate_hz: null the law is continuous and has no hold")
     wt = check_choice("loop.estimate_weighting", d.get("estimate_weighting",
                                                        fl.estimate_weighting), ("none", "shrink"))
     noise = d.get("noise_std", LoopSpec().noise_std if flown else {})
@@ -907,6 +910,14 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
 
     # --- loop
     loop = _parse_loop(raw.get("loop"), base)
+    if samples > 1 and not any(d.random for d in dispersions) and (
+            loop.simulator == "ideal" or (loop.vehicle == "point_mass"
+                                          and not any(loop.noise_std.values()))):
+        why = ("loop.simulator: ideal has no measurement noise" if loop.simulator == "ideal"
+               else "loop.noise_std is zero")
+        raise ConfigError(f"samples: {samples} samples per grid node would fly {samples} "
+                          f"identical runs: no dispersion is random and {why}; use samples: "
+                          f"1, a random dispersion or measurement noise")
     if loop.vehicle != "point_mass":
         own = [d.name for d in dispersions if not d.in_plan]
         if own:
