@@ -580,3 +580,32 @@ def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
                        capture_output=True, text=True, timeout=600, env=ENV, cwd=str(tmp_path))
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout)['runs']['done'] == 24
+
+
+def test_campaign_killed_by_sigkill_leaves_no_worker_and_resumes(tmp_path):
+    """SIGKILL gives the command no chance to stop its local workers: each ends by itself,
+    mid-batch, once the command is gone (distributed's worker processes exit when the pipe
+    from their parent closes). The lock goes with the command and --resume completes."""
+    spec = tmp_path / 'spec.yaml'
+    spec.write_text(SPEC.format(config=CONFIG))
+    out = tmp_path / 'out'
+    run = Run(['campaign', spec, '--workers', '1', '--out', out], tmp_path)
+    try:
+        run.wait_for('local cluster:')
+        end = time.monotonic() + 120
+        while time.monotonic() < end and not list((out / 'parts').glob('*.parquet')):
+            time.sleep(0.05)
+        workers = [p for p in run.children()
+                   if 'spawn_main' in Path(f'/proc/{p}/cmdline').read_text()]
+        os.kill(run.proc.pid, signal.SIGKILL)       # the command only, not its group
+        run.proc.wait(timeout=30)
+        alive = _alive(workers, wait_s=30.0)
+    finally:
+        run.kill()
+    assert workers
+    assert not alive, alive
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'campaign',
+                        str(spec), '--workers', '1', '--out', str(out), '--resume', '--json'],
+                       capture_output=True, text=True, timeout=600, env=ENV, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)['runs']['done'] == 24
