@@ -382,6 +382,13 @@ BAD_SPECS = [
     ({'sweep': {'points': {'flight': [{'bounded_updates': True, 'gain_rate_limit': 0.5},
                                       {'bounded_updates': False, 'gain_rate_limit': 0.5}]}}},
      'sweep.points.flight: flight.bounded_updates shapes only the plans of case 2'),
+    ({'sweep': {'points': {'ocp.worst_case': ['bounds', 'vertices']}}},
+     'sweep.points.ocp.worst_case: with one uncertain parameter the bounds of P are the '
+     'vertices of the box'),
+    ({'cases': [0, 1], 'sweep': {'points': {'ocp.feedback_states': [['x', 'h'], ['h']]}}},
+     'sweep.points.ocp.feedback_states: ocp.feedback_states shapes only the plans of cases 2, 3'),
+    ({'cases': [0], 'sweep': {'points': {'ocp.weight_units': ['sensitivity', 'deviation']}}},
+     'ocp.weight_units shapes only the plans of cases 1, 2, 3, but this campaign has cases [0]'),
     # nothing random between the samples of a grid node: identical runs
     ({'dispersions': {'m': {'dist': 'grid', 'values': [6.0, 6.6]}}, 'samples': 3,
       'loop': {'simulator': 'ideal'}},
@@ -433,6 +440,10 @@ def test_accepted_neighbours_of_the_refused_specs():
                    {'plan_options': 'article', 'cases': [2],
                     'sweep': {'points': {'ocp.bounded_updates': [True, False]}}},
                    {'cases': [2], 'sweep': {'points': {'flight.bounded_updates': [True, False]}}},
+                   {'sweep': {'points': {'ocp.feedback_states': [['x', 'h'], ['h']]}}},
+                   {'problem': {'config': CONFIG, 'overrides': {'ocp.nodes': 30, 'uncertain.m': {
+                       'nominal': 6.0, 'lower': 5.5, 'upper': 6.5}}}, 'loop': {'estimator': False},
+                    'sweep': {'points': {'ocp.worst_case': ['bounds', 'vertices']}}},
                    {'cases': [3], 'sweep': {'points': {'flight.terminal_trim': [True, False]}}},
                    {'sweep': {'points': {'ocp': [{'nodes': 30, 'update_delay': 0.0},
                                                  {'nodes': 40, 'update_delay': 1.0}]}}}):

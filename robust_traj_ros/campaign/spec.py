@@ -72,9 +72,10 @@ VOLATILE_COLUMNS = ("worker", "hostname", "pid", "sim_time_s", "sim_cpu_s", "sol
 LOOP_FLIGHT_FIELDS = ("rate_hz", "hold_compensation", "estimate_weighting")
 #: ocp options that only the robust cases see -> the cases that do (case 0 has no S, K;
 #: only cases 2 and 3 have gains; case 3 always bounds its updates, case 2 only with
-#: ``bounded_updates``)
-ROBUST_OCP_FIELDS = {"sensitivity_weights": (1, 2, 3), "gain_bounds": (2, 3),
-                     "gain_hold": (2, 3), "gain_regularization": (2, 3),
+#: ``bounded_updates``; ``worst_case`` picks where the bounded updates are imposed)
+ROBUST_OCP_FIELDS = {"sensitivity_weights": (1, 2, 3), "weight_units": (1, 2, 3),
+                     "gain_bounds": (2, 3), "gain_hold": (2, 3), "gain_regularization": (2, 3),
+                     "feedback_states": (2, 3), "worst_case": (2, 3),
                      "bounded_updates": (2,), "gain_rate_limit": (2, 3), "update_delay": (2, 3)}
 #: ocp options whose ``flight`` namesakes replace them in the plans of cases 2 and 3 with
 #: ``plan_options: flight`` (:attr:`~robust_traj_ros.core.problem.Problem.flight_ocp`)
@@ -708,7 +709,8 @@ def _cases_text(seen) -> str:
     return f"case{'s' if len(seen) > 1 else ''} {', '.join(map(str, seen))}"
 
 
-def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options: str) -> None:
+def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options: str,
+                            n_params: int = 1) -> None:
     """A sweep must change what is flown (``flight``, robust-only ``ocp`` and per-case or
     start ``solver`` options are checked).
 
@@ -722,7 +724,8 @@ def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options:
     of :data:`FLIGHT_REPLACED_OCP_FIELDS` from ``flight``. A ``solver.case<N>.<option>``
     shapes case N only and a ``solver.start.<option>`` the robust cases' start only. A
     whole ``ocp`` or ``flight`` mapping is judged by the keys that differ between its
-    values."""
+    values. ``ocp.worst_case`` with ``n_params`` = 1 uncertain parameter: the bounds of P
+    are its vertices."""
     keys = path.split(".")
     if keys[0] == "solver" and len(keys) >= 3:
         option = ".".join(keys[1:])
@@ -742,6 +745,11 @@ def _check_sweep_has_effect(path: str, values: list, cases: tuple, plan_options:
         fields = [keys[1]] if len(keys) >= 2 else _varying_keys(values)
         if not fields or any(f not in ROBUST_OCP_FIELDS for f in fields):
             return                      # (an option every case sees)
+        if fields == ["worst_case"] and n_params == 1:
+            raise ConfigError(
+                f"sweep.points.{path}: with one uncertain parameter the bounds of P are the "
+                f"vertices of the box, so ocp.worst_case bounds and vertices impose the same "
+                f"updates and every sweep point would fly the same plans")
         seen = set()
         for f in fields:
             reach = set(ROBUST_OCP_FIELDS[f])
@@ -869,7 +877,7 @@ def spec_from_dict(raw: Mapping, source: Optional[str] = None) -> CampaignSpec:
             lists.append((k, vals))
         sweep_paths = tuple(k for k, _ in lists)
         for k, vals in lists:
-            _check_sweep_has_effect(k, vals, cases, plan_options)
+            _check_sweep_has_effect(k, vals, cases, plan_options, base.model.np)
         for a in sweep_paths:             # one path inside another: set in key order, the
             for b in sweep_paths:         # outer one would overwrite the inner one's values
                 ka, kb = _path_keys(a), _path_keys(b)
