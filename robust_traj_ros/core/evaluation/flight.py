@@ -151,24 +151,53 @@ class FlightResult:
 
 
 def predict_state(model: Model, plan: Plan, t: float, x, t_go: float, p, lead: float = 0.0,
-                  steps_per_s: int = 200) -> np.ndarray:
+                  period: Optional[float] = None, steps_per_s: int = 200) -> np.ndarray:
     """x(t_go) predicted from x(t) by RK4 of the model at p under the predicted law (13):
-    where the aircraft will be when a re-plan computed now starts flying."""
-    n = max(1, int(np.ceil((t_go - t) * steps_per_s)))
-    h = (t_go - t) / n
+    where the aircraft will be when a re-plan computed now starts flying.
+
+    ``period``: the flight as the sampled controller flies it, a command at each tick
+    t + k period before t_go (the law ``lead`` ahead, saturated) held until the next one.
+    None: the continuous law, which a command held with the mid-hold lead (T/2) flies to
+    O(T^2); a ``lead`` there would shift every control by it, so it must be 0.
+    """
+    if period is None and lead != 0.0:
+        raise ValueError(f"lead: {lead!r} compensates the hold of a sampled command; "
+                         "predict_state needs its period (period=None is the continuous "
+                         "law, lead 0)")
+    if period is not None and not (np.isfinite(period) and period > 0):
+        raise ValueError(f"period: must be a time > 0 s, got {period!r}")
     x = np.asarray(x, float).copy()
 
-    def f(tt, xx):
-        u = np.clip(command(plan, "predicted", tt, p_est=p, lead=lead), model.u_lb, model.u_ub)
+    def f(xx, u):
         return np.array(model.f(xx, u, p)).ravel()
 
-    for i in range(n):
-        ti = t + i * h
-        k1 = f(ti, x)
-        k2 = f(ti + h / 2, x + h / 2 * k1)
-        k3 = f(ti + h / 2, x + h / 2 * k2)
-        k4 = f(ti + h, x + h * k3)
-        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    def law(tt):
+        return np.clip(command(plan, "predicted", tt, p_est=p, lead=lead), model.u_lb,
+                       model.u_ub)
+
+    def rk4(x, ta, tb, held):
+        n = max(1, int(np.ceil((tb - ta) * steps_per_s - 1e-9)))
+        h = (tb - ta) / n
+        for i in range(n):
+            ti = ta + i * h
+            if held is not None:
+                ua = ub = uc = held
+            else:
+                ua, ub, uc = law(ti), law(ti + h / 2), law(ti + h)
+            k1 = f(x, ua)
+            k2 = f(x + h / 2 * k1, ub)
+            k3 = f(x + h / 2 * k2, ub)
+            k4 = f(x + h * k3, uc)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    if period is None:
+        return rk4(x, t, t_go, None)
+    k = 0
+    while t + k * period < t_go - 1e-9:      # the ticks of the plan being replaced
+        ta = t + k * period
+        x = rk4(x, ta, min(ta + period, t_go), law(ta))
+        k += 1
     return x
 
 
@@ -336,10 +365,12 @@ class _Replan(LoopHooks):
                 and t + st.replan_latency < plan.tf - 1.0:
             p, var = est[1], est[2]
             t_go = t + st.replan_latency
-            lead = loop.ctl.lead
-            x_go = predict_state(model, plan, t, y, t_go, p, lead)
+            # the held commands fly the continuous law: the state from those commands
+            # (their lead and period), the continuation from the law at t_go itself (the
+            # lead is the new plan's, at its first tick)
+            x_go = predict_state(model, plan, t, y, t_go, p, loop.ctl.lead, loop.T)
             try:
-                u_go = command(plan, "predicted", t_go, p_est=p, lead=lead)
+                u_go = command(plan, "predicted", t_go, p_est=p)
                 new = replan_remaining(model, self.ocp_settings, plan.case, plan, t_go, x_go,
                                        p, np.sqrt(var), u_now=u_go,
                                        method=st.replan_method,
