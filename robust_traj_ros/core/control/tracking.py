@@ -172,9 +172,10 @@ class TrackingController:
     def set_estimate_weighting(self, weighting: str) -> None:
         """``none``: use the estimate as it is; ``shrink``: weight it by its confidence,
         p = p0 + lambda (p_est - p0) with lambda = s_P^2 / (s_P^2 + var_est) per parameter,
-        s_P^2 = half_width^2 / 3 the variance of a uniform prior on P: the posterior mean
-        of p under that prior, so an estimate whose variance is still large moves the
-        update little, and one that has converged moves it fully."""
+        s_P^2 = half_width^2 / 3 the variance of a uniform distribution over P: the
+        posterior mean of p under a Gaussian prior about p0 of that variance (docs/method.md
+        8.6), so an estimate whose variance is still large moves the update little, and
+        one that has converged moves it fully."""
         if weighting not in ('none', 'shrink'):
             raise ValueError(f"estimate_weighting: {weighting!r} is not one of ['none', 'shrink']")
         self._weighting = weighting
