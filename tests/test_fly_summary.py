@@ -193,6 +193,19 @@ def test_the_hold_is_measured_from_the_controllers_first_hold_command(problem):
     assert full_summary(flight(problem, hold_at=None))['hold'] is None
 
 
+def test_the_figures_hold_starts_where_the_summarys_does(problem):
+    """The fly figures' hold band starts at the hold's first command, as the summary's
+    hold (it started at tf); a flight that never held has none."""
+    tf = get_plan(3).tf
+    for hold_at, start in ((tf + 1.0, tf + 1.0), (None, None)):
+        b = flight(problem, hold_at=hold_at)
+        b.controller = SimpleNamespace(core=SimpleNamespace(recorded=[]))
+        d = plots.FlightData(**fly.flight_data(b))
+        assert d.hold_start == (pytest.approx(start) if start else None)
+        hold = full_summary(b)['hold']
+        assert (hold and hold['start_s']) == d.hold_start
+
+
 def test_no_hold_is_reported_when_none_was_flown(problem):
     """--hold-time 0: the flight ends at the first control instant after tf, the hold's
     first command; no sample shows the hold law at work, and none is reported."""

@@ -158,11 +158,12 @@ def flown_data(problem):
     m = problem.model
     r = fly_loop(plan, m, m.p_ub, LoopSettings.from_flight(problem.flight, extra_time=5.0))
     within = np.clip(r.u_law, m.u_lb, m.u_ub)
+    hold = next(t for t, mode in zip(r.t, r.modes) if t >= plan.tf and mode.startswith('hold'))
     d = plots.FlightData(
         t=r.t, x=r.x, ctl_t=r.t, u_law=r.u_law, u=r.u,
         saturated=np.abs(r.u_law - within) > 1e-9, rate_limited=np.abs(r.u - within) > 1e-9,
         est_t=r.t, est_p=r.p_est, est_var=np.repeat(r.variance[:, None], m.np, axis=1),
-        p_true=m.p_ub, title='case 3, test', period=r.hold_period)
+        p_true=m.p_ub, title='case 3, test', period=r.hold_period, hold_start=float(hold))
     return plan, d
 
 
@@ -186,6 +187,49 @@ def test_fly_figures_have_units_and_legends_outside(problem, flown_data, tmp_pat
     assert [a.get_ylabel() for a in dev.axes] == ['x - x_plan [m]', 'y - y_plan [m]',
                                                   'h - h_plan [m]', 'V - V_plan [m/s]']
     assert all(len(a.lines) == 3 for a in dev.axes)          # zero, flown, prediction
+
+
+def _hold_bands(fig):
+    """The x extents of the hold bands of a figure's panels."""
+    from matplotlib.colors import to_rgba
+    grey = to_rgba(plots.HOLD_BAND['color'])
+    return [tuple(np.round(p.get_path().get_extents(p.get_patch_transform()
+                                                     + p.get_data_transform()
+                                                     - ax.transData).intervalx, 9))
+            for ax in fig.axes for p in ax.patches if p.get_facecolor() == grey]
+
+
+def test_fly_hold_band_starts_at_the_holds_first_command(problem, flown_data, tmp_path,
+                                                         monkeypatch):
+    """The band 'hold after tf' of the states, controls and estimate figures starts where
+    the summary's hold does, at the controller's first hold command (it started at tf), and
+    the track's dotted hold too; a flight that did not hold has no band and no legend
+    entry for it."""
+    import dataclasses
+    plan, d = flown_data
+    start = plan.tf + 0.5                      # (the fixture's: one control period after tf)
+    figs = {}
+    monkeypatch.setattr(plots, 'save', lambda fig, path: figs.setdefault(path.name, fig) and
+                        path)
+    for draw in (plots._fly_states, plots._fly_controls, plots._fly_estimate,
+                 plots._fly_track):
+        draw(problem.model, plan, dataclasses.replace(d, hold_start=start),
+             tmp_path / f'{draw.__name__}.png')
+    for name in ('_fly_states.png', '_fly_controls.png', '_fly_estimate.png'):
+        bands = _hold_bands(figs[name])
+        assert bands and all(b[0] == pytest.approx(start) for b in bands), (name, bands)
+        assert bands[0][1] == pytest.approx(d.t[-1], abs=d.period), name
+    dotted = [ln for ln in figs['_fly_track.png'].axes[0].lines if ln.get_linestyle() == ':']
+    assert dotted[0].get_xdata()[0] == pytest.approx(
+        d.x[np.searchsorted(d.t, start - 1e-9), 0])
+    figs.clear()
+    no_hold = dataclasses.replace(d, hold_start=None)
+    for draw in (plots._fly_states, plots._fly_track):
+        draw(problem.model, plan, no_hold, tmp_path / f'{draw.__name__}.png')
+    assert not _hold_bands(figs['_fly_states.png'])
+    for fig in figs.values():
+        legend = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+        assert not any('hold' in t for t in legend), legend
 
 
 def test_fly_figures_drawn_in_parallel_are_the_serial_ones(problem, flown_data, tmp_path):

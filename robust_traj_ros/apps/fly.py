@@ -392,7 +392,8 @@ def flight_data(b) -> dict:
         est_t=np.array([e[0] - t0 for e in est]), est_p=arr([e[1] for e in est], npar),
         est_var=arr([e[2] for e in est], npar),
         p_true=np.array([b.true_parameters[n] for n in m.parameter_names]),
-        title=f"case {b.case}, {b.mode}, true {_truth(b)}", period=b.period)
+        title=f"case {b.case}, {b.mode}, true {_truth(b)}", period=b.period,
+        hold_start=hold_start(b))
 
 
 # --------------------------------------------------------------------- CLI

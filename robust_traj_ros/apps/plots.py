@@ -3,8 +3,8 @@
 The style: :data:`STYLE` (matplotlib rc settings applied while a figure is built and
 saved) and one look per role: the plan black, the flown aircraft orange, predictions
 blue dashed, bounds red and named, targets grey dotted and named, the final time tf a
-grey dashed line, the hold after tf a grey band; every axis with its unit (angles in
-deg); legends above the panels, never on the data.
+grey dashed line, the hold after tf a grey band (from the hold's first command); every
+axis with its unit (angles in deg); legends above the panels, never on the data.
 
 Figures are bare :class:`matplotlib.figure.Figure` objects with an Agg canvas of their
 own: no pyplot, so the matplotlib backend stays the user's (``MPLBACKEND``; a notebook
@@ -241,10 +241,18 @@ def _legend_above(fig: Figure, handles, title: str, ncol: Optional[int] = None):
                title=title, title_fontsize=10.5)
 
 
-def _tf_marks(ax, tf: float, t_end: Optional[float] = None) -> None:
+def _tf_marks(ax, tf: float, d: Optional["FlightData"] = None,
+              t_end: Optional[float] = None) -> None:
+    """The final time tf, and the hold band of flight ``d`` from its first command to
+    ``t_end`` (:func:`_holds`)."""
     ax.axvline(tf, **TF_LINE)
-    if t_end is not None and t_end > tf:
-        ax.axvspan(tf, t_end, zorder=0, **HOLD_BAND)
+    if d is not None and _holds(d, t_end):
+        ax.axvspan(d.hold_start, t_end, zorder=0, **HOLD_BAND)
+
+
+def _holds(d: "FlightData", t_end: float) -> bool:
+    """Whether flight ``d`` held after tf before ``t_end`` (a first hold command known)."""
+    return d.hold_start is not None and t_end > d.hold_start
 
 
 def _tf_handles(with_hold: bool) -> list:
@@ -464,7 +472,10 @@ class FlightData:
     ``t``, ``x``: the true state (T, nx); ``ctl_*``: the controller's ticks (the law's
     command before the limits, the applied command, per control whether it was
     saturated or rate-limited); ``est_*``: the estimator's outputs (p and variance per
-    parameter); ``p_true``: the true parameters; ``title``: what was flown."""
+    parameter); ``p_true``: the true parameters; ``title``: what was flown; ``hold_start``:
+    the plan time of the terminal hold's first command (the controller's first ``hold``
+    after tf, :func:`robust_traj_ros.apps.fly.hold_start`: the summary's hold starts
+    there too), None if no hold was flown (no hold band)."""
 
     t: np.ndarray
     x: np.ndarray
@@ -479,6 +490,7 @@ class FlightData:
     p_true: np.ndarray
     title: str
     period: float
+    hold_start: Optional[float] = None
 
 
 def plan_sensitivity(plan: Plan, model: Model) -> np.ndarray:
@@ -546,7 +558,7 @@ def _fly_states(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     t_end = float(d.t[-1])
     for i, (s, ax) in enumerate(zip(model.states, axes)):
         f = display(s.unit)[0]
-        _tf_marks(ax, plan.tf, t_end)
+        _tf_marks(ax, plan.tf, d, t_end)
         ax.plot(tp, Xp[:, i] * f, **PLAN)
         ax.plot(d.t, d.x[:, i] * f, **FLOWN)
         if s.final is not None:
@@ -559,7 +571,7 @@ def _fly_states(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     _legend_above(fig, [Line2D([], [], label="plan (nominal p0)", **PLAN),
                         Line2D([], [], label="flown (true state)", **FLOWN),
                         Line2D([], [], label="final target", **TARGET)]
-                  + _tf_handles(t_end > plan.tf), f"States: {d.title}")
+                  + _tf_handles(_holds(d, t_end)), f"States: {d.title}")
     return save(fig, path)
 
 
@@ -571,7 +583,7 @@ def _fly_controls(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     t_end = float(max(d.t[-1], d.ctl_t[-1] + d.period if len(d.ctl_t) else 0.0))
     for j, (c, ax) in enumerate(zip(model.controls, axes)):
         f = display(c.unit)[0]
-        _tf_marks(ax, plan.tf, t_end)
+        _tf_marks(ax, plan.tf, d, t_end)
         for a, b in _intervals(d.ctl_t, d.saturated[:, j], d.period):
             ax.axvspan(a, b, zorder=0.5, **SATURATED)
         for a, b in _intervals(d.ctl_t, d.rate_limited[:, j], d.period):
@@ -602,7 +614,7 @@ def _fly_controls(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
                               facecolor=SATURATED["color"], alpha=SATURATED["alpha"]),
                         Patch(label="rate-limited", facecolor=RATE_LIMITED["color"],
                               alpha=RATE_LIMITED["alpha"])]
-                  + _tf_handles(t_end > plan.tf), f"Controls: {d.title}", ncol=4)
+                  + _tf_handles(_holds(d, t_end)), f"Controls: {d.title}", ncol=4)
     return save(fig, path)
 
 
@@ -610,11 +622,14 @@ def _fly_track(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     ix, iy, ih = (model.state_names.index(n) for n in ("x", "y", "h"))
     tp = np.linspace(0.0, plan.tf, 400)
     Xp = plan.state(tp)
-    after = d.t > plan.tf + 1e-9
+    # the hold dotted from its first command on (the sample there in both lines)
+    hold = d.hold_start if _holds(d, float(d.t[-1])) else math.inf
+    after = d.t >= hold - 1e-9
+    before = d.t <= hold + 1e-9
     fig = figure((13, 5.2))
     ax = fig.add_subplot(1, 2, 1)
     ax.plot(Xp[:, ix], Xp[:, iy], **PLAN)
-    ax.plot(d.x[~after, ix], d.x[~after, iy], **FLOWN)
+    ax.plot(d.x[before, ix], d.x[before, iy], **FLOWN)
     if after.any():
         ax.plot(d.x[after, ix], d.x[after, iy], color=FLOWN["color"], lw=1.0, ls=":")
     ax.plot(Xp[0, ix], Xp[0, iy], "o", color="k", ms=5)
@@ -625,7 +640,7 @@ def _fly_track(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     ax.set_title("ground track")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     ax3.plot(Xp[:, ix], Xp[:, iy], Xp[:, ih], **PLAN)
-    ax3.plot(d.x[~after, ix], d.x[~after, iy], d.x[~after, ih], **FLOWN)
+    ax3.plot(d.x[before, ix], d.x[before, iy], d.x[before, ih], **FLOWN)
     if after.any():
         ax3.plot(d.x[after, ix], d.x[after, iy], d.x[after, ih], color=FLOWN["color"],
                  lw=1.0, ls=":")
@@ -634,13 +649,14 @@ def _fly_track(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     ax3.set_zlabel(label("h", model.states[ih].unit))
     ax3.set_title("plan and flight in 3D")
     ax3.view_init(elev=22, azim=-62)
-    _legend_above(fig, [Line2D([], [], label="plan (nominal p0)", **PLAN),
-                        Line2D([], [], label="flown", **FLOWN),
-                        Line2D([], [], color=FLOWN["color"], lw=1.0, ls=":",
-                               label="flown, hold after tf"),
-                        Line2D([], [], marker="o", color="k", ls="", label="start"),
-                        Line2D([], [], marker="s", color="k", ls="", label="end of plan (tf)")],
-                  f"Track: {d.title}")
+    handles = [Line2D([], [], label="plan (nominal p0)", **PLAN),
+               Line2D([], [], label="flown", **FLOWN)]
+    if after.any():
+        handles.append(Line2D([], [], color=FLOWN["color"], lw=1.0, ls=":",
+                              label="flown, hold after tf"))
+    handles += [Line2D([], [], marker="o", color="k", ls="", label="start"),
+                Line2D([], [], marker="s", color="k", ls="", label="end of plan (tf)")]
+    _legend_above(fig, handles, f"Track: {d.title}")
     return save(fig, path)
 
 
@@ -649,7 +665,7 @@ def _fly_estimate(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
     axes = fig.subplots(model.np, 1, sharex=True, squeeze=False)[:, 0]
     t_end = float(d.t[-1])
     for i, (q, ax) in enumerate(zip(model.parameters, axes)):
-        _tf_marks(ax, plan.tf, t_end)
+        _tf_marks(ax, plan.tf, d, t_end)
         ax.axhspan(q.lower, q.upper, color="C2", alpha=0.08, lw=0)
         ax.axhline(q.nominal, color="0.5", lw=0.9, ls="-.")
         ax.axhline(d.p_true[i], color="k", lw=1.5)
@@ -675,7 +691,7 @@ def _fly_estimate(model: Model, plan: Plan, d: FlightData, path: Path) -> Path:
                         Patch(facecolor="C0", alpha=0.2, label="+- 2 sigma"),
                         Patch(facecolor="C2", alpha=0.15, label="design interval P"),
                         Line2D([], [], color="0.5", lw=0.9, ls="-.", label="nominal p0")]
-                  + _tf_handles(t_end > plan.tf), f"Parameter estimate: {d.title}", ncol=4)
+                  + _tf_handles(_holds(d, t_end)), f"Parameter estimate: {d.title}", ncol=4)
     return save(fig, path)
 
 
