@@ -114,6 +114,32 @@ def test_compare_table_names_its_timings():
     assert table.splitlines()[-1].split()[-4:] == ['1.25', '0.500', '3', '7.5']
 
 
+def test_stress_tables_say_their_units_and_noise_in_words():
+    """The stress table's header said no unit for x dev, h(tf), V(tf) and printed the
+    noise as a Python dict and the estimator as True; now a line names the columns' units,
+    the noise is 'sigma h 0.05 m, V 0.05 m/s' (JSBSim's table too)."""
+    from robust_traj_ros.apps import stress
+    case = {'terminal_error': {'h': 0.1, 'V': 0.2}, 'estimate_error_pct': 0.9,
+            'law': 'predicted', 'x_dev_max_m': 0.3, 'x_dev_final_m': 0.2, 'h_dev_max_m': 1.0,
+            'saturation_s': 0.0, 'diverged': False}
+    summary = {'problem': 'p', 'rate_hz': 50.0, 'seeds': [0], 'estimator': True,
+               'hold_compensation': True, 'replan': False,
+               'noise_std': {'h': 0.05, 'V': 0.05}, 'cases': {'3': case}}
+    units = {'h': 'm', 'V': 'm/s'}
+    lines = stress.format_stress(summary, ['CD0'], units).splitlines()
+    head = '\n'.join(lines[:-3])
+    assert 'noise sigma h 0.05 m, V 0.05 m/s, EKF in the loop: yes;' in lines[0]
+    assert 'all in m, m/s' in head and 'x final: |x - x_plan| at tf' in head
+    assert 'CD0 err%: the error of the CD0 the law uses at tf, in % of the true value' in head
+    assert "{'h'" not in head and 'True' not in head
+    assert lines[-3].split()[2:5] == ['x', 'dev', 'x']           # the column header row
+    quiet = {**summary, 'noise_std': {'h': 0.0}, 'estimator': False}
+    assert 'no noise, EKF in the loop: no' in stress.format_stress(quiet, ['CD0'])
+    jsb = {**summary, 'aircraft': 'rtr_uav', 'cases': {}}
+    assert 'noise sigma h 0.05 m, V 0.05 m/s, EKF in the loop: yes' in \
+        stress.format_stress_jsbsim(jsb, units)
+
+
 # -------------------------------------------------------------------- the figures
 def _axes_have_units(fig):
     for ax in fig.axes:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import collections
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -44,7 +44,11 @@ from robust_traj_ros.apps.common import (
 )
 from robust_traj_ros.core.checks import ConfigError, check_number
 from robust_traj_ros.core.evaluation.flight import LoopSettings, fly_loop
-from robust_traj_ros.core.evaluation.metrics import error_parameter, run_metrics
+from robust_traj_ros.core.evaluation.metrics import (
+    DIVERGED_X_M,
+    error_parameter,
+    run_metrics,
+)
 from robust_traj_ros.core.ocp import certificate
 from robust_traj_ros.core.ocp.case import Case
 from robust_traj_ros.core.ocp.plan import Plan
@@ -107,6 +111,7 @@ def run(args) -> int:
     """``robust-traj stress``: 0 on success (2 configuration error, 3 solver failure)."""
     check_arguments(args)                   # before the solves, not after them
     problem = problem_from_args(args)
+    units = {st.name: st.unit for st in problem.model.states}
     if args.vehicle == "jsbsim":
         summary = run_stress_jsbsim(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                                     estimator=not args.no_estimator,
@@ -118,7 +123,7 @@ def run(args) -> int:
         if args.json:
             print_json(summary)
         else:
-            print(format_stress_jsbsim(summary))
+            print(format_stress_jsbsim(summary, units))
         return 0
     summary = run_stress(problem, seeds=tuple(args.seeds), rate_hz=args.rate,
                          estimator=not args.no_estimator,
@@ -130,7 +135,7 @@ def run(args) -> int:
         print_json({**summary, "cases": {k: {kk: vv for kk, vv in v.items() if kk != "per_run"}
                                          for k, v in summary["cases"].items()}})
     else:
-        print_output(format_stress(summary, problem.model.parameter_names))
+        print_output(format_stress(summary, problem.model.parameter_names, units))
     return 0
 
 
@@ -289,6 +294,18 @@ def _loop_note(summary: dict) -> str:
             f"{' (reference mid-hold)' if summary['hold_compensation'] else ''}")
 
 
+def _noise_note(summary: dict, state_units: Optional[Mapping[str, str]] = None) -> str:
+    """The measurement noise in a stress table's header line: ``noise sigma h 0.05 m, V
+    0.05 m/s`` (the units of ``state_units``, state name -> unit, where given), ``no
+    noise`` without."""
+    units = state_units or {}
+    noise = summary.get("noise_std") or {}
+    if not any(noise.values()):
+        return "no noise"
+    return "noise sigma " + ", ".join(
+        f"{k} {v:g}" + (f" {units[k]}" if units.get(k) else "") for k, v in noise.items())
+
+
 def _replan_note(summary: dict) -> str:
     """The re-plan in a stress table's header line ('' without one)."""
     if not summary.get("replan"):
@@ -298,14 +315,17 @@ def _replan_note(summary: dict) -> str:
             + ") once the estimate converged")
 
 
-def format_stress_jsbsim(summary: dict) -> str:
-    """The JSBSim stress table: one row per case and CD0 scale."""
+def format_stress_jsbsim(summary: dict, state_units: Optional[Mapping[str, str]] = None
+                         ) -> str:
+    """The JSBSim stress table: one row per case and CD0 scale; ``state_units``: state name
+    -> unit, for the noise (:func:`_noise_note`)."""
     head = (f"{'case':>10} {'CD0':>5} | {'x dev':>6} {'h dev':>6} | {'x nom':>6} {'h nom':>6} | "
             f"{'x pred':>6} {'h pred':>6} | {'x(tf)':>7} {'h(tf)':>7} | {'V(tf)':>6} "
             f"{'gam(tf)':>7} | {'CD0 err%':>8}")
     replan = _replan_note(summary)
     lines = [f"{summary['problem']} on JSBSim {summary['aircraft']}: {_loop_note(summary)}"
-             f", noise {summary['noise_std']}, EKF in the loop: {summary['estimator']}{replan}; "
+             f", {_noise_note(summary, state_units)}, EKF in the loop: "
+             f"{'yes' if summary['estimator'] else 'no'}{replan}; "
              f"worst of seeds {summary['seeds']}",
              "x/h dev: max |x - x_plan|, |h - h_plan| over [0, tf]; nom: against the same plan "
              "flown at p0 (same seed); pred: the point mass's max |S (p - p0)|;",
@@ -345,10 +365,12 @@ def _certificate_brief(cert) -> dict | None:
     return {k: cert[k] for k in ("ok", "tolerance", "sensitivity_error", "worst")}
 
 
-def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
+def format_stress(summary: dict, parameter_names: Sequence[str],
+                  state_units: Optional[Mapping[str, str]] = None) -> str:
     """The stress table (one row per plan); ``parameter_names``: the model's uncertain
     parameters (``Model.parameter_names``; the estimate error is that of the one the EKF
-    estimates, CD0)."""
+    estimates, CD0); ``state_units``: state name -> unit, for the noise
+    (:func:`_noise_note`)."""
     names = ", ".join(parameter_names)
     estimated = parameter_names[error_parameter(parameter_names)]
     replan = _replan_note(summary)
@@ -356,9 +378,15 @@ def format_stress(summary: dict, parameter_names: Sequence[str]) -> str:
             f"{'V(tf)':>7} {'sat [s]':>7} {estimated + ' err%':>8} {'diverged':>8} "
             f"{'certificate':>11}")
     lines = [f"{summary['problem']}: {_loop_note(summary)}, saturation + "
-             f"rate limits, noise {summary['noise_std']}, EKF in the loop: "
-             f"{summary['estimator']}{replan}"
+             f"rate limits, {_noise_note(summary, state_units)}, EKF in the loop: "
+             f"{'yes' if summary['estimator'] else 'no'}{replan}"
              f"; worst of {names} = p_lb, p_ub x seeds {summary['seeds']}",
+             "x dev, h dev: max |x - x_plan|, |h - h_plan| over [0, tf]; x final: |x - x_plan| "
+             "at tf; h(tf), V(tf): |error| against the final targets; all in m, m/s; sat: "
+             "the time one control's command spent outside its bounds;",
+             f"{estimated} err%: the error of the {estimated} the law uses at tf, in % of the "
+             f"true value; diverged: a run more than {DIVERGED_X_M:g} m off the plan or whose "
+             "simulation failed",
              head, "-" * len(head)]
     for key, c in summary["cases"].items():
         te = c["terminal_error"]
