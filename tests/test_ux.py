@@ -151,13 +151,15 @@ def _axes_have_units(fig):
 
 
 def _legends_clear_of_the_axes(fig):
-    """Every legend (the figure's, or one above each panel) lies outside every panel."""
+    """Every legend (the figure's, or one above each panel) lies outside every panel and
+    inside the figure."""
     fig.canvas.draw()
     r = fig.canvas.get_renderer()
     legends = list(fig.legends) + [a.get_legend() for a in fig.axes if a.get_legend()]
     assert legends
     for leg in legends:
         box = leg.get_window_extent(r).padded(-1.0)
+        assert fig.bbox.contains(box.x0, box.y0) and fig.bbox.contains(box.x1, box.y1), leg
         assert not any(box.overlaps(a.get_window_extent(r)) for a in fig.axes
                        if a.axison and a.name != '3d'), leg
 
@@ -407,6 +409,30 @@ def test_compare_figures_have_units(problem, plans, tmp_path, monkeypatch):
         _legends_clear_of_the_axes(fig)
     sens = [a.get_ylabel() for a in figs['sensitivities.png'].axes if a.axison]
     assert sens[0] == '|dx/dCD0| x 0.0045 [m]' and sens[4] == '|dgamma/dCD0| x 0.0045 [deg]'
+    # a failed certificate's S is an artefact of the transcription: the legend says so
+    legend = [t.get_text() for leg in figs['sensitivities.png'].legends
+              for t in leg.get_texts()]
+    failed = [c for c, plan in plans.items() if not plan.certificate['ok']]
+    assert failed, 'the test needs a plan whose certificate fails'
+    for c, plan in plans.items():
+        entry = next(t for t in legend if t.startswith(f'case {c}'))
+        assert ('certificate FAIL' in entry) == (c in failed), entry
+
+
+def test_sensitivity_legend_of_failed_certificates_fits_the_figure(problem, tmp_path,
+                                                                   monkeypatch):
+    """At N = 30 the certificates of cases 1-3 fail, and their long legend entries in
+    four columns ran off both sides of sensitivities.png."""
+    figs = []
+    monkeypatch.setattr(plots, 'save', lambda fig, path: figs.append(fig) or path)
+    sens = {}
+    for c in range(4):
+        plan = get_plan(c)
+        S = plan.S if plan.S is not None else plots.plan_sensitivity(plan, problem.model)
+        sens[f'case {c} (certificate FAIL 0.500: the transcription\'s S, not the flown '
+             "system's)"] = (plan.t, S)
+    plots.plot_sensitivities(sens, problem.model, tmp_path / 's.png')
+    _legends_clear_of_the_axes(figs[0])
 
 
 def test_compare_prints_its_table_when_the_figures_cannot_be_written(problem, tmp_path,

@@ -17,7 +17,9 @@ warning on stderr.
 Figures (``--out-dir``, default ``out/compare``): ``deviation.png`` (|x - x_nom| and
 |h - h_nom| over time of every case at p_lb and p_ub, log scale: the method's result at a
 glance), ``case<n>_states_controls.png``, ``case<n>_gains.png`` (cases 2, 3) and
-``sensitivities.png``. The ``--out-dir`` is locked from before the solves to the end
+``sensitivities.png`` (the plans' S at the nodes; a case whose certificate failed is named
+so in the legend: its S is the transcription's, not that of the system that flies it).
+The ``--out-dir`` is locked from before the solves to the end
 (:class:`~robust_traj_ros.apps.common.OutDir`: another run into it is refused, exit status
 2, naming its lock file); the figures are drawn into a temporary directory inside it and
 moved into place together, so the directory holds the figures of one whole compare, this
@@ -275,6 +277,9 @@ def write_figures(problem: Problem, plans: dict[int, Plan], out_dir: Path,
                 (problem.ocp.gain_lower, problem.ocp.gain_upper)), m.nu * 2))
         S = plan.S if plan.S is not None else discrete_sensitivity(m, plan.t, plan.x, plan.u)
         label = f"case {c}" + (" (open loop, not optimized)" if plan.S is None else "")
+        if plan.certificate and not plan.certificate["ok"]:     # S is the nodes' only
+            label += (f" (certificate {certificate.summary(plan.certificate)}: the "
+                      "transcription's S, not the flown system's)")
         sens[label] = (plan.t, S)
     path = out_dir / "sensitivities.png"
     jobs.append(plots.FigureJob(path, lambda p=path: plots.plot_sensitivities(sens, m, p),

@@ -403,7 +403,9 @@ def plot_sensitivities(sens: dict, model: Model, path: Path, param: int = 0) -> 
                             for n, lab in enumerate(sens)],
                       f"State sensitivities S = dx/d{q.name} times the half-width of P "
                       f"({q.name} = {q.nominal:g} +- {dp:g}): the first-order deviation at "
-                      "the ends of P (log scale)", ncol=min(len(sens), 4))
+                      "the ends of P (log scale)",
+                      # long labels (a failed certificate) in two columns: in the figure
+                      ncol=min(len(sens), 4 if max(map(len, sens)) < 40 else 2))
         return save(fig, path)
 
 
