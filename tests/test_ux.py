@@ -96,7 +96,7 @@ def test_ticker_says_something_while_a_step_runs():
     n = len(lines)
     time.sleep(0.05)
     assert len(lines) == n                      # silent once the step is over
-    assert all(line.startswith('step ... ') and line.endswith(' s') for line in lines)
+    assert all(line.startswith('step ... ') and line.endswith(' s wall') for line in lines)
     assert tick.elapsed > 0 and common.TICK_S <= 2.0
 
 

@@ -79,9 +79,10 @@ def stderr(msg: str) -> None:
 
 
 class Ticker:
-    """A line ``<what> ... <n> s`` on ``say`` every ``every`` seconds while the block runs,
-    so that a long step (a build, an IPOPT solve, a validation) is never silent; the line
-    at the step's start is the caller's. The clock counts from the block's start.
+    """A line ``<what> ... <n> s wall`` on ``say`` every ``every`` seconds while the block
+    runs, so that a long step (a build, an IPOPT solve, a validation, a flight) is never
+    silent; the line at the step's start is the caller's. The clock counts wall time from
+    the block's start (``wall``: a flight's progress is not its simulated time).
 
     >>> with Ticker(stderr, "case 3: IPOPT"):
     ...     plan = ocp.solve()
@@ -101,7 +102,7 @@ class Ticker:
 
     def _run(self) -> None:
         while not self._stop.wait(self.every):
-            self.say(f"{self.what} ... {time.perf_counter() - self.t0:.0f} s")
+            self.say(f"{self.what} ... {time.perf_counter() - self.t0:.0f} s wall")
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
