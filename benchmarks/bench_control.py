@@ -171,12 +171,11 @@ def e2e_latency(problem, plan, law: str = "predicted", n: int = 2000, warmup: in
     )
 
     class EventController(ControllerNode):
-        """The shipped node; the state callback runs the tick at once (timed: entry,
-        exit, and the command's publish call)."""
+        """The shipped node, configured and activated (``autostart``); the state callback
+        runs the tick at once (timed: entry, exit, and the command's publish call)."""
 
-        def _setup(self):
-            super()._setup()
-            self._timer.cancel()
+        def _configure(self):
+            super()._configure()
             self.cb = []                      # (entry, exit, publish duration, publish end)
             pub = self.pub_controls
             real = pub.publish
@@ -203,7 +202,9 @@ def e2e_latency(problem, plan, law: str = "predicted", n: int = 2000, warmup: in
     else:
         ex = SingleThreadedExecutor()
     try:
-        ctl = EventController(parameter_overrides=[Parameter("mode", value=law)])
+        ctl = EventController(parameter_overrides=[Parameter("mode", value=law),
+                                                   Parameter("autostart", value=True)])
+        ctl._stop_timer()                     # active, ticking on each state instead
         drv = rclpy.create_node("e2e_driver")
         ex.add_node(ctl)
         ex.add_node(drv)
