@@ -34,9 +34,8 @@ def main(argv=None) -> int:
         for case in Case:
             times, iters, build = [], [], []
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
                 ocp = RobustOCP(problem.model, settings, case)
-                build.append(time.perf_counter() - t0)
+                build.append(ocp.build_time_s)      # (built in a thread of its own)
                 plan = ocp.solve(None if case == Case.NOMINAL else base)
                 times.append(plan.stats.solve_time_s)
                 iters.append(plan.stats.iterations)

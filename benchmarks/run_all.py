@@ -88,6 +88,13 @@ def timed(fn):
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 
+def built(ocp):
+    """``ocp`` once its NLP is built: RobustOCP builds in a thread of its own from its
+    construction on, so a construction is timed up to the end of that build."""
+    ocp.build_time_s                    # waits for the build
+    return ocp
+
+
 def solve_row(problem, settings, case, base, repeats, label="", solver_options=None,
               total=True):
     """Median solve of one case (cases 1-3 from ``base``, case 0 cold)."""
@@ -95,12 +102,14 @@ def solve_row(problem, settings, case, base, repeats, label="", solver_options=N
     row = {"label": label, "N": settings.nodes, "case": int(case), "load_start": load()}
     if total:   # from nothing: empty structure cache, build + solve case 0 (+ case k)
         clear_build_cache()
-        o0, b0, _ = timed(lambda: RobustOCP(m, settings if case == 0 else start_settings(settings),
-                                            0, solver_options=solver_options))
+        o0, b0, _ = timed(lambda: built(RobustOCP(
+            m, settings if case == 0 else start_settings(settings), 0,
+            solver_options=solver_options)))
         p0, s0, _ = timed(lambda: o0.solve())
         tot = b0 + s0
         if case != 0:
-            ok, bk, _ = timed(lambda: RobustOCP(m, settings, case, solver_options=solver_options))
+            ok, bk, _ = timed(lambda: built(RobustOCP(m, settings, case,
+                                                      solver_options=solver_options)))
             _, sk, _ = timed(lambda: ok.solve(p0))
             tot += bk + sk
             row["build_first_s"] = bk
@@ -110,7 +119,8 @@ def solve_row(problem, settings, case, base, repeats, label="", solver_options=N
     walls, cpus, builds, plan = [], [], [], None
     try:
         for _ in range(repeats):
-            o, b, _ = timed(lambda: RobustOCP(m, settings, case, solver_options=solver_options))
+            o, b, _ = timed(lambda: built(RobustOCP(m, settings, case,
+                                                    solver_options=solver_options)))
             builds.append(b)
             plan, w, c = timed(lambda: o.solve(None if case == 0 else base))
             walls.append(plan.stats.solve_time_s)
