@@ -24,13 +24,24 @@ Used by ``run_all.py``.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import statistics
 import sys
 import time
+from typing import Optional
 
 import casadi as ca
 import numpy as np
+
+INSTALL = "pip install -e '.[bench]', i.e. rockit-meco"
+
+
+def rockit_missing() -> Optional[str]:
+    """Why rockit cannot be used here (it is not installed), or None."""
+    if importlib.util.find_spec("rockit") is None:
+        return f"rockit is not installed ({INSTALL})"
+    return None
 
 
 def build_rockit(problem, N: int, case: int, guess: dict, intg: str = "heun", expand=False):
@@ -132,6 +143,10 @@ def main(argv=None) -> int:
     ap.add_argument("--expand", action="store_true", help="rockit with expand=True (SX)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    missing = rockit_missing()
+    if missing:
+        print(f"bench_rockit: {missing}", file=sys.stderr)
+        return 1
     problem = load_problem(args.config)
     rows = []
     for N in args.nodes:

@@ -163,6 +163,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rockit", action="store_true", help="ours only")
     ap.add_argument("--json", default=str(HERE / "results" / "vs_rockit.json"))
     args = ap.parse_args(argv)
+    if not args.no_rockit:
+        import bench_rockit  # noqa: PLC0415
+        missing = bench_rockit.rockit_missing()
+        if missing:
+            ap.error(f"{missing}; --no-rockit measures ours only")
     problem = load_problem(args.config)
     rows = []
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")

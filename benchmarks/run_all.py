@@ -602,7 +602,13 @@ def section_e2e(problem, out, n=2000):
 
 def section_rockit(problem, repeats, out, nodes=(100,), expand=(True, False)):
     """Ours vs rockit with the config's IPOPT options and without the speed options (case
-    0 with mu_init 1e-3 then); both get the same options each time."""
+    0 with mu_init 1e-3 then); both get the same options each time. Skipped, saying so,
+    without rockit."""
+    import bench_rockit  # noqa: PLC0415
+    missing = bench_rockit.rockit_missing()
+    if missing:
+        print(f"rockit: {missing}, skipped", flush=True)
+        return
     rows = []
     for label, pb in (("config", problem), ("speed options off", untuned(problem))):
         rows += _rockit_rows(pb, repeats, nodes, expand, label)
