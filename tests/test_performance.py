@@ -442,3 +442,92 @@ def test_bench_vs_rockit_measures_what_its_table_says(tmp_path, capsys):
     assert text.count("construction + first solve") == 4 and text.count("re-solve") == 4
     assert "ours trapezoidal, case 1: time per iteration ~ N^" in text
     assert data["machine"]["nproc"] and data["started"]
+
+
+# ------------------------------------------------------------ the other benchmark scripts
+def _benchmarks():
+    import sys
+    from pathlib import Path
+    path = str(Path(__file__).resolve().parent.parent / "benchmarks")
+    if path not in sys.path:
+        sys.path.insert(0, path)
+
+
+def test_run_all_times_each_construction_to_the_end_of_its_build(problem, monkeypatch):
+    """RobustOCP builds its NLP in a thread of its own from its construction on: the
+    ``build`` of run_all's rows (first and cached) must time a construction until that
+    build has ended, not the constructor's return. Every OCP solve_row times is built by
+    the time its timing stops (each build made to last a little, so that it cannot end
+    before the constructor returns)."""
+    import time
+
+    _benchmarks()
+    import run_all
+    real_build, real_timed, seen = RobustOCP._build, run_all.timed, []
+
+    def slow_build(self):
+        time.sleep(0.05)
+        return real_build(self)
+
+    def timed(fn):
+        out = real_timed(fn)
+        if isinstance(out[0], RobustOCP):
+            seen.append(out[0]._build_job._thread.is_alive())
+        return out
+
+    st = problem.ocp.with_(nodes=12)
+    base = start_plan(problem.model, st)
+    monkeypatch.setattr(RobustOCP, "_build", slow_build)
+    monkeypatch.setattr(run_all, "timed", timed)
+    row, plan = run_all.solve_row(problem, st, 3, base, 1)
+    assert plan is not None and row["status"] == "Solve_Succeeded"
+    assert seen == [False, False, False]      # case 0 and 3 from nothing, the repeat
+
+
+def test_rockit_benchmarks_without_rockit_say_so(problem, monkeypatch, capsys):
+    """rockit is a bench extra: without it bench_rockit exits 1 and bench_vs_rockit 2 (a
+    usage error pointing to --no-rockit), each naming the package to install, and
+    run_all's rockit section, one of its defaults, is skipped with a message, before any
+    solve; none raises ModuleNotFoundError."""
+    import sys
+
+    _benchmarks()
+    import bench_rockit
+    import bench_vs_rockit
+    import run_all
+    monkeypatch.setitem(sys.modules, "rockit", None)          # not importable
+    assert bench_rockit.main(["--nodes", "12", "--repeats", "1"]) == 1
+    assert "rockit is not installed" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        bench_vs_rockit.main(["--nodes", "12", "--repeats", "1", "--json", "/dev/null"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "rockit-meco" in err and "--no-rockit" in err
+    out = {}
+    run_all.section_rockit(problem, 1, out, nodes=(12,))
+    assert "rockit" not in out and "skipped" in capsys.readouterr().out
+
+
+def body_bench_control_e2e() -> dict:
+    """(child) benchmarks/bench_control.py's e2e latency, a few ticks of each law."""
+    _benchmarks()
+    import bench_control
+    from plan_cache import get_plan, problem
+
+    plan = get_plan(3)
+    rows = [bench_control.e2e_latency(problem(), plan, law, n=5, warmup=2)
+            for law in ("predicted", "feedback")]
+    return {r["law"]: {"n": r["n"], "lost": r["lost"], "mode": r["mode"]} for r in rows}
+
+
+@pytest.mark.ros
+def test_bench_control_e2e_runs_through_the_shipped_controller_node():
+    """The e2e section drives the shipped (managed) controller node: configured and
+    active, each state answered by a command, in the law's mode."""
+    pytest.importorskip("rclpy")
+    from ros_harness import run_ros
+
+    r = run_ros("test_performance:body_bench_control_e2e", {}, timeout=120)
+    for law in ("predicted", "feedback"):
+        assert r[law]["n"] == 5 and r[law]["lost"] == 0, r
+        assert r[law]["mode"].startswith(law), r
