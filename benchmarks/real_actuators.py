@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What each real-actuator improvement buys (issue: robust gains that real actuators
+"""What each real-actuator improvement buys (robust gains that real actuators
 can fly). Flies case 3 (predicted) and case 2 (feedback) through the sampled,
 saturated, rate-limited loop with the EKF at both ends of P, adding one improvement
 at a time, and the hold-compensation effect at 20/50/100 Hz. Prints tables.

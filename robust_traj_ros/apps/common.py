@@ -69,7 +69,7 @@ EXIT_CODES_TEXT = ("exit codes: 0 success, 2 configuration error (names the fiel
                    "range), {own}6 a file could not be written (the system's reason), 130 / "
                    "143 interrupted by SIGINT / SIGTERM")
 
-#: seconds between the progress lines of a long step (the issue's bound: 2 s)
+#: seconds between the progress lines of a long step (never silent for more than 2 s)
 TICK_S = 1.5
 
 
