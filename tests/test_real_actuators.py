@@ -107,7 +107,7 @@ def test_controller_lead_matches_the_compensated_simulation(problem, flown):
 
 
 def test_flown_loop_targets(problem, plans, flown):
-    """The issue's targets with the EKF in the loop, 50 Hz, both ends of P, 3 seeds."""
+    """The real-actuator targets with the EKF in the loop, 50 Hz, both ends of P, 3 seeds."""
     m = problem.model
     settings = LoopSettings.from_flight(problem.flight)
     article2 = plans[2]
