@@ -588,8 +588,25 @@ def test_confidence_weighting(model, plan3):
     out = c.step(t + DT, None, None, [0.018], t + DT, [1e-12 * prior])   # converged
     assert out.p_used[0] == pytest.approx(0.018, rel=1e-9)
     assert out.reasons == ('update (13) with the parameter estimate',)
-    out = c.step(t + 2 * DT, None, None, [0.018], t + 2 * DT, [-1.0])   # invalid: unweighted
-    assert out.p_used[0] == 0.018
+    # no confidence information (a variance missing, non-finite, negative or of the wrong
+    # size): lambda = 0, p0, said in the mode
+    no_var = ('estimate variance missing or invalid (non-finite, negative or wrong size): '
+              'no confidence, using p0 for it')
+    for k, v in enumerate([[-1.0], [math.nan], [math.inf], None, [1e-12, 1e-12], 'x']):
+        tk = t + (2 + k / 10) * DT
+        out = c.step(tk, None, None, [0.018], tk, v)
+        assert np.array_equal(out.p_used, plan3.p0), v
+        assert out.reasons == (no_var,), v
+    out = c.step(t + 2.7 * DT, None, None, [0.018], t + 2.7 * DT, [1e-12 * prior])
+    assert out.p_used[0] == pytest.approx(0.018, rel=1e-9)   # a valid one again: weighted
+    # the value flown, as the re-plan of the flown loop asks for it (no change to c)
+    assert c.flown_parameter([0.018], [var])[0] == pytest.approx(
+        plan3.p0[0] + 0.5 * (0.018 - plan3.p0[0]), rel=1e-12)
+    assert np.array_equal(c.flown_parameter([0.018], [-1.0]), plan3.p0)
+    assert c.flown_parameter([1.0], [0.0])[0] == plan3.p_ub[0]             # clamped to P
+    assert c.last_estimate[0] == 0.018
+    with pytest.raises(ValueError, match='flown_parameter: estimate must be 1 finite'):
+        c.flown_parameter([math.nan], [var])
     c.set_estimate_weighting('none')
     out = c.step(t + 3 * DT, None, None, [0.018], t + 3 * DT, [var])
     assert out.p_used[0] == 0.018

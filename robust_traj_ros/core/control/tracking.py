@@ -175,7 +175,12 @@ class TrackingController:
         s_P^2 = half_width^2 / 3 the variance of a uniform distribution over P: the
         posterior mean of p under a Gaussian prior about p0 of that variance (docs/method.md
         8.6), so an estimate whose variance is still large moves the update little, and
-        one that has converged moves it fully."""
+        one that has converged moves it fully. A parameter whose variance is missing,
+        non-finite or negative (or a variance of the wrong size) carries no confidence
+        information: it is weighted as an infinite variance, lambda = 0, so the law flies
+        p0 for it and the mode says so. That is the limit of the rule itself, and the safe
+        side: the plan is designed about p0, and an estimator that reports no usable
+        variance is not one whose estimate may move the update fully unnoticed."""
         if weighting not in ('none', 'shrink'):
             raise ValueError(f"estimate_weighting: {weighting!r} is not one of ['none', 'shrink']")
         self._weighting = weighting
@@ -353,9 +358,7 @@ class TrackingController:
         plan, m = self._plan, self.model
         if estimate is not None:
             p = self._vector(estimate, m.np)
-            var = None if variance is None else self._vector(variance, m.np)
-            if var is not None and (var < 0).any():
-                var = None
+            var = self._variance(variance, m.np)
             stamp = t if estimate_stamp is None else estimate_stamp
             try:
                 stamp = float(stamp)
@@ -384,14 +387,7 @@ class TrackingController:
             reasons.append(('estimate invalid (non-finite or wrong size)' if invalid
                             else future_reason or 'no estimate received') + ': using p0')
         else:
-            p = self._est.copy()
-            if self._weighting == 'shrink' and self._est_var is not None:
-                lam = self._prior / (self._prior + self._est_var)
-                p = plan.p0 + lam * (p - plan.p0)
-                if (lam < 0.99).any():
-                    # a text that stays while the condition lasts: lambda itself changes
-                    # with every estimate (the weighted value is the output's p_used)
-                    reasons.append('estimate weighted by its confidence (lambda < 0.99)')
+            p = self._weighted(self._est, self._est_var, reasons)
             if invalid:
                 reasons.append('estimate invalid (non-finite or wrong size): keeping the last '
                                'valid one')
@@ -400,11 +396,65 @@ class TrackingController:
             problem = self._age_problem(t, self._est_stamp, self._estimate_timeout, 'estimate')
             if problem:
                 reasons.append(f'{problem}: keeping the last valid one')
+        return self._clamped(p, reasons)
+
+    @staticmethod
+    def _variance(v, n: int) -> np.ndarray:
+        """``v`` as (n,) variances, NaN for each one missing, non-finite or negative (all
+        of them for None or a wrong size)."""
+        out = np.full(n, math.nan)
+        if v is None:
+            return out
+        try:
+            a = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            return out
+        if a.shape != (n,):
+            return out
+        return np.where(np.isfinite(a) & (a >= 0), a, math.nan)
+
+    def _weighted(self, p: np.ndarray, var: np.ndarray, reasons: list) -> np.ndarray:
+        """The estimate ``p`` as the weighting takes it (see :meth:`set_estimate_weighting`;
+        a NaN variance: lambda = 0)."""
+        p = p.copy()
+        if self._weighting != 'shrink':
+            return p
+        plan = self._plan
+        known = np.isfinite(var)
+        lam = np.where(known, self._prior / (self._prior + np.where(known, var, 0.0)), 0.0)
+        p = plan.p0 + lam * (p - plan.p0)
+        if not known.all():
+            reasons.append('estimate variance missing or invalid (non-finite, negative or '
+                           'wrong size): no confidence, using p0 for it')
+        elif (lam < 0.99).any():
+            # a text that stays while the condition lasts: lambda itself changes
+            # with every estimate (the weighted value is the output's p_used)
+            reasons.append('estimate weighted by its confidence (lambda < 0.99)')
+        return p
+
+    def _clamped(self, p: np.ndarray, reasons: list) -> np.ndarray:
+        plan = self._plan
         clamped = _clip(p, plan.p_lb, plan.p_ub)
         if (clamped != p).any():
             interval = _interval(plan.parameter_names, plan.p_lb, plan.p_ub)
             reasons.append(f'parameter outside P ({interval}): clamped to P')
         return clamped
+
+    def flown_parameter(self, estimate, variance=None) -> np.ndarray:
+        """The parameter the predicted law (13) flies with for a valid ``estimate`` (np,)
+        of ``variance`` (np,) or None: ``p_fixed`` if set, else the estimate weighted (see
+        :meth:`set_estimate_weighting`) and clamped to the current plan's P, as
+        :meth:`step` takes it (without its time-stamp watchdogs, and without changing the
+        controller). Raises ValueError without a reference or for an invalid estimate."""
+        if self._plan is None:
+            raise ValueError('flown_parameter: no reference')
+        if self._p_fixed is not None:
+            return self._p_fixed.copy()
+        p = self._vector(estimate, self.model.np)
+        if p is None:
+            raise ValueError(f'flown_parameter: estimate must be {self.model.np} finite '
+                             f'value(s), got {estimate!r}')
+        return self._clamped(self._weighted(p, self._variance(variance, self.model.np), []), [])
 
     def step(self, t: float, state=None, state_stamp: Optional[float] = None, estimate=None,
              estimate_stamp: Optional[float] = None, estimate_variance=None) -> ControlOutput:
