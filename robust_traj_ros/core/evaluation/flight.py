@@ -151,9 +151,12 @@ class FlightResult:
 
 
 def predict_state(model: Model, plan: Plan, t: float, x, t_go: float, p, lead: float = 0.0,
-                  period: Optional[float] = None, steps_per_s: int = 200) -> np.ndarray:
-    """x(t_go) predicted from x(t) by RK4 of the model at p under the predicted law (13):
-    where the aircraft will be when a re-plan computed now starts flying.
+                  period: Optional[float] = None, steps_per_s: int = 200,
+                  p_law=None) -> np.ndarray:
+    """x(t_go) predicted from x(t) by RK4 of the model at p under the predicted law (13)
+    at ``p_law`` (default p; the controller's value, weighted and clamped to P, see
+    :meth:`TrackingController.flown_parameter`): where the aircraft will be when a re-plan
+    computed now starts flying.
 
     ``period``: the flight as the sampled controller flies it, a command at each tick
     t + k period before t_go (the law ``lead`` ahead, saturated) held until the next one.
@@ -167,12 +170,13 @@ def predict_state(model: Model, plan: Plan, t: float, x, t_go: float, p, lead: f
     if period is not None and not (np.isfinite(period) and period > 0):
         raise ValueError(f"period: must be a time > 0 s, got {period!r}")
     x = np.asarray(x, float).copy()
+    p_law = p if p_law is None else p_law
 
     def f(xx, u):
         return np.array(model.f(xx, u, p)).ravel()
 
     def law(tt):
-        return np.clip(command(plan, "predicted", tt, p_est=p, lead=lead), model.u_lb,
+        return np.clip(command(plan, "predicted", tt, p_est=p_law, lead=lead), model.u_lb,
                        model.u_ub)
 
     def rk4(x, ta, tb, held):
@@ -361,16 +365,20 @@ class _Replan(LoopHooks):
         half = np.array([q.half_width for q in model.parameters])
         if st.replan and loop.law == "predicted" and loop.ekf is not None \
                 and self.pending is None and len(self.segments) == 1 \
-                and est is not None and np.all(np.sqrt(est[2]) < st.replan_sigma * half) \
+                and est is not None and np.all(np.isfinite(est[1])) \
+                and np.all(np.sqrt(est[2]) < st.replan_sigma * half) \
                 and t + st.replan_latency < plan.tf - 1.0:
             p, var = est[1], est[2]
             t_go = t + st.replan_latency
             # the held commands fly the continuous law: the state from those commands
             # (their lead and period), the continuation from the law at t_go itself (the
-            # lead is the new plan's, at its first tick)
-            x_go = predict_state(model, plan, t, y, t_go, p, loop.ctl.lead, loop.T)
+            # lead is the new plan's, at its first tick); the law at the parameter the
+            # controller flies (weighted, clamped to P), the new plan about the estimate
+            p_law = loop.ctl.flown_parameter(p, var)
+            x_go = predict_state(model, plan, t, y, t_go, p, loop.ctl.lead, loop.T,
+                                 p_law=p_law)
             try:
-                u_go = command(plan, "predicted", t_go, p_est=p)
+                u_go = command(plan, "predicted", t_go, p_est=p_law)
                 new = replan_remaining(model, self.ocp_settings, plan.case, plan, t_go, x_go,
                                        p, np.sqrt(var), u_now=u_go,
                                        method=st.replan_method,
