@@ -33,9 +33,9 @@
     #   rate_hz): a sample-and-hold command then acts centred on the plan (bool; default:
     #   flight.hold_compensation of the problem)
     # hold_compensation: true
-    # none: use the estimate as it is; shrink: weight it by its confidence (posterior mean
-    #   under a uniform prior on P) (string; none | shrink; default: flight.estimate_weighting
-    #   of the problem)
+    # none: use the estimate as it is; shrink: weight it by its confidence (docs/method.md 8.6;
+    #   no usable variance: p0) (string; none | shrink; default: flight.estimate_weighting of
+    #   the problem)
     # estimate_weighting: none
     # QoS profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
     #   effort, depth 5: a radio link); the same value for every node of a loop (string;

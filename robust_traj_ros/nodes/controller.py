@@ -71,7 +71,7 @@ the ranges):
   rate_hz): a sample-and-hold command then acts centred on the plan
 * ``estimate_weighting`` (string; default flight.estimate_weighting of the problem; none
   | shrink): none: use the estimate as it is; shrink: weight it by its confidence
-  (posterior mean under a uniform prior on P)
+  (docs/method.md 8.6; no usable variance: p0)
 * ``state_qos`` (string, read-only; default 'reliable'; reliable | sensor_data): QoS
   profile of the subscribed state: reliable (the simulated loop) or sensor_data (best
   effort, depth 5: a radio link); the same value for every node of a loop
@@ -185,7 +185,7 @@ def parameters(problem: Problem) -> tuple[Param, ...]:
               doc_default='flight.hold_compensation of the problem'),
         Param('estimate_weighting', problem.flight.estimate_weighting,
               'none: use the estimate as it is; shrink: weight it by its confidence '
-              '(posterior mean under a uniform prior on P)', choices=ESTIMATE_WEIGHTINGS,
+              '(docs/method.md 8.6; no usable variance: p0)', choices=ESTIMATE_WEIGHTINGS,
               doc_default='flight.estimate_weighting of the problem'),
         state_qos_param('subscribed'),
     )
