@@ -407,6 +407,54 @@ def test_a_transition_that_raises_leaves_the_node_unconfigured_and_torn_down():
     assert r['b_reactivate']
 
 
+def body_teardown_raises_in_error_processing():
+    import threading
+
+    import rclpy
+    from rclpy.lifecycle import TransitionCallbackReturn as R
+
+    from robust_traj_ros.nodes.controller import ControllerNode
+    from robust_traj_ros.nodes.runner import run_node
+
+    def fail(*args, **kwargs):
+        raise OSError('link down')
+
+    out = {'bounded': False}
+
+    def make_node():
+        node = ControllerNode()
+        assert node.trigger_configure() == R.SUCCESS
+        node.create_timer = fail                   # the activation raises ...
+        node._teardown = fail                      # ... and so does its error processing
+        out['activate'] = str(node.trigger_activate())
+        out['state'] = _state(node)
+        return node
+
+    def bound():                                   # a process that would otherwise stay up
+        out['bounded'] = True
+        rclpy.try_shutdown()
+
+    guard = threading.Timer(20.0, bound)
+    guard.daemon = True
+    guard.start()
+    out['status'] = run_node(make_node, 'controller', args=[])
+    guard.cancel()
+    return out
+
+
+def test_a_teardown_that_raises_in_error_processing_ends_the_node_process():
+    """The teardown of on_error raises: rcl finalizes the node, and the process ends (with
+    status 0, as after a lifecycle shutdown) after a fatal line saying so, instead of
+    spinning a finalized node that does nothing."""
+    r = run_ros('test_lifecycle:body_teardown_raises_in_error_processing', timeout=TIMEOUT)
+    assert r['activate'].endswith('ERROR') and r['state'] == 'finalized', r
+    assert not r['bounded'] and r['status'] == 0, r
+    fatal = [ln for ln in r.stderr_tail.splitlines() if '[FATAL]' in ln]
+    assert len(fatal) == 1, r
+    assert 'the teardown raised OSError: link down' in fatal[0], r
+    assert 'the node is finalized and its process ends' in fatal[0], r
+
+
 # ======================================================= a large reference
 def _resampled(plan, n):
     """``plan`` on ``n`` nodes (linear interpolation of every node table)."""

@@ -19,7 +19,8 @@ launch files and the bringup, which drive it):
 * **cleanup** drops the controller and the subscriptions, **shutdown** ends it;
 * an exception in a transition callback is logged with its traceback (and kept as
   ``configure_error``); **on_error** then does what cleanup does, and the node is
-  unconfigured (:func:`~robust_traj_ros.nodes.runner.on_error`).
+  unconfigured (:func:`~robust_traj_ros.nodes.runner.on_error`); if that teardown raises
+  too, the node is finalized and its process ends (status 0, as after shutdown).
 
 With ``autostart`` the node configures and activates itself at start (no lifecycle manager);
 a configure failure then stops the node (status 1).

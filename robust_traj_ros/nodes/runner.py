@@ -1,7 +1,8 @@
 """The one ``main()`` every node shares (in the style of ros2/demos ``demo_nodes_py``).
 
 Exit status of a node process: 0 after an external shutdown (``rclpy.shutdown`` from
-another thread, a lifecycle ``shutdown`` of a managed node), 1 when it refuses its
+another thread, a lifecycle ``shutdown`` of a managed node, or its finalize after an error
+processing whose teardown raised: :func:`on_error`), 1 when it refuses its
 parameters or config, 130 after SIGINT and 143 after SIGTERM (128 + the signal, the shell's
 convention, which ``ros2 launch`` reports as such). A signal ends the node within a
 fraction of a second (rclpy's signal handler shuts the context down, which wakes the
@@ -58,8 +59,9 @@ FINISHED_POLL_S = 0.5
 
 
 def finished(node) -> None:
-    """Mark a managed ``node`` finalized (its ``on_shutdown``): :func:`run_node` then stops
-    spinning it and the process exits with status 0 (module docstring)."""
+    """Mark a managed ``node`` finalized (its ``on_shutdown``, :func:`on_error` when the
+    teardown raised): :func:`run_node` then stops spinning it and the process exits with
+    status 0 (module docstring)."""
     setattr(node, FINISHED, True)
 
 
@@ -99,14 +101,18 @@ def on_error(node, teardown: Callable[[], None]):
     """A managed node's ``on_error`` (ErrorProcessing, after a transition callback raised):
     undo its configure with ``teardown`` (nothing subscribed, published, commanded or open
     stays behind) and return SUCCESS, so the node is unconfigured and may be configured
-    again. A teardown that raises too returns ERROR: rcl then finalizes the node."""
+    again. A teardown that raises too is logged as fatal and returns ERROR: rcl then
+    finalizes the node, and its process ends as after a lifecycle shutdown
+    (:func:`finished`, status 0)."""
     from rclpy.lifecycle import TransitionCallbackReturn  # noqa: PLC0415 (managed nodes only)
 
     try:
         teardown()
     except Exception as e:  # noqa: BLE001 - reported; rcl finalizes the node
         node.get_logger().fatal(f"{node.get_name()}: error processing: the teardown raised "
-                                f"{type(e).__name__}: {e}; the node is finalized")
+                                f"{type(e).__name__}: {e}; the node is finalized and its "
+                                "process ends")
+        finished(node)
         return TransitionCallbackReturn.ERROR
     node.get_logger().error(f"{node.get_name()}: error processing: torn down, unconfigured "
                             "(configure again to resume)")
