@@ -607,3 +607,35 @@ def test_a_params_file_leaves_the_problem_defaults_to_the_config_file():
     assert isinstance(r['controller'], dict), r
     assert list(r['controller']['fixed_parameter']) == [6.0, 70.632, 0.015], r
     assert r['planner'] == {'final_time_upper': 10.0, 'sensitivity_weight': 0.002}, r
+
+
+def body_sim_use_sim_time_live():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from robust_traj_ros.nodes.sim_uav import SimUavNode
+
+    out = _start_each({'start': lambda: SimUavNode(lockstep=True, parameter_overrides=[
+        Parameter('use_sim_time', value=True)])}, lambda node: 'started')
+    rclpy.init()
+    node = SimUavNode(lockstep=True)
+    r = node.set_parameters([Parameter('use_sim_time', value=True)])[0]
+    out['live'] = [r.successful, r.reason]
+    out['after'] = [node.get_parameter('use_sim_time').value, node.get_clock().ros_time_is_active]
+    r = node.set_parameters([Parameter('use_sim_time', value=False)])[0]
+    out['false'] = r.successful
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return out
+
+
+def test_the_sim_refuses_use_sim_time_at_start_and_live():
+    """The simulator is the clock: use_sim_time true is refused at start and, with the same
+    reason, when set live (it was accepted live, and the standalone sim stopped: its timer
+    then ran on a /clock only it publishes). use_sim_time false stays accepted."""
+    r = run_ros('test_params:body_sim_use_sim_time_live', timeout=60)
+    reason = ('use_sim_time: the simulator is the clock source; it must run with '
+              'use_sim_time false')
+    assert r['start'] == f'sim_uav: invalid configuration: {reason}', r
+    assert r['live'] == [False, reason], r
+    assert r['after'] == [False, False] and r['false'], r

@@ -8,7 +8,8 @@ inner loops, the same state; ``true_cd0`` sets its CD0 scale; ``rate_hz`` is JSB
 It publishes
 
 * ``/clock`` (``rosgraph_msgs/Clock``): the simulated time. The node itself runs on
-  wall time (``use_sim_time`` false: it *is* the clock); every other node of a simulated
+  wall time (``use_sim_time`` false: it *is* the clock; ``use_sim_time`` true is refused
+  at start and when set live, with the same reason); every other node of a simulated
   flight uses ``use_sim_time: true``. Simulated time starts at ``initial_time`` (default
   1 s, not 0: a ROS clock reading 0 means "no /clock received yet"), one message per
   instant (strictly increasing: a wall tick too short for a physics step publishes nothing);
@@ -95,6 +96,7 @@ from typing import Optional
 
 import numpy as np
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -126,6 +128,9 @@ TRUE_PARAMETER_RANGES = {"CD0": (0.0, 0.2)}
 _LOG_THROTTLE_S = 5.0
 HOLD_MODES = ("none", "control", "reference_start")
 VEHICLES = ("point_mass", "jsbsim")
+#: why ``use_sim_time`` true is refused, at start and live
+SIM_TIME_REFUSED = ("use_sim_time: the simulator is the clock source; it must run with "
+                    "use_sim_time false")
 
 
 class SimConfigError(ConfigError):
@@ -241,8 +246,10 @@ class SimUavNode(Node):
 
     def _setup(self, lockstep: bool, problem: Optional[Problem]) -> None:
         if self.get_parameter("use_sim_time").value:
-            raise SimConfigError("use_sim_time: the simulator is the clock source; it must run "
-                                 "with use_sim_time false")
+            raise SimConfigError(SIM_TIME_REFUSED)
+        # registered after rclpy's TimeSource, so called before it: a refused use_sim_time
+        # never reaches the clock
+        self.add_on_set_parameters_callback(self._refuse_sim_time)
         self.lockstep = bool(lockstep)
         cfg = declare_config_file(self)
         self.problem = problem if problem is not None else load_problem(cfg or None)
@@ -303,6 +310,12 @@ class SimUavNode(Node):
         self._wall_timer = self.create_timer(period, self._on_wall_timer)
 
     # ------------------------------------------------------------ parameters
+    def _refuse_sim_time(self, params) -> SetParametersResult:
+        if any(p.name == "use_sim_time" and p.value is True for p in params):
+            self.get_logger().warning(f"parameter change refused: {SIM_TIME_REFUSED}")
+            return SetParametersResult(successful=False, reason=SIM_TIME_REFUSED)
+        return SetParametersResult(successful=True)
+
     def _apply_parameters(self, params) -> None:
         for p in params:
             i = self._true_names.get(p.name)
