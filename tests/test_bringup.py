@@ -271,6 +271,40 @@ def test_a_controller_that_never_ticks_ends_the_bringup_with_a_clear_error():
     assert not r['planner'] and r['nodes_left'] == 0 and not r['context_ok'], r
 
 
+def body_controller_refuses_configure():
+    """A controller whose configure fails: the bringup raises the node's reason and closes
+    what it had created."""
+    from robust_traj_ros.apps.bringup import Bringup, BringupError
+    from robust_traj_ros.nodes.controller import ControllerNode
+
+    def refuse(self):
+        raise ValueError('no tracking controller')
+    ControllerNode._configure = refuse
+    made = []
+    real_init = Bringup.__init__
+
+    def init(self, *a, **kw):
+        made.append(self)
+        real_init(self, *a, **kw)
+    Bringup.__init__ = init
+    try:
+        Bringup(case=3, planner_params={'nodes': 10})
+        return {'raised': None}
+    except BringupError as e:
+        b = made[0]
+        return {'raised': str(e), 'planner': hasattr(b, 'planner'),
+                'nodes_left': len(b.nodes), 'context_ok': b.context.ok()}
+
+
+def test_a_controller_that_refuses_to_configure_ends_the_bringup_with_its_reason():
+    """The reason is the node's own, once (the runner's autostart, as the node executables
+    give it; the bringup's copy of it named the node twice: 'controller: controller: ...')."""
+    r = run_ros('test_bringup:body_controller_refuses_configure', timeout=120)
+    assert r['raised'] == ('autostart: controller: configure failed: no tracking '
+                           'controller'), r
+    assert not r['planner'] and r['nodes_left'] == 0 and not r['context_ok'], r
+
+
 def body_two_namespaced_loops():
     """Two loops (CD0 at both ends of P) in /uav1 and /uav2 of one context and one executor,
     stepped alternately, against each flown alone."""

@@ -275,8 +275,9 @@ def body_ros_controller_restart(restart_at=4.0, down_ticks=0):
     one created in the same context; it must get the transient-local reference again."""
     from rclpy.parameter import Parameter
 
-    from robust_traj_ros.apps.bringup import Bringup
+    from robust_traj_ros.apps.bringup import Bringup, BringupError
     from robust_traj_ros.nodes.controller import ControllerNode
+    from robust_traj_ros.nodes.runner import autostart
     with Bringup(case=3, true_parameters={'CD0': CD0_HI}, planner_params={'nodes': 30}) as b:
         b.wait_for_plan()
         plan0, t0 = b.controller.core.plan, b.controller.core.t0
@@ -298,7 +299,7 @@ def body_ros_controller_restart(restart_at=4.0, down_ticks=0):
             Parameter('use_sim_time', value=True), Parameter('mode', value='predicted'),
             Parameter('rate_hz', value=int(round(1 / b.period)))])
         b._add(new)
-        b._activate(new)                        # configure + activate, as the bringup does
+        autostart(new, True, BringupError)      # configure + activate, as the bringup does
         b.controller = new
         got = b.spin_wall(30.0, lambda: new.core.plan is not None)
         while v.t < end - 1e-9:

@@ -68,6 +68,7 @@ from robust_traj_ros.core.sim.vehicle import physics_steps, whole_steps  # noqa:
 from robust_traj_ros.nodes.controller import ControllerNode  # noqa: E402
 from robust_traj_ros.nodes.drag_estimator import DragEstimatorNode  # noqa: E402
 from robust_traj_ros.nodes.planner import PlannerNode  # noqa: E402
+from robust_traj_ros.nodes.runner import autostart  # noqa: E402
 from robust_traj_ros.nodes.sim_uav import SimUavNode, true_parameter_name  # noqa: E402
 from robust_traj_ros.ros import topics  # noqa: E402
 from robust_traj_ros.ros.isolation import foreign_nodes, init_isolated  # noqa: E402
@@ -233,7 +234,7 @@ class Bringup:
             self.controller = self._create(ControllerNode, dict(
                 mode=self.mode, rate_hz=int(control_rate_hz), **(controller_params or {})),
                 lockstep=True)
-            self._activate(self.controller)
+            autostart(self.controller, True, BringupError)   # configure + activate
             self._first_tick()
             # the planner last: its first plan (solved, or loaded from a plan file at once)
             # reaches a controller that has made its tick at the clock's start
@@ -275,17 +276,6 @@ class Bringup:
             kw["problem"] = self.problem
         return self._add(make(context=self.context, parameter_overrides=_params(over),
                               namespace=self.namespace, cli_args=self._cli_args, **kw))
-
-    @staticmethod
-    def _activate(node) -> None:
-        """Configure and activate a managed node (raise :class:`BringupError` if it
-        refuses)."""
-        from rclpy.lifecycle import TransitionCallbackReturn  # noqa: PLC0415
-
-        for step in ("configure", "activate"):
-            if getattr(node, f"trigger_{step}")() != TransitionCallbackReturn.SUCCESS:
-                why = getattr(node, "configure_error", None) or f"{step} failed"
-                raise BringupError(f"{node.get_name()}: {why}")
 
     def _add(self, node: Node) -> Node:
         """Add a node (created in :attr:`context`) to the flight's executor."""

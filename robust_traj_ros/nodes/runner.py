@@ -67,7 +67,9 @@ def finished(node) -> None:
 
 def autostart(node, enabled: bool, error: type = ConfigError) -> None:
     """With ``enabled``: configure and activate the managed ``node`` now; a failed
-    transition raises ``error`` with the node's reason (``configure_error``)."""
+    transition destroys the node and raises ``error`` with the node's reason
+    (``configure_error``). The node executables' ``autostart`` parameter, and the bringup's
+    controller (:mod:`robust_traj_ros.apps.bringup`)."""
     if not enabled:
         return
     from rclpy.lifecycle import TransitionCallbackReturn  # noqa: PLC0415 (managed nodes only)
