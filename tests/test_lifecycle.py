@@ -444,11 +444,11 @@ def body_teardown_raises_in_error_processing():
 
 def test_a_teardown_that_raises_in_error_processing_ends_the_node_process():
     """The teardown of on_error raises: rcl finalizes the node, and the process ends (with
-    status 0, as after a lifecycle shutdown) after a fatal line saying so, instead of
-    spinning a finalized node that does nothing."""
+    status 1: a failure, not a requested shutdown) after a fatal line saying so, instead
+    of spinning a finalized node that does nothing."""
     r = run_ros('test_lifecycle:body_teardown_raises_in_error_processing', timeout=TIMEOUT)
     assert r['activate'].endswith('ERROR') and r['state'] == 'finalized', r
-    assert not r['bounded'] and r['status'] == 0, r
+    assert not r['bounded'] and r['status'] == 1, r
     fatal = [ln for ln in r.stderr_tail.splitlines() if '[FATAL]' in ln]
     assert len(fatal) == 1, r
     assert 'the teardown raised OSError: link down' in fatal[0], r

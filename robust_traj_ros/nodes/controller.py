@@ -20,7 +20,7 @@ launch files and the bringup, which drive it):
 * an exception in a transition callback is logged with its traceback (and kept as
   ``configure_error``); **on_error** then does what cleanup does, and the node is
   unconfigured (:func:`~robust_traj_ros.nodes.runner.on_error`); if that teardown raises
-  too, the node is finalized and its process ends (status 0, as after shutdown).
+  too, the node is finalized and its process ends (status 1: a failure).
 
 With ``autostart`` the node configures and activates itself at start (no lifecycle manager);
 a configure failure then stops the node (status 1).

@@ -10,7 +10,7 @@ commanding (no setpoint, mode or arming command: the autopilot's offboard-loss f
 acts); **cleanup** closes the link; an exception in a transition callback is logged with
 its traceback and **on_error** does what cleanup does (commanding stops, the link closes,
 the node is unconfigured; a teardown that raises too finalizes it and ends its process,
-status 0). When the vehicle leaves OFFBOARD / GUIDED (a pilot, a
+status 1). When the vehicle leaves OFFBOARD / GUIDED (a pilot, a
 GCS or a failsafe took over) the node deactivates itself; ``activate`` engages again. With
 ``autostart`` it configures and activates itself at start (a failed configure: status 1).
 

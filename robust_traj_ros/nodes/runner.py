@@ -1,9 +1,9 @@
 """The one ``main()`` every node shares (in the style of ros2/demos ``demo_nodes_py``).
 
 Exit status of a node process: 0 after an external shutdown (``rclpy.shutdown`` from
-another thread, a lifecycle ``shutdown`` of a managed node, or its finalize after an error
-processing whose teardown raised: :func:`on_error`), 1 when it refuses its
-parameters or config, 130 after SIGINT and 143 after SIGTERM (128 + the signal, the shell's
+another thread, a lifecycle ``shutdown`` of a managed node), 1 when it refuses its
+parameters or config, or when it is finalized after an error processing whose teardown
+raised (:func:`on_error`), 130 after SIGINT and 143 after SIGTERM (128 + the signal, the shell's
 convention, which ``ros2 launch`` reports as such). A signal ends the node within a
 fraction of a second (rclpy's signal handler shuts the context down, which wakes the
 executor), with no traceback: what the shutdown interrupts (a wait set, a publisher of a
@@ -52,17 +52,20 @@ LAST_RESORT_S = TEARDOWN_S + 2.0
 
 #: the attribute a managed node sets at its lifecycle ``shutdown`` (:func:`finished`)
 FINISHED = "lifecycle_finished"
+#: the node attribute with the exit status :func:`finished` asked for
+FINISHED_STATUS = "lifecycle_finished_status"
 #: seconds between two checks of it when nothing else wakes the executor (a shutdown
 #: triggered from another thread; one through the node's ``change_state`` service ends the
 #: spin at once)
 FINISHED_POLL_S = 0.5
 
 
-def finished(node) -> None:
-    """Mark a managed ``node`` finalized (its ``on_shutdown``, :func:`on_error` when the
-    teardown raised): :func:`run_node` then stops spinning it and the process exits with
-    status 0 (module docstring)."""
+def finished(node, status: int = 0) -> None:
+    """Mark a managed ``node`` finalized (its ``on_shutdown``: status 0; :func:`on_error`
+    when the teardown raised: status 1): :func:`run_node` then stops spinning it and the
+    process exits with ``status`` (module docstring)."""
     setattr(node, FINISHED, True)
+    setattr(node, FINISHED_STATUS, int(status))
 
 
 def autostart(node, enabled: bool, error: type = ConfigError) -> None:
@@ -104,8 +107,8 @@ def on_error(node, teardown: Callable[[], None]):
     undo its configure with ``teardown`` (nothing subscribed, published, commanded or open
     stays behind) and return SUCCESS, so the node is unconfigured and may be configured
     again. A teardown that raises too is logged as fatal and returns ERROR: rcl then
-    finalizes the node, and its process ends as after a lifecycle shutdown
-    (:func:`finished`, status 0)."""
+    finalizes the node, and its process ends (:func:`finished`, status 1: a failure, not
+    a requested shutdown)."""
     from rclpy.lifecycle import TransitionCallbackReturn  # noqa: PLC0415 (managed nodes only)
 
     try:
@@ -114,7 +117,7 @@ def on_error(node, teardown: Callable[[], None]):
         node.get_logger().fatal(f"{node.get_name()}: error processing: the teardown raised "
                                 f"{type(e).__name__}: {e}; the node is finalized and its "
                                 "process ends")
-        finished(node)
+        finished(node, status=1)
         return TransitionCallbackReturn.ERROR
     node.get_logger().error(f"{node.get_name()}: error processing: torn down, unconfigured "
                             "(configure again to resume)")
@@ -247,7 +250,7 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
         signals.restore()
     if signals.received is not None:
         return signals.status()
-    return 0
+    return getattr(node, FINISHED_STATUS, 0) if node is not None else 0
 
 
 def _rcl_reason(e: Exception, args) -> str:
