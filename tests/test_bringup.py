@@ -236,6 +236,19 @@ def test_a_loaded_plan_starts_the_same_flight_every_time(tmp_path):
     assert runs[1] == runs[0] and runs[2] == runs[0]
 
 
+def _record_bringups(bringup_cls) -> list:
+    """Every Bringup constructed from now on, appended to the returned list as its
+    constructor starts (so a constructor that raises leaves it there to inspect)."""
+    made = []
+    real_init = bringup_cls.__init__
+
+    def init(self, *a, **kw):
+        made.append(self)
+        real_init(self, *a, **kw)
+    bringup_cls.__init__ = init
+    return made
+
+
 def body_controller_never_ticks():
     """A controller whose timer never runs (its tick replaced by a no-op): the bringup
     gives up after FIRST_TICK_TIMEOUT_S with a BringupError, before any planner exists,
@@ -246,13 +259,7 @@ def body_controller_never_ticks():
     from robust_traj_ros.nodes.controller import ControllerNode
     ControllerNode._tick = lambda self: None
     Bringup.FIRST_TICK_TIMEOUT_S = 1.0
-    made = []
-    real_init = Bringup.__init__
-
-    def init(self, *a, **kw):
-        made.append(self)
-        real_init(self, *a, **kw)
-    Bringup.__init__ = init
+    made = _record_bringups(Bringup)
     t0 = time.monotonic()
     try:
         Bringup(case=3, planner_params={'nodes': 10})
@@ -280,13 +287,7 @@ def body_controller_refuses_configure():
     def refuse(self):
         raise ValueError('no tracking controller')
     ControllerNode._configure = refuse
-    made = []
-    real_init = Bringup.__init__
-
-    def init(self, *a, **kw):
-        made.append(self)
-        real_init(self, *a, **kw)
-    Bringup.__init__ = init
+    made = _record_bringups(Bringup)
     try:
         Bringup(case=3, planner_params={'nodes': 10})
         return {'raised': None}

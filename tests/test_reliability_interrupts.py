@@ -552,8 +552,9 @@ report: {{figures: false}}
 '''
 
 
-@pytest.mark.parametrize('sig', ['INT', 'TERM'])
-def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
+def _campaign_with_parts(tmp_path, parts: int):
+    """The small campaign ``SPEC`` started on one local worker, once ``parts`` batches are
+    on disk (at most 120 s): (spec, out, run)."""
     spec = tmp_path / 'spec.yaml'
     spec.write_text(SPEC.format(config=CONFIG))
     out = tmp_path / 'out'
@@ -561,8 +562,26 @@ def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
     try:
         run.wait_for('local cluster:')
         end = time.monotonic() + 120
-        while time.monotonic() < end and len(list((out / 'parts').glob('*.parquet'))) < 2:
+        while time.monotonic() < end and len(list((out / 'parts').glob('*.parquet'))) < parts:
             time.sleep(0.05)
+    except BaseException:
+        run.kill()
+        raise
+    return spec, out, run
+
+
+def _resume_completes(spec, out, tmp_path) -> None:
+    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'campaign',
+                        str(spec), '--workers', '1', '--out', str(out), '--resume', '--json'],
+                       capture_output=True, text=True, timeout=600, env=ENV, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)['runs']['done'] == 24
+
+
+@pytest.mark.parametrize('sig', ['INT', 'TERM'])
+def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
+    spec, out, run = _campaign_with_parts(tmp_path, 2)
+    try:
         children = run.children()
         dt = run.signal(sig)
     finally:
@@ -575,26 +594,15 @@ def test_campaign_ends_keeps_its_parts_and_leaves_no_worker(tmp_path, sig):
     workers = [p for p in alive if 'spawn_main' in Path(f'/proc/{p}/cmdline').read_text()]
     assert not workers, workers
     # and --resume completes from the parts on disk
-    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'campaign',
-                        str(spec), '--workers', '1', '--out', str(out), '--resume', '--json'],
-                       capture_output=True, text=True, timeout=600, env=ENV, cwd=str(tmp_path))
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads(r.stdout)['runs']['done'] == 24
+    _resume_completes(spec, out, tmp_path)
 
 
 def test_campaign_killed_by_sigkill_leaves_no_worker_and_resumes(tmp_path):
     """SIGKILL gives the command no chance to stop its local workers: each ends by itself,
     mid-batch, once the command is gone (distributed's worker processes exit when the pipe
     from their parent closes). The lock goes with the command and --resume completes."""
-    spec = tmp_path / 'spec.yaml'
-    spec.write_text(SPEC.format(config=CONFIG))
-    out = tmp_path / 'out'
-    run = Run(['campaign', spec, '--workers', '1', '--out', out], tmp_path)
+    spec, out, run = _campaign_with_parts(tmp_path, 1)
     try:
-        run.wait_for('local cluster:')
-        end = time.monotonic() + 120
-        while time.monotonic() < end and not list((out / 'parts').glob('*.parquet')):
-            time.sleep(0.05)
         workers = [p for p in run.children()
                    if 'spawn_main' in Path(f'/proc/{p}/cmdline').read_text()]
         os.kill(run.proc.pid, signal.SIGKILL)       # the command only, not its group
@@ -604,8 +612,4 @@ def test_campaign_killed_by_sigkill_leaves_no_worker_and_resumes(tmp_path):
         run.kill()
     assert workers
     assert not alive, alive
-    r = subprocess.run([sys.executable, '-m', 'robust_traj_ros.apps.cli', 'campaign',
-                        str(spec), '--workers', '1', '--out', str(out), '--resume', '--json'],
-                       capture_output=True, text=True, timeout=600, env=ENV, cwd=str(tmp_path))
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads(r.stdout)['runs']['done'] == 24
+    _resume_completes(spec, out, tmp_path)
