@@ -50,10 +50,9 @@ TEARDOWN_S = 3.0
 LAST_RESORT_S = TEARDOWN_S + 2.0
 
 
-#: the attribute a managed node sets at its lifecycle ``shutdown`` (:func:`finished`)
+#: the attribute a managed node sets when it is finalized (:func:`finished`): the exit
+#: status its process ends with
 FINISHED = "lifecycle_finished"
-#: the node attribute with the exit status :func:`finished` asked for
-FINISHED_STATUS = "lifecycle_finished_status"
 #: seconds between two checks of it when nothing else wakes the executor (a shutdown
 #: triggered from another thread; one through the node's ``change_state`` service ends the
 #: spin at once)
@@ -64,8 +63,7 @@ def finished(node, status: int = 0) -> None:
     """Mark a managed ``node`` finalized (its ``on_shutdown``: status 0; :func:`on_error`
     when the teardown raised: status 1): :func:`run_node` then stops spinning it and the
     process exits with ``status`` (module docstring)."""
-    setattr(node, FINISHED, True)
-    setattr(node, FINISHED_STATUS, int(status))
+    setattr(node, FINISHED, int(status))
 
 
 def autostart(node, enabled: bool, error: type = ConfigError) -> None:
@@ -222,7 +220,7 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
             # until a signal, an external shutdown, or a lifecycle shutdown of a managed
             # node (its on_shutdown calls finished(): the change_state answer is sent in
             # the spin_once that ran it, then the process ends with 0)
-            while executor.context.ok() and not getattr(node, FINISHED, False):
+            while executor.context.ok() and getattr(node, FINISHED, None) is None:
                 executor.spin_once(timeout_sec=FINISHED_POLL_S)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
@@ -250,7 +248,7 @@ def run_node(make_node: Callable[[], Node], name: str, args=None) -> int:
         signals.restore()
     if signals.received is not None:
         return signals.status()
-    return getattr(node, FINISHED_STATUS, 0) if node is not None else 0
+    return getattr(node, FINISHED, None) or 0
 
 
 def _rcl_reason(e: Exception, args) -> str:
